@@ -1,0 +1,158 @@
+"""The `avtd-dist` command line: train | resume | eval | bench (and the service's commands)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from avtd_dist.config import ConfigError, ExperimentConfig, preset
+from avtd_dist.specs import SpecError
+
+USAGE = """usage: avtd-dist COMMAND [options]
+
+commands:
+  train    run an experiment (default preset: demo); --preset demo|paper-gym|paper-dmc, then any field
+  resume   continue a stopped run to its step budget: avtd-dist resume RUN_DIR
+  eval     evaluate the agents of a run's last checkpoint: avtd-dist eval RUN_DIR [--episodes N]
+  bench    benchmarks: avtd-dist bench update|parity
+
+`avtd-dist train --help` lists every field."""
+
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit code 2."""
+
+
+def _fail(message: str) -> int:
+    print(f"avtd-dist: error: {message}", file=sys.stderr)
+    return 2
+
+
+def parse_train_args(argv: Sequence[str]) -> tuple[ExperimentConfig, bool]:
+    """--preset NAME (default demo) and --dry-run, then the config's fields overriding the preset."""
+    import tyro
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="demo")
+    pre.add_argument("--dry-run", action="store_true")
+    known, rest = pre.parse_known_args(list(argv))
+    base = preset(known.preset)
+    config = tyro.cli(ExperimentConfig, default=base, args=rest, prog="avtd-dist train",
+                      description="Train AVTD. Fields override the preset (--preset demo|paper-gym|paper-dmc).")
+    return config, known.dry_run
+
+
+def validate(config: ExperimentConfig) -> None:
+    """Checks what the dataclasses cannot without the environment registry, before any heavy work."""
+    from avtd_dist.envs import UnknownEnvError, check_env_id
+
+    try:
+        check_env_id(config.env)
+    except UnknownEnvError as e:
+        raise ConfigError("env", str(e)) from None
+
+
+def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict:
+    if config.backend == "ray":
+        from avtd_dist.service.driver import run_service
+
+        return run_service(config, run_dir, resume=resume)
+    from avtd_dist.runners.serial import SerialRunner
+
+    runner = SerialRunner(config, run_dir)
+    if resume:
+        runner.load_checkpoint()
+    return runner.run()
+
+
+def cmd_train(argv: Sequence[str]) -> int:
+    config, dry_run = parse_train_args(argv)
+    validate(config)
+    if dry_run:
+        print(json.dumps(config.to_dict(), indent=2))
+        return 0
+    from avtd_dist import rundir
+
+    path = rundir.create(config)
+    config = dataclasses.replace(config, run_dir=str(path))
+    print(f"run directory: {path}", file=sys.stderr)
+    final = run_experiment(config, path, resume=False)
+    print(json.dumps({"run_dir": str(path), "env_steps": final.get("env_steps"),
+                      "greedy_agent": final.get("greedy_agent"), "eval_return": final.get("eval_return")}))
+    return 0
+
+
+def cmd_resume(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="avtd-dist resume")
+    parser.add_argument("run_dir")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(list(argv))
+    from avtd_dist import rundir
+
+    config = rundir.open_existing(args.run_dir)
+    if args.no_progress:
+        config = dataclasses.replace(config, progress=False)
+    validate(config)
+    final = run_experiment(config, Path(args.run_dir), resume=True)
+    print(json.dumps({"run_dir": args.run_dir, "env_steps": final.get("env_steps"),
+                      "eval_return": final.get("eval_return")}))
+    return 0
+
+
+def cmd_eval(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="avtd-dist eval")
+    parser.add_argument("run_dir")
+    parser.add_argument("--episodes", type=int, default=None)
+    args = parser.parse_args(list(argv))
+    from avtd_dist import rundir
+    from avtd_dist.runners.serial import SerialRunner
+
+    config = rundir.open_existing(args.run_dir)
+    if args.episodes is not None:
+        if args.episodes < 1:
+            raise ConfigError("episodes", f"must be ≥ 1; got {args.episodes}")
+        config = dataclasses.replace(config, eval_episodes=args.episodes)
+    config = dataclasses.replace(config, eval_all_agents=True, progress=False)
+    runner = SerialRunner(config, Path(args.run_dir))
+    if not runner.load_checkpoint():
+        raise ConfigError("run_dir", f"{args.run_dir} has no checkpoint to evaluate")
+    runner.log.path = Path(args.run_dir) / "eval.jsonl"
+    record = runner.evaluate()
+    print(json.dumps({"env_steps": record["env_steps"], "greedy_agent": record["greedy_agent"],
+                      "returns": {n: a["eval_return"] for n, a in record["agents"].items()}}))
+    return 0
+
+
+def cmd_bench(argv: Sequence[str]) -> int:
+    from avtd_dist.bench import main as bench_main
+
+    return bench_main(list(argv))
+
+
+COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
+    "train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "bench": cmd_bench,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        return _fail(f"unknown command {command!r}; allowed: {', '.join(COMMANDS)}")
+    try:
+        return COMMANDS[command](rest)
+    except (ConfigError, SpecError, UsageError) as e:
+        return _fail(str(e))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,254 @@
+"""Frozen, validated experiment configuration and the presets `demo`, `paper-gym`, `paper-dmc`."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from avtd_dist.specs import PAPER_AGENTS, SpecError, parse_agent_spec
+
+
+class ConfigError(Exception):
+    """A configuration value that is not allowed; the message names the field."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def _require(cond: bool, field: str, message: str) -> None:
+    if not cond:
+        raise ConfigError(field, message)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SACConfig:
+    """SAC hyperparameters (paper, Table "Hyperparameters used for the SAC algorithm")."""
+
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of actor and critic."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    temperature_lr: float = 3e-4
+    """Adam learning rate of log α."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Polyak rate of the target critics, applied after every critic update."""
+    batch_size: int = 256
+    """Minibatch size of every update."""
+    init_temperature: float = 1.0
+    """Initial α."""
+    target_entropy: float | None = None
+    """Target entropy H̄; None means −|A|/2 (jaxrl's default)."""
+    backup: Literal["entropy", "deterministic"] = "entropy"
+    """Critic target: SAC's entropy backup, or a′ = tanh(mean) with no entropy term (offline analysis)."""
+
+    def __post_init__(self) -> None:
+        _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",
+                 f"needs positive sizes; got {self.hidden_dims}")
+        for name in ("actor_lr", "critic_lr", "temperature_lr", "init_temperature"):
+            _require(getattr(self, name) > 0, f"sac.{name}", f"must be > 0; got {getattr(self, name)}")
+        _require(0 < self.gamma <= 1, "sac.gamma", f"must be in (0, 1]; got {self.gamma}")
+        _require(0 < self.tau <= 1, "sac.tau", f"must be in (0, 1]; got {self.tau}")
+        _require(self.batch_size > 0, "sac.batch_size", f"must be > 0; got {self.batch_size}")
+
+
+SELECTION_METRICS = ("valid_td", "train_td", "q_gap", "random")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class AVTDConfig:
+    """Model selection (paper, Algorithm 1 and Appendix "AVTD")."""
+
+    epsilon: float = 0.1
+    """Probability of acting with a uniformly random agent instead of the selected one."""
+    selection: str = "valid_td"
+    """valid_td | train_td | q_gap | random (ε = 1, the uniform ensemble) | fixed:<agent>."""
+    heldout_every: int = 10
+    """One held-out episode after every this many training episodes."""
+    validate_every: int = 1000
+    """Recompute every agent's selection score every this many env steps."""
+    valid_samples: int | None = None
+    """Held-out transitions to measure validation TD on; None: all of D_heldout."""
+    train_td_samples: int = 2560
+    """Training transitions sampled for train TD and ΔQ."""
+    valid_dropout: bool = False
+    """Keep dropout on when measuring validation TD (off: the deterministic function is measured)."""
+
+    def __post_init__(self) -> None:
+        _require(0.0 <= self.epsilon <= 1.0, "avtd.epsilon", f"must be in [0, 1]; got {self.epsilon}")
+        _require(self.selection in SELECTION_METRICS or self.selection.startswith("fixed:"), "avtd.selection",
+                 f"must be one of {', '.join(SELECTION_METRICS)} or fixed:<agent>; got {self.selection!r}")
+        _require(self.heldout_every >= 1, "avtd.heldout_every", f"must be ≥ 1; got {self.heldout_every}")
+        _require(self.validate_every >= 1, "avtd.validate_every", f"must be ≥ 1; got {self.validate_every}")
+        _require(self.valid_samples is None or self.valid_samples > 0, "avtd.valid_samples", "must be > 0 or None")
+        _require(self.train_td_samples > 0, "avtd.train_td_samples", "must be > 0")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ServiceConfig:
+    """The Ray service (DESIGN.md §4); the serial backend ignores it."""
+
+    learner_cpus: float | None = None
+    """CPUs per learner actor; None shares the machine's CPUs evenly (fractional on a laptop)."""
+    learner_gpus: float = 0.0
+    """GPUs per learner actor."""
+    agents_per_learner: int = 1
+    """Agents per learner actor (1: one actor each; K: all in one fused learner)."""
+    weight_sync_every: int = 1
+    """Env steps between actor-weight syncs to the env worker."""
+    tolerance: int = 0
+    """Rate-limiter slack in updates (0 with weight_sync_every 1: lockstep, Algorithm 1 exactly)."""
+    chunk_size: int = 256
+    """Transitions per chunk handed from env worker to replay."""
+    learner_checkpoint_every: int = 5000
+    """Learner updates between learner checkpoints (restarts resume from them)."""
+    max_restarts: int = 3
+    """Ray restarts of each actor before the run fails."""
+    address: str | None = None
+    """Ray address to join (None: start a local instance, or join RAY_ADDRESS if set)."""
+    metrics_port: int | None = None
+    """Prometheus exposition port on 127.0.0.1; None: no endpoint."""
+
+    def __post_init__(self) -> None:
+        _require(self.learner_cpus is None or self.learner_cpus > 0, "service.learner_cpus", "must be > 0")
+        _require(self.learner_gpus >= 0, "service.learner_gpus", "must be ≥ 0")
+        _require(self.agents_per_learner >= 1, "service.agents_per_learner", "must be ≥ 1")
+        _require(self.weight_sync_every >= 1, "service.weight_sync_every", "must be ≥ 1")
+        _require(self.tolerance >= 0, "service.tolerance", "must be ≥ 0")
+        _require(self.chunk_size >= 1, "service.chunk_size", "must be ≥ 1")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    """One AVTD experiment; the same config runs on the serial and the Ray backend."""
+
+    env: str = "Pendulum-v1"
+    """Gymnasium id (Hopper-v5) or a Shimmy DMC id (dm_control/fish-swim-v0)."""
+    agents: tuple[str, ...] = PAPER_AGENTS
+    """Agent specs (critic regularizers), e.g. ln+wd0.01 ln wd0.01 droq0.03 droq0.01."""
+    utd: int = 1
+    """Critic updates per training transition, per agent."""
+    actor_update_period: int = 1
+    """Actor and temperature update once per this many critic updates."""
+    steps: int = 10_000
+    """Environment steps in all (held-out episodes count)."""
+    warmup: int = 1_000
+    """Random actions, and no updates, until the training buffer holds this many transitions."""
+    seed: int = 0
+    """Seeds every component (each derives its own generator from it)."""
+    eval_every: int = 1_000
+    """Env steps between evaluations (one metrics.jsonl line each)."""
+    eval_episodes: int = 10
+    """Deterministic-policy episodes per evaluation."""
+    eval_all_agents: bool = False
+    """Evaluate every agent's own policy too, not only the selected one (costs K× the episodes)."""
+    mc_trajectories: int = 10
+    """Trajectories for the Monte-Carlo bias of each evaluated agent."""
+    checkpoint_every: int = 10_000
+    """Env steps between checkpoints (taken at the next episode boundary); 0 disables."""
+    backend: Literal["serial", "ray"] = "serial"
+    """serial: one process, Algorithm 1 exactly; ray: the actor-learner service."""
+    run_dir: str | None = None
+    """Run directory; None makes runs/<env>-<seed>-<time>."""
+    device: str = "cpu"
+    """torch device of the learners (cpu, cuda)."""
+    torch_threads: int | None = None
+    """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
+    progress: bool = True
+    """Show a progress bar."""
+    sac: SACConfig = SACConfig()
+    avtd: AVTDConfig = AVTDConfig()
+    service: ServiceConfig = ServiceConfig()
+
+    def __post_init__(self) -> None:
+        agents = tuple(a.strip() for item in self.agents for a in item.split(",") if a.strip())
+        object.__setattr__(self, "agents", agents)
+        _require(len(agents) >= 1, "agents", "needs at least one agent spec")
+        for spec in agents:
+            try:
+                parse_agent_spec(spec)
+            except SpecError as e:
+                raise ConfigError("agents", str(e)) from None
+        _require(len(set(agents)) == len(agents), "agents", f"names must be distinct; got {agents}")
+        _require(self.utd >= 1, "utd", f"must be a positive integer; got {self.utd}")
+        _require(self.actor_update_period >= 1, "actor_update_period", f"must be ≥ 1; got {self.actor_update_period}")
+        _require(self.steps >= 1, "steps", f"must be ≥ 1; got {self.steps}")
+        _require(self.warmup >= 0, "warmup", f"must be ≥ 0; got {self.warmup}")
+        _require(self.eval_every >= 1, "eval_every", f"must be ≥ 1; got {self.eval_every}")
+        _require(self.eval_episodes >= 1, "eval_episodes", f"must be ≥ 1; got {self.eval_episodes}")
+        _require(self.mc_trajectories >= 1, "mc_trajectories", f"must be ≥ 1; got {self.mc_trajectories}")
+        _require(self.checkpoint_every >= 0, "checkpoint_every", f"must be ≥ 0; got {self.checkpoint_every}")
+        _require(self.backend in ("serial", "ray"), "backend", f"must be serial or ray; got {self.backend!r}")
+        _require(self.device == "cpu" or self.device.startswith("cuda"), "device", f"must be cpu or cuda[:N]; got {self.device!r}")
+        _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
+        sel = self.avtd.selection
+        if sel.startswith("fixed:"):
+            _require(sel[len("fixed:"):] in agents, "avtd.selection",
+                     f"fixed:<agent> must name one of the agents {', '.join(agents)}; got {sel!r}")
+
+    @property
+    def epsilon(self) -> float:
+        """The ε actually applied: 1 for `random` (uniform ensemble), 0 for `fixed:`."""
+        if self.avtd.selection == "random":
+            return 1.0
+        if self.avtd.selection.startswith("fixed:"):
+            return 0.0
+        return self.avtd.epsilon
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> ExperimentConfig:
+        data = dict(data)
+        sub = {"sac": SACConfig, "avtd": AVTDConfig, "service": ServiceConfig}
+        for key, cls in sub.items():
+            if key in data:
+                fields = dict(data[key])
+                if key == "sac" and "hidden_dims" in fields:
+                    fields["hidden_dims"] = tuple(fields["hidden_dims"])
+                data[key] = cls(**fields)
+        data["agents"] = tuple(data.get("agents", ()))
+        known = {f.name for f in dataclasses.fields(ExperimentConfig)}
+        unknown = set(data) - known
+        _require(not unknown, "config", f"unknown fields {sorted(unknown)}")
+        return ExperimentConfig(**data)
+
+    def save(self, path: Path) -> None:
+        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @staticmethod
+    def load(path: Path) -> ExperimentConfig:
+        return ExperimentConfig.from_dict(json.loads(path.read_text()))
+
+
+PRESETS: dict[str, ExperimentConfig] = {
+    # Learns within a few minutes on 2 CPU cores: Pendulum swings up after ~3k steps.
+    "demo": ExperimentConfig(
+        env="Pendulum-v1", agents=("ln", "wd0.01", "droq0.01"), utd=2, steps=6_000, warmup=500,
+        eval_every=1_000, eval_episodes=5, checkpoint_every=2_000,
+        avtd=AVTDConfig(validate_every=250),
+    ),
+    # Gym setting (paper, Appendix): UTD 20, actor once per 20 critic updates, 5k warm-up, 300k steps.
+    "paper-gym": ExperimentConfig(
+        env="Hopper-v5", agents=PAPER_AGENTS, utd=20, actor_update_period=20, steps=300_000, warmup=5_000,
+        eval_every=5_000, eval_episodes=10,
+    ),
+    # DMC setting (paper, Appendix): UTD 9, actor every critic update, 10k warm-up, 1M steps.
+    "paper-dmc": ExperimentConfig(
+        env="dm_control/fish-swim-v0", agents=PAPER_AGENTS, utd=9, actor_update_period=1, steps=1_000_000,
+        warmup=10_000, eval_every=10_000, eval_episodes=10,
+    ),
+}
+
+
+def preset(name: str) -> ExperimentConfig:
+    if name not in PRESETS:
+        raise ConfigError("preset", f"unknown preset {name!r}; allowed: {', '.join(PRESETS)}")
+    return PRESETS[name]

@@ -1,0 +1,69 @@
+"""Evaluation of deterministic policies, and the Monte-Carlo bias of their critics."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+EVAL_SEED_OFFSET = 10_000_000  # Evaluation episodes never share seeds with training episodes.
+
+
+@dataclasses.dataclass
+class Rollouts:
+    returns: list[float]
+    obs: list[np.ndarray]  # Per episode, [T, obs_dim].
+    actions: list[np.ndarray]
+    rewards: list[np.ndarray]
+
+
+def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int,
+            keep: int = 0) -> Rollouts:
+    """Runs `episodes` episodes of `policy`; keeps the trajectories of the first `keep`."""
+    out = Rollouts([], [], [], [])
+    for i in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED_OFFSET + seed * 1_000 + i)
+        total, done = 0.0, False
+        o, a, r = [], [], []
+        while not done:
+            action = np.asarray(policy(obs), np.float32)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            if i < keep:
+                o.append(obs)
+                a.append(action)
+                r.append(reward)
+            total += float(reward)
+            obs, done = next_obs, terminated or truncated
+            if not (np.all(np.isfinite(obs)) and np.isfinite(reward)):
+                break
+        out.returns.append(total)
+        if i < keep:
+            out.obs.append(np.asarray(o, np.float32))
+            out.actions.append(np.asarray(a, np.float32))
+            out.rewards.append(np.asarray(r, np.float32))
+    return out
+
+
+def discounted_reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """Q̂_t = Σ_{k ≥ t} γ^{k−t} r_k within one trajectory."""
+    out = np.zeros(len(rewards), np.float64)
+    acc = 0.0
+    for t in range(len(rewards) - 1, -1, -1):
+        acc = rewards[t] + gamma * acc
+        out[t] = acc
+    return out
+
+
+def mc_bias(q: np.ndarray, rewards: list[np.ndarray], gamma: float) -> float:
+    """E_π[Q(s, a) − Q̂(s, a)] over every step of the trajectories (paper, Section 3.2).
+
+    Args:
+        q: the critic's values at the trajectories' (s, a), concatenated in order.
+        rewards: each trajectory's rewards.
+    """
+    q_hat = np.concatenate([discounted_reward_to_go(r, gamma) for r in rewards])
+    if len(q_hat) != len(q):
+        raise ValueError(f"{len(q)} Q values for {len(q_hat)} steps")
+    return float(np.mean(q - q_hat))

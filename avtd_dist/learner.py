@@ -1,0 +1,131 @@
+"""A learner: one SAC group, its sampling streams, the UTD arithmetic and the selection diagnostics.
+
+The serial runner holds its learners directly; the Ray service wraps each in a LearnerActor.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from avtd_dist.agent import SACGroup
+from avtd_dist.config import ExperimentConfig
+from avtd_dist.replay import ReplayBuffer
+from avtd_dist.specs import parse_agent_spec
+from avtd_dist.types import Batch
+
+DIAG_CHUNK = 4096  # Transitions per forward pass when measuring on a whole buffer.
+
+
+def agent_seed(seed: int, index: int) -> int:
+    """The seed of agent `index` (its networks, noise and minibatch streams)."""
+    return seed * 1_000 + 17 + index
+
+
+def allowed_updates(train_transitions: int, warmup: int, utd: int, tolerance: int = 0) -> int:
+    """Reverb's SampleToInsertRatio bound: updates allowed after `train_transitions` insertions."""
+    return utd * max(0, train_transitions - warmup) + tolerance
+
+
+class Learner:
+    """Agents `indices` of the experiment, updated as one group.
+
+    Args:
+        config: the experiment.
+        indices: which of config.agents this learner hosts.
+        obs_dim, act_dim: environment dimensions.
+    """
+
+    def __init__(self, config: ExperimentConfig, indices: Sequence[int], obs_dim: int, act_dim: int) -> None:
+        self.config, self.indices = config, list(indices)
+        self.names = [config.agents[i] for i in self.indices]
+        specs = [parse_agent_spec(n) for n in self.names]
+        seeds = [agent_seed(config.seed, i) for i in self.indices]
+        self.group = SACGroup(specs, obs_dim, act_dim, config.sac, seeds, config.device)
+        self.rngs = [np.random.default_rng([s, 1]) for s in seeds]
+        self.diag_rng = np.random.default_rng([config.seed, 2, *self.indices])
+        self.reset_every = [s.reset_every for s in specs]
+        self.last_info: dict[str, torch.Tensor] = {}
+
+    @property
+    def updates(self) -> int:
+        return self.group.critic_updates
+
+    def sample(self, buffer: ReplayBuffer) -> Batch:
+        """One minibatch per agent, each from its own stream."""
+        b = self.config.sac.batch_size
+        if len(self.rngs) == 1:
+            return buffer.sample(b, self.rngs[0], self.group.device).grouped()
+        return Batch.stack([buffer.sample(b, rng, self.group.device) for rng in self.rngs])
+
+    def update(self, buffer: ReplayBuffer, n: int) -> None:
+        """n critic updates (actor and temperature every `actor_update_period`)."""
+        period = self.config.actor_update_period
+        for _ in range(n):
+            update_actor = (self.group.critic_updates + 1) % period == 0
+            self.last_info = self.group.update(self.sample(buffer), update_actor)
+
+    def maybe_reset(self, env_steps: int) -> list[str]:
+        """Resets the agents whose period divides `env_steps`; returns their names."""
+        done = []
+        for m, every in enumerate(self.reset_every):
+            if every and env_steps % every == 0:
+                self.group.reset_member(m)
+                done.append(self.names[m])
+        return done
+
+    # ----------------------------------------------------------------- diagnostics
+    def _chunks(self, buffer: ReplayBuffer, samples: int | None) -> list[Batch]:
+        n = len(buffer)
+        if n == 0:
+            return []
+        idx = np.arange(n) if samples is None or samples >= n else self.diag_rng.choice(n, samples, replace=False)
+        return [buffer.batch(idx[i : i + DIAG_CHUNK], self.group.device) for i in range(0, len(idx), DIAG_CHUNK)]
+
+    def td_error(self, buffer: ReplayBuffer, samples: int | None, dropout: bool = False) -> np.ndarray:
+        """Mean squared TD error of each agent on `buffer` (all of it, or `samples` of it), [K]."""
+        chunks = self._chunks(buffer, samples)
+        if not chunks:
+            return np.full(len(self.names), np.nan)
+        total = sum(self.group.td_error(c, dropout) * len(c.reward) for c in chunks)
+        return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
+
+    def q_gap(self, buffer: ReplayBuffer, samples: int) -> np.ndarray:
+        chunks = self._chunks(buffer, samples)
+        if not chunks:
+            return np.full(len(self.names), np.nan)
+        total = sum(self.group.q_gap(c) * len(c.reward) for c in chunks)
+        return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
+
+    def diagnostics(self, train: ReplayBuffer, heldout: ReplayBuffer) -> dict[str, np.ndarray]:
+        """Per-agent `valid_td`, `train_td` and `q_gap` (NaN where a buffer is still empty)."""
+        avtd = self.config.avtd
+        return {
+            "valid_td": self.td_error(heldout, avtd.valid_samples, avtd.valid_dropout),
+            "train_td": self.td_error(train, avtd.train_td_samples, avtd.valid_dropout),
+            "q_gap": self.q_gap(train, avtd.train_td_samples),
+        }
+
+    def score(self, metric: str, train: ReplayBuffer, heldout: ReplayBuffer) -> np.ndarray:
+        """The selection score of each agent for `metric` (lower is better)."""
+        avtd = self.config.avtd
+        if metric == "valid_td":
+            return self.td_error(heldout, avtd.valid_samples, avtd.valid_dropout)
+        if metric == "train_td":
+            return self.td_error(train, avtd.train_td_samples, avtd.valid_dropout)
+        if metric == "q_gap":
+            return self.q_gap(train, avtd.train_td_samples)
+        return np.zeros(len(self.names))  # random / fixed: the score does not matter.
+
+    # ----------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, object]:
+        return {"group": self.group.state_dict(), "rngs": [r.bit_generator.state for r in self.rngs],
+                "diag_rng": self.diag_rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.group.load_state_dict(state["group"])  # type: ignore[arg-type]
+        for r, s in zip(self.rngs, state["rngs"]):  # type: ignore[call-overload]
+            r.bit_generator.state = s
+        self.diag_rng.bit_generator.state = state["diag_rng"]

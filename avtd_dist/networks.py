@@ -1,0 +1,217 @@
+"""Ensembles of MLPs with stacked weights: the tanh-Gaussian actor and the regularized twin critics.
+
+Every network holds M members along a leading dimension and runs them with one batched matmul.
+A single SAC agent has one actor member and two critic members (the twin critics); a fused group
+of K agents has K actor members and 2K critic members. Each critic member carries its own
+regularizer settings (LayerNorm, dropout, spectral norm, feature norm), so agents with different
+regularizers run as one computation (paper, Appendix "Implementation Details").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from avtd_dist.specs import RegularizerSpec
+
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
+HIDDEN_GAIN = math.sqrt(2.0)  # Orthogonal init gain, as in the Reset paper's code.
+
+
+def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -> None:
+    """Orthogonal init of one [in, out] matrix from an explicit generator (torch's takes none)."""
+    rows, cols = weight.shape
+    flat = torch.randn(max(rows, cols), min(rows, cols), generator=generator, dtype=torch.float64)
+    q, r = torch.linalg.qr(flat)
+    q = q * torch.sign(torch.diagonal(r))  # Makes the decomposition unique (Saxe et al.).
+    if rows < cols:
+        q = q.T
+    with torch.no_grad():
+        weight.copy_((gain * q).to(weight.dtype))
+
+
+class EnsembleLinear(nn.Module):
+    """M independent affine maps: x [M, B, in] → [M, B, out] by one `baddbmm`."""
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(members, 1, out_features))
+
+    def init_member(self, m: int, gain: float, generator: torch.Generator) -> None:
+        orthogonal_(self.weight.data[m], gain, generator)
+        self.bias.data[m].zero_()
+
+    def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight if weight is None else weight)
+
+
+def _member_rngs(generators: Sequence[torch.Generator], per_gen: int) -> list[torch.Generator]:
+    return [g for g in generators for _ in range(per_gen)]
+
+
+class TanhGaussianActor(nn.Module):
+    """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
+
+    def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        dims = [obs_dim, *hidden]
+        self.members = members
+        self.hidden = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        # Mean and log-std come from one head of 2·|A| outputs.
+        self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)
+        self.act_dim = act_dim
+
+    def init_member(self, m: int, generator: torch.Generator) -> None:
+        for layer in self.hidden:
+            layer.init_member(m, HIDDEN_GAIN, generator)
+        # jaxrl initializes the policy head with gain 1 (final_fc_init_scale).
+        self.head.init_member(m, 1.0, generator)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim]."""
+        x = obs
+        for layer in self.hidden:
+            x = F.relu(layer(x))
+        mean, log_std = self.head(x).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def forward_member(self, m: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One member on obs [B, obs_dim] (acting): avoids running the other members."""
+        x = obs
+        for layer in self.hidden:
+            x = F.relu(torch.addmm(layer.bias[m], x, layer.weight[m]))
+        mean, log_std = torch.addmm(self.head.bias[m], x, self.head.weight[m]).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+class EnsembleCritic(nn.Module):
+    """Critic members Q_m(s, a), each with its own regularizer.
+
+    Layer order per hidden layer: Linear → Dropout → LayerNorm → ReLU (DroQ's order); SN on the
+    penultimate hidden→hidden matrix; FN divides the last feature by its L2 norm.
+    """
+
+    def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int,
+                 hidden: Sequence[int], members_per_spec: int = 2) -> None:
+        super().__init__()
+        if len(hidden) < 1:
+            raise ValueError("critic needs at least one hidden layer")
+        self.specs = [s for s in specs for _ in range(members_per_spec)]
+        m = len(self.specs)
+        self.members = m
+        self.members_per_spec = members_per_spec
+        dims = [obs_dim + act_dim, *hidden]
+        self.hidden = nn.ModuleList(EnsembleLinear(m, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.out = EnsembleLinear(m, dims[-1], 1)
+        def flags(values: list[float]) -> tuple[str, torch.Tensor]:
+            mode = "all" if all(values) else "none" if not any(values) else "some"
+            return mode, torch.tensor(values, dtype=torch.float32).view(m, 1, 1)
+
+        self.ln_mode, ln = flags([float(s.layer_norm) for s in self.specs])
+        # LayerNorm's learned scale and bias exist only where some member uses LN.
+        ln_dims = hidden if self.ln_mode != "none" else []
+        self.ln_scale = nn.ParameterList(nn.Parameter(torch.ones(m, 1, d)) for d in ln_dims)
+        self.ln_bias = nn.ParameterList(nn.Parameter(torch.zeros(m, 1, d)) for d in ln_dims)
+        self.fn_mode, fn = flags([float(s.feature_norm) for s in self.specs])
+        self.do_mode, _ = flags([s.dropout for s in self.specs])
+        self.sn_mode, sn = flags([float(s.spectral_norm) for s in self.specs])
+        self.register_buffer("ln_mask", ln.bool(), persistent=False)
+        self.register_buffer("fn_mask", fn.bool(), persistent=False)
+        self.register_buffer("sn_mask", sn.bool().view(m), persistent=False)
+        self.register_buffer("keep_prob", 1.0 - torch.tensor([s.dropout for s in self.specs]).view(m, 1, 1),
+                             persistent=False)
+        # Spectral norm: running left/right singular vectors of the penultimate matrix [in, out].
+        self.sn_layer = len(hidden) - 1 if len(hidden) >= 2 else None
+        if self.sn_mode != "none" and self.sn_layer is None:
+            raise ValueError("spectral norm needs two hidden layers (it normalizes the hidden→hidden matrix)")
+        sn_in = dims[-2] if self.sn_layer is not None else 1
+        sn_out = dims[-1]
+        self.register_buffer("sn_u", torch.zeros(m, sn_in))
+        self.register_buffer("sn_v", torch.zeros(m, sn_out))
+
+    def init_member(self, m: int, generator: torch.Generator) -> None:
+        for layer in self.hidden:
+            layer.init_member(m, HIDDEN_GAIN, generator)
+        self.out.init_member(m, HIDDEN_GAIN, generator)
+        for scale, bias in zip(self.ln_scale, self.ln_bias):
+            scale.data[m].fill_(1.0)
+            bias.data[m].zero_()
+        if self.sn_layer is not None:
+            u = torch.randn(self.sn_u.shape[1], generator=generator)
+            v = torch.randn(self.sn_v.shape[1], generator=generator)
+            self.sn_u[m] = F.normalize(u, dim=0)
+            self.sn_v[m] = F.normalize(v, dim=0)
+
+    @torch.no_grad()
+    def power_iteration(self) -> None:
+        """One power-iteration step of the running singular vectors (Gogianu et al., 2021)."""
+        if self.sn_mode == "none" or self.sn_layer is None:
+            return
+        w = self.hidden[self.sn_layer].weight  # [M, in, out]
+        self.sn_u.copy_(F.normalize(torch.bmm(w, self.sn_v.unsqueeze(-1)).squeeze(-1), dim=-1))
+        self.sn_v.copy_(F.normalize(torch.bmm(self.sn_u.unsqueeze(1), w).squeeze(1), dim=-1))
+
+    def sigma(self) -> torch.Tensor:
+        """σ_m = uᵀ W v per member, differentiable in W (the gradient flows through the norm)."""
+        w = self.hidden[self.sn_layer].weight  # type: ignore[index]
+        return torch.einsum("mi,mio,mo->m", self.sn_u, w, self.sn_v)
+
+    def _dropout(self, x: torch.Tensor, generators: Sequence[torch.Generator] | None) -> torch.Tensor:
+        if self.do_mode == "none" or generators is None:
+            return x
+        # One generator per agent, so that a fused group draws exactly the masks that separate
+        # agents would draw (torch's F.dropout uses the global RNG).
+        rngs = _member_rngs(generators, self.members_per_spec)
+        masks = []
+        for i in range(0, self.members, self.members_per_spec):
+            q = self.keep_prob[i : i + self.members_per_spec].expand(-1, x.shape[1], x.shape[2])
+            masks.append(torch.bernoulli(q, generator=rngs[i]))
+        mask = torch.cat(masks) if len(masks) > 1 else masks[0]
+        return x * mask / self.keep_prob
+
+    def features(self, obs: torch.Tensor, act: torch.Tensor,
+                 dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied."""
+        x = torch.cat([obs, act], dim=-1)
+        for i, layer in enumerate(self.hidden):
+            weight = None
+            if i == self.sn_layer and self.sn_mode != "none":
+                sigma = self.sigma()
+                if self.sn_mode == "some":
+                    sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
+                weight = layer.weight / sigma.view(-1, 1, 1)
+            x = self._dropout(layer(x, weight), dropout)
+            if self.ln_mode != "none":
+                normed = F.layer_norm(x, x.shape[-1:]) * self.ln_scale[i] + self.ln_bias[i]
+                x = normed if self.ln_mode == "all" else torch.where(self.ln_mask, normed, x)
+            x = F.relu(x)
+        if self.fn_mode != "none":
+            # Q = wᵀ f / ‖f‖₂ (paper, Appendix "Feature Normalization"); eps guards a dead feature.
+            normed = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            x = normed if self.fn_mode == "all" else torch.where(self.fn_mask, normed, x)
+        return x
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor,
+                dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """obs [M, B, d] and act [M, B, a] → Q [M, B].
+
+        Args:
+            dropout: one generator per agent to draw dropout masks with; None turns dropout off.
+        """
+        return self.out(self.features(obs, act, dropout)).squeeze(-1)
+
+    def decay_mask(self) -> dict[str, torch.Tensor]:
+        """Per-member weight-decay coefficients for each decayed parameter ([M, 1, 1]).
+
+        Only the hidden weight matrices decay: not biases, LayerNorm scale/bias, or the last layer
+        (paper, Appendix "Weight decay").
+        """
+        wd = torch.tensor([s.weight_decay for s in self.specs], dtype=torch.float32).view(-1, 1, 1)
+        if not wd.any():
+            return {}
+        return {f"hidden.{i}.weight": wd for i in range(len(self.hidden))}

@@ -1,0 +1,77 @@
+"""Run directories: config.json (resolved), metrics.jsonl (one line per evaluation), checkpoints/."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from avtd_dist.config import ConfigError, ExperimentConfig
+
+CONFIG, METRICS, CHECKPOINTS = "config.json", "metrics.jsonl", "checkpoints"
+
+
+def default_run_dir(config: ExperimentConfig) -> Path:
+    name = config.env.replace("/", "_")
+    return Path("runs") / f"{name}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def create(config: ExperimentConfig) -> Path:
+    """Makes the run directory and writes the resolved config; refuses one that holds another run."""
+    path = Path(config.run_dir) if config.run_dir else default_run_dir(config)
+    if (path / CONFIG).exists():
+        raise ConfigError("run_dir", f"{path} already holds a run; use `avtd-dist resume {path}` or another --run-dir")
+    (path / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
+    import dataclasses
+
+    config = dataclasses.replace(config, run_dir=str(path))
+    config.save(path / CONFIG)
+    return path
+
+
+def open_existing(path: str | Path) -> ExperimentConfig:
+    """The config of an existing run directory; ConfigError if `path` is not one."""
+    path = Path(path)
+    if not (path / CONFIG).is_file():
+        raise ConfigError("run_dir", f"{path} is not a run directory (no {CONFIG})")
+    try:
+        return ExperimentConfig.load(path / CONFIG)
+    except (ValueError, TypeError, KeyError) as e:
+        raise ConfigError("run_dir", f"{path / CONFIG} is not a valid config: {e}") from None
+
+
+def _clean(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN; null means "not measured yet".
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+class MetricsLog:
+    """Appends one JSON object per evaluation to metrics.jsonl, and forwards it to extra sinks."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.path = Path(run_dir) / METRICS
+        self.sinks: list[Any] = []
+
+    def write(self, record: dict[str, Any]) -> None:
+        record = _clean(record)
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        for sink in self.sinks:
+            sink(record)
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
+
+    def truncate_after(self, env_steps: int) -> None:
+        """Drops lines logged after `env_steps` (a resume from an earlier checkpoint redoes them)."""
+        kept = [r for r in self.read() if r["env_steps"] <= env_steps]
+        self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
