@@ -113,7 +113,9 @@ class ServiceConfig:
     address: str | None = None
     """Ray address to join (None: start a local instance, or join RAY_ADDRESS if set)."""
     metrics_port: int | None = None
-    """Prometheus exposition port on 127.0.0.1; None: no endpoint."""
+    """Prometheus exposition port on metrics_host (0: any free port); None: no endpoint."""
+    metrics_host: str = "127.0.0.1"
+    """Interface of the Prometheus endpoint (0.0.0.0 inside a pod, so the cluster's Prometheus can scrape)."""
 
     def __post_init__(self) -> None:
         _require(self.learner_cpus is None or self.learner_cpus > 0, "service.learner_cpus", "must be > 0")
@@ -122,6 +124,8 @@ class ServiceConfig:
         _require(self.weight_sync_every >= 1, "service.weight_sync_every", "must be ≥ 1")
         _require(self.tolerance >= 0, "service.tolerance", "must be ≥ 0")
         _require(self.chunk_size >= 1, "service.chunk_size", "must be ≥ 1")
+        _require(self.metrics_port is None or 0 <= self.metrics_port <= 65535, "service.metrics_port",
+                 f"must be a TCP port in [0, 65535] or None; got {self.metrics_port}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,42 @@
+# Prometheus Operator scrape settings for the RayJob in rayjob-paper-dmc.yaml.
+apiVersion: monitoring.coreos.com/v1
+kind: PodMonitor
+metadata:
+  name: avtd-dist
+  labels:
+    app.kubernetes.io/name: avtd-dist
+spec:
+  # AVTD's metrics (DESIGN.md §5): the head pod, where the SelectorActor serves them.
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: avtd-dist
+      app.kubernetes.io/component: ray-head
+  podMetricsEndpoints:
+    - port: avtd-metrics
+      path: /metrics
+      interval: 15s
+      relabelings:
+        # The alert rules and the dashboard select job=~"avtd.*".
+        - targetLabel: job
+          replacement: avtd
+        - sourceLabels: [__meta_kubernetes_pod_label_ray_io_cluster]
+          targetLabel: ray_cluster
+---
+apiVersion: monitoring.coreos.com/v1
+kind: PodMonitor
+metadata:
+  name: avtd-dist-ray
+  labels:
+    app.kubernetes.io/name: avtd-dist
+spec:
+  # Ray's own metrics (tasks, actors, object store) from every pod of the cluster.
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: avtd-dist
+  podMetricsEndpoints:
+    - port: metrics
+      path: /metrics
+      interval: 30s
+      relabelings:
+        - targetLabel: job
+          replacement: ray

@@ -1,0 +1,120 @@
+"""deploy/: every manifest parses, the Ray cluster YAML passes Ray's schema, every entrypoint is a valid command."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+import json
+import re
+import shlex
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import yaml
+from observability_support import DEPLOY
+
+from avtd_dist.cli import main
+
+CLUSTER = DEPLOY / "ray" / "cluster.yaml"
+RAYJOB = DEPLOY / "kuberay" / "rayjob-paper-dmc.yaml"
+PODMONITOR = DEPLOY / "kuberay" / "podmonitor.yaml"
+
+
+def load_all(path: Path) -> list[dict]:
+    return [d for d in yaml.safe_load_all(path.read_text()) if d is not None]
+
+
+def test_every_manifest_parses() -> None:
+    files = sorted(p for p in DEPLOY.rglob("*") if p.suffix in (".yml", ".yaml", ".json"))
+    assert len(files) >= 8, files
+    for path in files:
+        docs = [json.loads(path.read_text())] if path.suffix == ".json" else load_all(path)
+        assert docs and all(isinstance(d, dict) for d in docs), path
+
+
+def dry_run(command: str) -> dict:
+    """Runs the avtd-dist part of a shell command with --dry-run in this process; returns the resolved config."""
+    words = shlex.split(command)
+    words = words[words.index("avtd-dist") + 1:]
+    assert words[0] == "train", command
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = main(["train", "--dry-run", *words[1:]])
+    assert code == 0, f"{command!r} exits {code}"
+    return json.loads(out.getvalue())
+
+
+def entrypoints() -> Iterator[tuple[str, str]]:
+    """(where, command) for every avtd-dist invocation the deploy files give."""
+    for name, command in yaml.safe_load(CLUSTER.read_text())["metadata"]["avtd_jobs"].items():
+        yield f"cluster.yaml {name}", command
+    for doc in load_all(RAYJOB):
+        if doc["kind"] == "RayJob":
+            yield "RayJob", doc["spec"]["entrypoint"]
+    for line in (DEPLOY / "README.md").read_text().splitlines():
+        if re.search(r"(^|\s)avtd-dist train\b", line):
+            yield "README", line.split("#")[0]
+
+
+def test_every_entrypoint_is_a_valid_invocation() -> None:
+    found = list(entrypoints())
+    assert {w.split()[0] for w, _ in found} == {"cluster.yaml", "RayJob", "README"}
+    for where, command in found:
+        config = dry_run(command)
+        assert config["env"], where
+    with contextlib.redirect_stderr(io.StringIO()):  # The check can fail: a bad field exits 2.
+        assert main(["train", "--dry-run", "--preset", "paper-dmc", "--utd", "0"]) == 2
+
+
+def test_ray_cluster_yaml_passes_rays_own_validation() -> None:
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    raw = yaml.safe_load(CLUSTER.read_text())
+    validate_config(prepare_config(copy.deepcopy(raw)))  # Ray's schema: unknown fields are errors.
+    types = raw["available_node_types"]
+    workers = {n: t["resources"] for n, t in types.items() if n != raw["head_node_type"]}
+    assert any(r.get("GPU", 0) >= 1 for r in workers.values()), "no GPU worker type"
+    assert any(r.get("CPU", 0) >= 1 and not r.get("GPU") for r in workers.values()), "no CPU worker type"
+    starts = raw["head_start_ray_commands"] + raw["worker_start_ray_commands"]
+    assert all("RAY_AUTH_MODE=token" in c for c in starts if "ray start" in c)
+    broken = copy.deepcopy(raw)
+    broken["avtd_jobs"] = broken.pop("metadata")  # Outside `metadata`, an unknown field.
+    with pytest.raises(Exception, match="avtd_jobs"):
+        validate_config(prepare_config(broken))
+
+
+def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
+    docs = {d["kind"]: d for d in load_all(RAYJOB)}
+    job = docs["RayJob"]
+    assert job["apiVersion"] == "ray.io/v1"
+    config = dry_run(job["spec"]["entrypoint"])
+    assert (config["env"], config["utd"], config["steps"], config["backend"]) == ("dm_control/fish-swim-v0", 9,
+                                                                                  1_000_000, "ray")
+    assert config["service"]["metrics_host"] == "0.0.0.0"
+    port = config["service"]["metrics_port"]
+    cluster = job["spec"]["rayClusterSpec"]
+    head = cluster["headGroupSpec"]["template"]
+    assert head["metadata"]["annotations"]["prometheus.io/port"] == str(port)
+    assert head["metadata"]["annotations"]["prometheus.io/scrape"] == "true"
+    ports = {p["name"]: p["containerPort"] for p in head["spec"]["containers"][0]["ports"]}
+    assert ports["avtd-metrics"] == port
+    mount = head["spec"]["containers"][0]["volumeMounts"][0]["mountPath"]
+    assert config["run_dir"].startswith(mount)  # The run directory survives the cluster.
+    groups = {g["groupName"]: g["template"]["spec"]["containers"][0] for g in cluster["workerGroupSpecs"]}
+    assert "nvidia.com/gpu" in groups["gpu"]["resources"]["limits"]
+    assert "nvidia.com/gpu" not in groups["cpu"]["resources"]["limits"]
+    containers = [head["spec"]["containers"][0], *groups.values(),
+                  *job["spec"]["submitterPodTemplate"]["spec"]["containers"]]
+    for c in containers:
+        env = {e["name"]: e for e in c["env"]}
+        assert env["RAY_AUTH_MODE"]["value"] == "token"
+        assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == "avtd-ray-auth"
+    image_ray = re.search(r"rayproject/ray:([\d.]+)", (DEPLOY / "Dockerfile").read_text())
+    assert image_ray and image_ray.group(1) == cluster["rayVersion"]
+    # The PodMonitor selects the head pod and scrapes the port the entrypoint serves on.
+    monitor = next(d for d in load_all(PODMONITOR) if d["metadata"]["name"] == "avtd-dist")
+    labels = monitor["spec"]["selector"]["matchLabels"]
+    assert labels.items() <= head["metadata"]["labels"].items()
+    assert monitor["spec"]["podMetricsEndpoints"][0]["port"] == "avtd-metrics"
