@@ -181,7 +181,9 @@ class SACGroup:
         if deterministic:
             a = torch.tanh(mean)
         else:
-            noise = torch.randn(mean.shape, generator=generator, device=self.device)
+            # The caller's generator may live on the CPU while the networks are on CUDA.
+            where = generator.device if generator is not None else self.device
+            noise = torch.randn(mean.shape, generator=generator, device=where).to(self.device)
             a = torch.tanh(mean + log_std.exp() * noise)
         out = a.cpu().numpy()
         return out[0] if single else out

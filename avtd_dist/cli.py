@@ -18,7 +18,9 @@ commands:
   train    run an experiment (default preset: demo); --preset demo|paper-gym|paper-dmc, then any field
   resume   continue a stopped run to its step budget: avtd-dist resume RUN_DIR
   eval     evaluate the agents of a run's last checkpoint: avtd-dist eval RUN_DIR [--episodes N]
-  bench    benchmarks: avtd-dist bench update|parity
+  serve    learn from an external environment over gRPC (avtd.v1): avtd-dist serve --preset demo [--bind ...]
+  bench    benchmarks: avtd-dist bench update|fused|flops|e2e|parity|gpu|scale|act
+  plot     PNGs of a run's metrics.jsonl into RUN_DIR/plots: avtd-dist plot RUN_DIR
 
 `avtd-dist train --help` lists every field."""
 
@@ -61,12 +63,25 @@ def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dic
         from avtd_dist.service.driver import run_service
 
         return run_service(config, run_dir, resume=resume)
+    from avtd_dist import telemetry
+    from avtd_dist.plots import TensorBoardSink
     from avtd_dist.runners.serial import SerialRunner
 
     runner = SerialRunner(config, run_dir)
     if resume:
         runner.load_checkpoint()
-    return runner.run()
+    # TensorBoard events in the run directory; a resume hides the events it redoes.
+    board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None)
+    runner.log.sinks.append(board)
+    exporter = telemetry.attach(runner.log, config)  # Prometheus, when service.metrics_port is set.
+    if exporter is not None:
+        print(f"metrics: http://{config.service.metrics_host}:{exporter.port}/metrics", file=sys.stderr)
+    try:
+        return runner.run()
+    finally:
+        board.close()
+        if exporter is not None:
+            exporter.close()
 
 
 def cmd_train(argv: Sequence[str]) -> int:
@@ -109,9 +124,10 @@ def cmd_eval(argv: Sequence[str]) -> int:
     parser.add_argument("--episodes", type=int, default=None)
     args = parser.parse_args(list(argv))
     from avtd_dist import rundir
-    from avtd_dist.runners.serial import SerialRunner
 
     config = rundir.open_existing(args.run_dir)
+    from avtd_dist.runners.serial import SerialRunner  # Heavy (torch, envs): only once the run dir is valid.
+
     if args.episodes is not None:
         if args.episodes < 1:
             raise ConfigError("episodes", f"must be ≥ 1; got {args.episodes}")
@@ -127,14 +143,41 @@ def cmd_eval(argv: Sequence[str]) -> int:
     return 0
 
 
+def cmd_plot(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="avtd-dist plot")
+    parser.add_argument("run_dir")
+    parser.add_argument("--out", default=None, help="directory for the PNGs (default RUN_DIR/plots)")
+    args = parser.parse_args(list(argv))
+    from avtd_dist.plots import plot_run
+
+    paths = plot_run(args.run_dir, args.out)
+    print(json.dumps({"plots": [str(p) for p in paths]}))
+    return 0
+
+
+def cmd_serve(argv: Sequence[str]) -> int:
+    from avtd_dist.rpc.server import main as serve_main
+
+    return serve_main(argv)
+
+
 def cmd_bench(argv: Sequence[str]) -> int:
     from avtd_dist.bench import main as bench_main
 
     return bench_main(list(argv))
 
 
+def cmd_analyze(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis.cli import main as analyze_main
+
+    return analyze_main(list(argv))
+
+
 COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
     "train": cmd_train, "resume": cmd_resume, "eval": cmd_eval, "bench": cmd_bench,
+    "serve": cmd_serve,
+    "analyze": cmd_analyze,
+    "plot": cmd_plot,
 }
 
 

@@ -50,10 +50,6 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight if weight is None else weight)
 
 
-def _member_rngs(generators: Sequence[torch.Generator], per_gen: int) -> list[torch.Generator]:
-    return [g for g in generators for _ in range(per_gen)]
-
-
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
@@ -133,6 +129,7 @@ class EnsembleCritic(nn.Module):
         sn_out = dims[-1]
         self.register_buffer("sn_u", torch.zeros(m, sn_in))
         self.register_buffer("sn_v", torch.zeros(m, sn_out))
+        self._segments_cache = self._segments()
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -161,23 +158,43 @@ class EnsembleCritic(nn.Module):
         w = self.hidden[self.sn_layer].weight  # type: ignore[index]
         return torch.einsum("mi,mio,mo->m", self.sn_u, w, self.sn_v)
 
-    def _dropout(self, x: torch.Tensor, generators: Sequence[torch.Generator] | None) -> torch.Tensor:
-        if self.do_mode == "none" or generators is None:
-            return x
-        # One generator per agent, so that a fused group draws exactly the masks that separate
-        # agents would draw (torch's F.dropout uses the global RNG).
-        rngs = _member_rngs(generators, self.members_per_spec)
+    def _segments(self) -> list[tuple[int, int, bool, bool, bool]]:
+        """Maximal runs of consecutive members that share (LN, dropout on, FN): (start, stop, ln, do, fn).
+
+        A fused group applies each regularizer to the runs that use it, on contiguous slices,
+        instead of computing it for every member and selecting with torch.where: the slices cost
+        no copy, and members without LN or dropout pay nothing for them.
+        """
+        runs: list[tuple[int, int, bool, bool, bool]] = []
+        for m, s in enumerate(self.specs):
+            kind = (s.layer_norm, s.dropout > 0, s.feature_norm)
+            if runs and runs[-1][2:] == kind:
+                runs[-1] = (runs[-1][0], m + 1, *kind)
+            else:
+                runs.append((m, m + 1, *kind))
+        return runs
+
+    def _masks(self, shape: tuple[int, ...], start: int, stop: int,
+               generators: Sequence[torch.Generator]) -> torch.Tensor:
+        """Inverted-dropout masks (0 or 1/keep) for members [start, stop), [stop − start, B, H].
+
+        Each agent draws its own masks from its own generator, so a fused group draws exactly the
+        masks that separate agents would (torch's F.dropout uses the global RNG). Agents without
+        dropout draw nothing, so their streams match an agent run alone.
+        """
+        per = self.members_per_spec
         masks = []
-        for i in range(0, self.members, self.members_per_spec):
-            q = self.keep_prob[i : i + self.members_per_spec].expand(-1, x.shape[1], x.shape[2])
-            masks.append(torch.bernoulli(q, generator=rngs[i]))
-        mask = torch.cat(masks) if len(masks) > 1 else masks[0]
-        return x * mask / self.keep_prob
+        for first in range(start, stop, per):
+            keep = 1.0 - self.specs[first].dropout
+            mask = torch.empty((per, *shape), device=self.keep_prob.device)
+            masks.append(mask.bernoulli_(keep, generator=generators[first // per]).mul_(1.0 / keep))
+        return masks[0] if len(masks) == 1 else torch.cat(masks)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
         """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied."""
         x = torch.cat([obs, act], dim=-1)
+        runs = self._segments_cache
         for i, layer in enumerate(self.hidden):
             weight = None
             if i == self.sn_layer and self.sn_mode != "none":
@@ -185,15 +202,26 @@ class EnsembleCritic(nn.Module):
                 if self.sn_mode == "some":
                     sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
                 weight = layer.weight / sigma.view(-1, 1, 1)
-            x = self._dropout(layer(x, weight), dropout)
-            if self.ln_mode != "none":
-                normed = F.layer_norm(x, x.shape[-1:]) * self.ln_scale[i] + self.ln_bias[i]
-                x = normed if self.ln_mode == "all" else torch.where(self.ln_mask, normed, x)
-            x = F.relu(x)
+            h = layer(x, weight)
+            parts = []
+            for start, stop, ln, do, _ in runs:
+                part = h if len(runs) == 1 else h[start:stop]
+                if do and dropout is not None:
+                    part = part * self._masks(tuple(part.shape[1:]), start, stop, dropout)
+                if ln:
+                    part = torch.addcmul(self.ln_bias[i][start:stop], F.layer_norm(part, part.shape[-1:]),
+                                         self.ln_scale[i][start:stop])
+                parts.append(F.relu(part))
+            x = parts[0] if len(parts) == 1 else torch.cat(parts)
         if self.fn_mode != "none":
             # Q = wᵀ f / ‖f‖₂ (paper, Appendix "Feature Normalization"); eps guards a dead feature.
-            normed = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            x = normed if self.fn_mode == "all" else torch.where(self.fn_mask, normed, x)
+            def fn(f: torch.Tensor) -> torch.Tensor:
+                return f / f.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+
+            if self.fn_mode == "all":
+                x = fn(x)
+            else:
+                x = torch.cat([fn(x[a:b]) if f else x[a:b] for a, b, _, _, f in runs])
         return x
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor,

@@ -38,7 +38,7 @@ def open_existing(path: str | Path) -> ExperimentConfig:
         raise ConfigError("run_dir", f"{path} is not a run directory (no {CONFIG})")
     try:
         return ExperimentConfig.load(path / CONFIG)
-    except (ValueError, TypeError, KeyError) as e:
+    except (ConfigError, ValueError, TypeError, KeyError) as e:
         raise ConfigError("run_dir", f"{path / CONFIG} is not a valid config: {e}") from None
 
 

@@ -1,0 +1,158 @@
+"""`avtd-dist analyze export|tandem|tables|repro`: the paper's analysis from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from avtd_dist.config import ConfigError
+
+USAGE = """usage: avtd-dist analyze SUBCOMMAND [options]
+
+subcommands:
+  export   RUN_DIR --out FILE.npz                 a run's training + held-out data as a dataset file
+  tandem   --dataset FILE --mode streaming|shuffled --utd 1,3,9,20 --agents none --out DIR
+  tables   --runs DIR... --tandem DIR... --out DIR  Table 1, Table 2, aggregate IQM score, plots
+  repro    --scale smoke|hour|paper --out DIR --docs DIR   the reproduction suite end to end"""
+
+
+def _ints(text: str, field: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ConfigError(field, f"needs comma-separated integers; got {text!r}") from None
+
+
+def cmd_export(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import dataset
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze export")
+    p.add_argument("run_dir")
+    p.add_argument("--out", required=True, help="dataset file (.npz); FILE.json repeats its header")
+    args = p.parse_args(list(argv))
+    path = dataset.save(dataset.export_run(args.run_dir), args.out)
+    print(json.dumps({"dataset": str(path), **dataset.load(path).header["counts"]}))
+    return 0
+
+
+def cmd_tandem(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import dataset, tandem
+    from avtd_dist.config import SACConfig
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze tandem")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--mode", required=True, choices=("streaming", "shuffled"))
+    p.add_argument("--utd", default="1,3,9,20", help="comma-separated UTDs")
+    p.add_argument("--agents", default="none", help="comma-separated agent specs (FN is added, except to DroQ)")
+    p.add_argument("--out", required=True, help="folder for tandem.jsonl and tandem.json")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shuffle-seed", type=int, default=0)
+    p.add_argument("--warmup", type=int, default=1000)
+    p.add_argument("--limit", type=int, default=None, help="replay only the first N transitions")
+    p.add_argument("--eval-every", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--mc-trajectories", type=int, default=10)
+    p.add_argument("--hidden-dims", default="256,256")
+    p.add_argument("--no-feature-norm", action="store_true", help="train the critics as given (no FN)")
+    p.add_argument("--entropy-backup", action="store_true", help="keep SAC's entropy backup (online setting)")
+    p.add_argument("--full-heldout", action="store_true", help="validate on all held-out data from step 1")
+    p.add_argument("--backend", choices=("serial", "ray"), default="serial")
+    p.add_argument("--ray-address", default=None)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(list(argv))
+    try:
+        dataset.load(args.dataset)
+    except dataset.DatasetError as e:
+        raise ConfigError("dataset", str(e)) from None
+    sac = SACConfig(backup="entropy" if args.entropy_backup else "deterministic",
+                    hidden_dims=_ints(args.hidden_dims, "hidden_dims"))
+    config = tandem.TandemConfig(
+        dataset=args.dataset, mode=args.mode, utds=_ints(args.utd, "utd"),
+        agents=tuple(a.strip() for a in args.agents.split(",") if a.strip()), seed=args.seed,
+        shuffle_seed=args.shuffle_seed, warmup=args.warmup, limit=args.limit, eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes, mc_trajectories=args.mc_trajectories, sac=sac,
+        feature_norm=not args.no_feature_norm, heldout_growing=not args.full_heldout, device=args.device)
+    records = tandem.run(config, args.out, backend=args.backend, ray_address=args.ray_address)
+    print(json.dumps({"out": args.out, "records": len(records), "agents": list(config.agents)}))
+    return 0
+
+
+def cmd_tables(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import tables
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze tables")
+    p.add_argument("--runs", nargs="*", default=[], help="run directories or folders holding them")
+    p.add_argument("--tandem", nargs="*", default=[], help="tandem output folders or tandem.jsonl files")
+    p.add_argument("--out", required=True)
+    p.add_argument("--normalize", choices=("max", "minmax"), default="max")
+    p.add_argument("--max-step", type=int, default=None, help="Table 1 / aggregate over steps ≤ this")
+    p.add_argument("--no-plots", action="store_true")
+    args = p.parse_args(list(argv))
+    if not args.runs and not args.tandem:
+        raise ConfigError("runs", "give --runs and/or --tandem")
+    texts = tables.build(args.runs, args.tandem, args.out, args.normalize, args.max_step, not args.no_plots)
+    for name, text in texts.items():
+        print(f"## {name}\n{text}")
+    return 0
+
+
+def cmd_repro(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import repro, tables
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze repro")
+    p.add_argument("--scale", default="smoke", help="smoke | hour | paper")
+    p.add_argument("--out", required=True, help="folder for run directories, datasets and tandem logs")
+    p.add_argument("--docs", default=None, help="folder for the tables and plots (default OUT/report)")
+    p.add_argument("--workers", type=int, default=2, help="runs at a time (serial backend: processes)")
+    p.add_argument("--backend", choices=("serial", "ray"), default="serial")
+    p.add_argument("--ray-address", default=None, help="Ray cluster (default: RAY_ADDRESS, else local)")
+    p.add_argument("--device", default="cpu", help="torch device of every run (cuda on a GPU cluster)")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="Ray backend: GPUs each run asks for")
+    p.add_argument("--dry-run", action="store_true", help="make the run directories and list them; run nothing")
+    p.add_argument("--skip-tandem", action="store_true")
+    args = p.parse_args(list(argv))
+    scale = repro.get_scale(args.scale)
+    if args.workers < 1:
+        raise ConfigError("workers", f"must be ≥ 1; got {args.workers}")
+    out = Path(args.out)
+    dirs = repro.plan(scale, out, args.device)
+    if args.dry_run:
+        print(json.dumps({"scale": dataclasses.asdict(scale), "runs": len(dirs)}, indent=2))
+        return 0
+    ran = repro.run_grid(dirs, args.backend, args.workers, args.ray_address, args.gpus_per_run)
+    print(f"ran {len(ran)} of {len(dirs)} runs", file=sys.stderr)
+    tandem_dirs: list[Path] = []
+    if not args.skip_tandem:
+        jobs = repro.tandem_configs(scale, out)
+        repro.run_tandem(jobs, args.backend, args.workers, args.ray_address)
+        tandem_dirs = [d for _, d in jobs]
+    docs = Path(args.docs) if args.docs else out / "report"
+    tables.build([out / "runs"], tandem_dirs, docs, scale.normalize, scale.rank_steps)
+    print(json.dumps({"runs": len(dirs), "tandem": len(tandem_dirs), "report": str(docs)}))
+    return 0
+
+
+SUBCOMMANDS = {"export": cmd_export, "tandem": cmd_tandem, "tables": cmd_tables, "repro": cmd_repro}
+
+
+def main(argv: Sequence[str]) -> int:
+    argv = list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    if argv[0] not in SUBCOMMANDS:
+        raise ConfigError("analyze", f"unknown subcommand {argv[0]!r}; allowed: {', '.join(SUBCOMMANDS)}")
+    from avtd_dist.analysis.dataset import DatasetError
+
+    try:
+        return SUBCOMMANDS[argv[0]](argv[1:])
+    except DatasetError as e:
+        raise ConfigError("dataset", str(e)) from None
+    except ValueError as e:
+        if "normalize minmax" in str(e):
+            raise ConfigError("normalize", str(e)) from None
+        raise

@@ -1,0 +1,79 @@
+"""Builds every table and plot of a study from run directories and tandem logs into one folder."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from avtd_dist.analysis import aggregate, ranks, report
+from avtd_dist.analysis.tandem import read_log
+from avtd_dist.specs import PAPER_AGENTS
+
+PAPER_TABLE1 = (*PAPER_AGENTS, "Q-gap", "AVTD")
+
+
+def tandem_records(paths: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """Records of every tandem.jsonl under `paths` (files or folders, searched recursively)."""
+    out: list[dict[str, Any]] = []
+    for p in map(Path, paths):
+        files = [p] if p.is_file() else sorted(p.rglob("tandem.jsonl"))
+        for f in files:
+            out += read_log(f)
+    return out
+
+
+def build(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path], out: str | Path,
+          normalize: aggregate.Normalization = "max", max_step: int | None = None, plots: bool = True,
+          reps: int = 2000) -> dict[str, str]:
+    """Writes Table 1, the aggregate score, Table 2 (Markdown + CSV) and the plots; returns the Markdown."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    texts: dict[str, str] = {}
+    runs = report.load_runs(run_paths) if run_paths else []
+    if runs:
+        t1 = ranks.method_table(runs, max_step)
+        texts["table1"] = report.write_table(
+            t1, out / "table1_method_rank", ["method", "avg_rank", "seeds"], pm={"avg_rank": "avg_rank_se"},
+            titles={"avg_rank": "avg. rank ± SE (over seeds)"})
+        # The paper's Table 1 ranks seven methods: the five regularizers, Q-gap and AVTD.
+        paper = [r for r in runs if r["method"] in PAPER_TABLE1]
+        if {r["method"] for r in paper} == set(PAPER_TABLE1):
+            texts["table1_paper"] = report.write_table(
+                ranks.method_table(paper, max_step), out / "table1_paper_methods", ["method", "avg_rank", "seeds"],
+                pm={"avg_rank": "avg_rank_se"}, titles={"avg_rank": "avg. rank ± SE (over seeds)"})
+        agg = aggregate.aggregate_table(runs, normalize, max_step, reps=reps)
+        texts["aggregate"] = report.write_table(
+            agg, out / "aggregate_score", ["method", "iqm", "ci_low", "ci_high", "mean", "runs", "tasks"],
+            titles={"iqm": "IQM", "ci_low": "95% CI low", "ci_high": "95% CI high", "mean": "mean"})
+        curve = aggregate.score_curve(runs, normalize, reps=min(reps, 1000))
+        report.write_table(curve, out / "aggregate_curve")
+        per_task = _final_returns(runs, max_step)
+        texts["returns"] = report.write_table(per_task, out / "returns_per_task", pm={"return": "return_se"},
+                                              titles={"return": "mean return over steps ± SE (seeds)"})
+        if plots:
+            report.plot_learning_curves(runs, out / "learning_curves.png")
+            report.plot_score_curve(curve, out / "aggregate_curve.png")
+    tandem = tandem_records(tandem_paths) if tandem_paths else []
+    if tandem:
+        t2 = ranks.selection_table(tandem)
+        metrics = list(ranks.SELECTION_SCORES)
+        texts["table2"] = report.write_table(
+            t2, out / "table2_selection_rank", ["tasks", *metrics, "n"], pm={m: f"{m}_se" for m in metrics},
+            titles={**ranks.METRIC_TITLES, "n": "units (seeds × tasks × modes)"})
+        if plots:
+            report.plot_tandem(tandem, out / "tandem.png")
+    return texts
+
+
+def _final_returns(runs: Sequence[dict[str, Any]], max_step: int | None) -> list[dict[str, Any]]:
+    """Per task and method: the return averaged over the evaluation steps, mean ± SE over seeds."""
+    cell: dict[tuple, dict[Any, list[float]]] = {}
+    for r in runs:
+        if max_step is None or r["step"] <= max_step:
+            cell.setdefault((r["env"], r["method"]), {}).setdefault(r["seed"], []).append(r["eval_return"])
+    rows = []
+    for (env, method), seeds in sorted(cell.items()):
+        mean, se, n = ranks.mean_se(sum(v) / len(v) for v in seeds.values())
+        rows.append({"task": env, "method": method, "return": mean, "return_se": se, "seeds": n})
+    return rows

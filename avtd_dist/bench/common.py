@@ -1,0 +1,133 @@
+"""Shared benchmark helpers: side-by-side timing with medians, Stable-Baselines3 set-up, tables."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+HOPPER_OBS, HOPPER_ACT = 11, 3  # Hopper-v5's dimensions: the default of every update benchmark.
+
+
+def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """The options every timing case shares."""
+    p = argparse.ArgumentParser(prog=f"avtd-dist bench {prog}", description=description)
+    p.add_argument("--reps", type=int, default=7, help="repetitions; the median is reported")
+    p.add_argument("--iters", type=int, default=30, help="updates per repetition")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--obs-dim", type=int, default=HOPPER_OBS)
+    p.add_argument("--act-dim", type=int, default=HOPPER_ACT)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    return p
+
+
+def check_positive(args: argparse.Namespace, *names: str) -> None:
+    from avtd_dist.cli import UsageError
+
+    for name in names:
+        value = getattr(args, name)
+        values = value if isinstance(value, list) else [value]
+        if any(v is None or v < 1 for v in values):
+            raise UsageError(f"--{name.replace('_', '-')} must be ≥ 1; got {value}")
+
+
+def set_threads(threads: int | None) -> int:
+    """Sets torch's intra-op threads (default: every core of the machine) and returns the count."""
+    import os
+
+    n = threads or len(os.sched_getaffinity(0))
+    torch.set_num_threads(n)
+    return n
+
+
+def interleaved(cases: dict[str, Callable[[], None]], reps: int, iters: int, warmup: int = 3,
+                ) -> dict[str, float]:
+    """Median seconds per call of each case, alternating the cases within every repetition.
+
+    Alternating (A, B, A, B, …) rather than A×reps then B×reps exposes both cases to the same
+    load on a shared machine, so their ratio stays meaningful when absolute times drift.
+    """
+    for fn in cases.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(reps):
+        for name, fn in cases.items():
+            t0 = time.perf_counter()
+            for _ in range(iters):
+                fn()
+            times[name].append((time.perf_counter() - t0) / iters)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def matmul_rate(n: int = 256, batch: int = 256, reps: int = 5, iters: int = 20) -> float:
+    """The machine's fp32 matmul rate (FLOP/s), measured on [batch, n] × [n, n] products, median."""
+    a, b = torch.randn(batch, n), torch.randn(n, n)
+    out = torch.empty(batch, n)
+    seconds = interleaved({"mm": lambda: torch.mm(a, b, out=out)}, reps, iters)["mm"]
+    return 2.0 * batch * n * n / seconds
+
+
+def sb3_sac(env, seed: int, hidden: Sequence[int], batch: int, learning_starts: int = 100,  # noqa: ANN001
+            gradient_steps: int = 1, buffer_size: int = 1_000_000, verbose: int = 0):  # noqa: ANN201
+    """Stable-Baselines3's SAC with this project's hyperparameters (DESIGN.md §2).
+
+    lr 3e-4, γ 0.99, τ 0.005, auto temperature from 1.0 with target entropy −|A|/2, twin critics
+    of the same hidden sizes, one gradient step per env step (or `gradient_steps`).
+    """
+    from stable_baselines3 import SAC
+
+    act_dim = int(np.prod(env.action_space.shape))
+    return SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=buffer_size, learning_starts=learning_starts,
+               batch_size=batch, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=gradient_steps,
+               ent_coef="auto_1.0", target_entropy=-act_dim / 2, policy_kwargs={"net_arch": list(hidden)},
+               seed=seed, device="cpu", verbose=verbose)
+
+
+def fill_sb3_buffer(model, n: int, rng: np.random.Generator) -> None:  # noqa: ANN001
+    """Puts n random transitions into an SB3 model's replay buffer (so `train` can sample)."""
+    buf = model.replay_buffer
+    obs_dim = buf.obs_shape[0]
+    act_dim = buf.action_dim
+    for _ in range(n):
+        o = rng.standard_normal((1, obs_dim)).astype(np.float32)
+        buf.add(o, rng.standard_normal((1, obs_dim)).astype(np.float32),
+                rng.uniform(-1, 1, (1, act_dim)).astype(np.float32), rng.standard_normal(1).astype(np.float32),
+                np.zeros(1, bool), [{}])
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error of the mean (sample standard deviation / √n)."""
+    v = np.asarray(values, np.float64)
+    if len(v) < 2:
+        return float(v.mean()), float("nan")
+    return float(v.mean()), float(v.std(ddof=1) / np.sqrt(len(v)))
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A Markdown table (pastes straight into the README)."""
+    def cell(x: object) -> str:
+        return f"{x:.3g}" if isinstance(x, float) else str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(cell(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def machine() -> str:
+    """One line naming the CPU, core count and torch build (the table's context)."""
+    import os
+    import platform
+
+    cpu = platform.processor() or "cpu"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{cpu}, {len(os.sched_getaffinity(0))} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"

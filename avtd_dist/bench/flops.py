@@ -1,0 +1,76 @@
+"""`avtd-dist bench flops`: the update's analytic matmul FLOPs / its time / the machine's matmul rate.
+
+Only the matrix products are counted (2 FLOPs per multiply-add), the work an ideal implementation
+cannot avoid; elementwise work (ReLU, LayerNorm, Adam) is the overhead the utilization exposes.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+import torch
+
+from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
+
+MM_PER_ITER = 10
+
+
+def _macs(dims: Sequence[int]) -> int:
+    return sum(i * o for i, o in zip(dims[:-1], dims[1:]))
+
+
+def update_flops(obs_dim: int, act_dim: int, hidden: Sequence[int], batch: int, update_actor: bool,
+                 agents: int = 1, critics: int = 2) -> float:
+    """Matmul FLOPs of one SAC update of `agents` agents (twin critics each).
+
+    Critic step: the actor at s′ and the target critics at (s′, a′) forward; the critics forward,
+    then backward for the weight gradients and the input gradients of every layer but the first.
+    Actor step: the actor forward, the critics forward and backward to the action (input
+    gradients of every layer, no weight gradients), then the actor's backward.
+    """
+    critic = [obs_dim + act_dim, *hidden, 1]
+    actor = [obs_dim, *hidden, 2 * act_dim]
+    c, a = _macs(critic), _macs(actor)
+    c_first, a_first = critic[0] * critic[1], actor[0] * actor[1]
+    macs = a + critics * c + critics * (c + c + (c - c_first))
+    if update_actor:
+        macs += a + critics * (c + c) + a + (a - a_first)
+    return 2.0 * macs * batch * agents
+
+
+def main(argv: list[str]) -> int:
+    p = base_parser("flops", __doc__.splitlines()[0])
+    p.add_argument("--agents", nargs="+", default=["none"], help="agent specs updated as one group")
+    args = p.parse_args(argv)
+    check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
+    from avtd_dist.bench.workloads import AVTDWorkload
+
+    set_threads(args.threads)
+    work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch)
+    k = len(args.agents)
+    # The reference matmuls run interleaved with the updates, under the same load.
+    n = max(args.hidden)
+    a, b, out = torch.randn(args.batch, n), torch.randn(n, n), torch.empty(args.batch, n)
+
+    def mm() -> None:
+        for _ in range(MM_PER_ITER):
+            torch.mm(a, b, out=out)
+
+    times = interleaved({"critic": work.step(False), "full": work.step(True), "mm": mm}, args.reps, args.iters)
+    rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
+    rows = []
+    for name, actor in (("critic", False), ("full", True)):
+        flops = update_flops(args.obs_dim, args.act_dim, args.hidden, args.batch, actor, agents=k)
+        achieved = flops / times[name]
+        rows.append([f"{name} update ({k} agent{'s' if k > 1 else ''})", f"{flops / 1e6:.0f}",
+                     f"{times[name] * 1e3:.2f}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
+    print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
+          f"{machine()}")
+    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} fp32, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
+    print(table(["case", "MFLOP", "ms", "GFLOP/s", "utilization"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

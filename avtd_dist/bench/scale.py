@@ -1,0 +1,150 @@
+"""`avtd-dist bench scale`: learner throughput with 1 and 2 learner actors, and the replicas' memory.
+
+Part 1 runs the service twice on one local Ray instance, with one learner actor and then two
+(the same agent spec per learner, UTD high, a loose tolerance so the env worker never holds the
+learners back) and measures, over the steady part of each run, the aggregate learner updates/s
+and the fraction of each learner's wall time spent in update math rather than waiting or RPC.
+Part 2 fills a replay with synthetic Hopper-sized transitions and lets K learner actors build
+their replicas: each learner's private memory growth against the size of one buffer copy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STEADY_SKIP_S = 2.0  # Seconds after the first update that the window leaves out (start-up).
+
+
+def _config(learners: int, args: argparse.Namespace, run_dir: Path):  # noqa: ANN202
+    from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig, ServiceConfig
+
+    agents = ("ln", "ln+wd0.01", "wd0.01", "droq0.01", "do0.03")[:learners]
+    return ExperimentConfig(
+        env=args.env, agents=agents, utd=args.utd, steps=args.steps, warmup=args.warmup, eval_every=args.steps,
+        eval_episodes=1, mc_trajectories=1, checkpoint_every=0, progress=False, seed=0, backend="ray",
+        run_dir=str(run_dir), sac=SACConfig(hidden_dims=tuple(args.hidden), batch_size=args.batch),
+        avtd=AVTDConfig(validate_every=args.steps), service=ServiceConfig(
+            tolerance=args.utd * args.steps, weight_sync_every=50, chunk_size=64, learner_checkpoint_every=10**9))
+
+
+def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str, Any]:
+    """One service run; learner stats sampled every 0.5 s; rates over the steady window."""
+    import ray
+
+    from avtd_dist import rundir
+    from avtd_dist.service.driver import Service
+
+    config = _config(learners, args, root / f"k{learners}")
+    service = Service(config, rundir.create(config))
+    service.start()
+    runner = threading.Thread(target=service.run, daemon=True)
+    runner.start()
+    samples: list[tuple[float, list[dict[str, Any]]]] = []
+    while runner.is_alive():
+        stats = ray.get([h.stats.remote() for h in service.learners])
+        samples.append((time.perf_counter(), stats))
+        time.sleep(0.5)
+    runner.join()
+    service.kill()
+    busy = [(t, s) for t, s in samples if all(x["updates"] > 0 for x in s)
+            and not all(x["updates"] >= config.utd * (config.steps - config.warmup) for x in s)]
+    if len(busy) < 2:
+        raise RuntimeError("the run was too short to measure; raise --steps")
+    start = next((i for i, (t, _) in enumerate(busy) if t >= busy[0][0] + STEADY_SKIP_S), 0)
+    (t0, a), (t1, b) = busy[min(start, len(busy) - 2)], busy[-1]
+    dt = t1 - t0
+    updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b))
+    math_frac = [(y["update_s"] - x["update_s"]) / dt for x, y in zip(a, b)]
+    return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
+            "math_fraction": float(np.mean(math_frac)), "threads": b[0]["threads"]}
+
+
+def measure_memory(k: int, transitions: int) -> dict[str, Any]:
+    """K learner actors replicate `transitions` synthetic Hopper-sized transitions; private memory per learner."""
+    import ray
+
+    from avtd_dist.config import ExperimentConfig
+    from avtd_dist.service.blocks import default_block_size, transition_bytes
+    from avtd_dist.service.learner_actor import LearnerActor
+    from avtd_dist.service.replay_actor import ReplayActor
+    from avtd_dist.service.timeline import columns
+
+    obs, act = 11, 3
+    agents = ("ln", "ln+wd0.01", "wd0.01", "droq0.01", "do0.03", "sn", "fn", "none")[:k]
+    # warm-up = the whole budget: the learners only build replicas, they never update.
+    config = ExperimentConfig(env="Hopper-v5", agents=agents, steps=transitions, warmup=transitions,
+                              eval_every=transitions, progress=False)
+    block = default_block_size(obs, act)
+    replay = ray.remote(ReplayActor).options(num_cpus=0.05, max_concurrency=16).remote(
+        obs, act, transitions, None, block)
+    learners = [ray.remote(LearnerActor).options(num_cpus=0.05, max_concurrency=4).remote(
+        config.to_dict(), j, [j], obs, act, block, None, replay, 1) for j in range(k)]
+    before = ray.get([h.stats.remote() for h in learners])
+    rng = np.random.default_rng(0)
+    n = 0
+    while n < transitions:
+        m = min(4096, transitions - n)
+        recs = [{"obs": o, "action": a, "reward": 0.0, "next_obs": o, "terminated": 0.0, "truncated": 0.0,
+                 "episode": (n + i) // 1000, "split": 0, "inserted": True, "agent": 0, "done": False}
+                for i, (o, a) in enumerate(zip(rng.normal(size=(m, obs)), rng.uniform(-1, 1, (m, act))))]
+        n = ray.get(replay.insert.remote(n, columns(recs, obs, act), {}))
+    ray.get([h.sync.remote(transitions, 0, False, 600.0) for h in learners])
+    after = ray.get([h.stats.remote() for h in learners])
+    for h in [replay, *learners]:
+        ray.kill(h)
+    copy = transitions * transition_bytes(obs, act)
+    growth = [y["private_bytes"] - x["private_bytes"] for x, y in zip(before, after)]
+    return {"k": k, "transitions": transitions, "one_copy_mb": copy / 2**20,
+            "private_growth_mb": [g / 2**20 for g in growth], "replica_private_mb":
+            [y["replica_private_bytes"] / 2**20 for y in after], "shared_mb": [y["shared_bytes"] / 2**20 for y in after]}
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="avtd-dist bench scale", description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--steps", type=int, default=700, help="env steps per run")
+    p.add_argument("--warmup", type=int, default=300)
+    p.add_argument("--utd", type=int, default=20)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--memory-k", type=int, default=5, help="learners in the memory measurement (0: skip it)")
+    p.add_argument("--memory-transitions", type=int, default=200_000)
+    args = p.parse_args(argv)
+    import ray
+
+    from avtd_dist.service.driver import connect
+    from avtd_dist.config import ExperimentConfig
+
+    started = connect(ExperimentConfig(progress=False))
+    try:
+        load = os.getloadavg()
+        with tempfile.TemporaryDirectory(prefix="avtd-scale-") as tmp:
+            rows = [measure_run(k, args, Path(tmp)) for k in (1, 2)]
+        print(f"bench scale: {args.env}, UTD {args.utd}, batch {args.batch}, hidden {args.hidden}, "
+              f"{os.cpu_count()} CPUs, load average before {load[0]:.1f}")
+        print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8}")
+        for r in rows:
+            print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
+                  f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s")
+        print(f"scaling 2 vs 1: {rows[1]['updates_per_s'] / rows[0]['updates_per_s']:.2f}x (target 1.8x); "
+              f"update-math fraction {100 * min(r['math_fraction'] for r in rows):.1f}% (target 95%)")
+        if args.memory_k:
+            m = measure_memory(args.memory_k, args.memory_transitions)
+            print(f"memory: {m['k']} learners replicating {m['transitions']} Hopper transitions "
+                  f"(one buffer copy {m['one_copy_mb']:.1f} MiB): private growth per learner "
+                  + ", ".join(f"{g:.1f}" for g in m["private_growth_mb"])
+                  + f" MiB (all {sum(m['private_growth_mb']):.1f} MiB vs {m['k'] * m['one_copy_mb']:.1f} MiB "
+                  f"for {m['k']} copies); replica-owned arrays {m['replica_private_mb'][0]:.1f} MiB each")
+    finally:
+        if started:
+            ray.shutdown()
+    return 0

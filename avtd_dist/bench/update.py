@@ -1,0 +1,35 @@
+"""`avtd-dist bench update`: one SAC update of this agent vs Stable-Baselines3's SAC, side by side.
+
+Same network (twin critics and actor of `--hidden`), batch, and dimensions (Hopper's by default);
+the full update takes the actor and temperature step every time, as SB3 does. Both sides sample
+their minibatch from their own replay buffer inside the timed region.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
+
+
+def main(argv: list[str]) -> int:
+    p = base_parser("update", __doc__.splitlines()[0])
+    args = p.parse_args(argv)
+    check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
+    from avtd_dist.bench.workloads import AVTDWorkload, SB3Workload
+
+    set_threads(args.threads)
+    ours = AVTDWorkload(["none"], args.obs_dim, args.act_dim, args.hidden, args.batch)
+    sb3 = SB3Workload(args.obs_dim, args.act_dim, args.hidden, args.batch)
+    t = interleaved({"avtd critic": ours.step(False), "sb3 critic": sb3.critic,
+                     "avtd full": ours.step(True), "sb3 full": sb3.full}, args.reps, args.iters)
+    rows = [[kind, f"{t['avtd ' + kind] * 1e3:.2f}", f"{t['sb3 ' + kind] * 1e3:.2f}",
+             f"{t['sb3 ' + kind] / t['avtd ' + kind]:.2f}x"] for kind in ("critic", "full")]
+    print(f"single-agent SAC update, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}, "
+          f"replay sampling included on both sides, median of {args.reps}x{args.iters}; {machine()}")
+    print(table(["update", "avtd ms", "sb3 ms", "speed-up (sb3 / avtd)"], rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,313 @@
+"""The external-environment bridge: Algorithm 1's replay, learners and selector, driven by a remote env.
+
+The bridge stands where the serial runner's Collector stands. It is built over a SerialRunner
+(its buffers, learners, selector, schedule, random streams, evaluation, metrics log and
+checkpoints), so a client that follows BeginEpisode → Act → SendTransitions step by step, and
+resets each episode with the seed it is given, produces the same data and the same updates as
+`avtd-dist train` (tests/rpc/test_rpc_parity.py). One worker thread runs the learners; the rate
+limiter (DESIGN.md §4, Reverb's SampleToInsertRatio) holds back Act, BeginEpisode and every
+transition while a learner is more than `tolerance` updates behind UTD × (train transitions −
+warm-up); with tolerance 0 each env step waits until its updates, resets, scores and
+evaluation are done, exactly as in the serial loop.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+from concurrent.futures import Future
+
+import numpy as np
+
+from avtd_dist.collector import episode_seed
+from avtd_dist.learner import allowed_updates
+from avtd_dist.rpc.batcher import ActBatcher
+from avtd_dist.rpc.codecs import BadMessage
+from avtd_dist.runners.serial import SerialRunner
+
+
+class Precondition(Exception):
+    """A request that is well formed but not allowed now: gRPC FAILED_PRECONDITION, field named."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+class Unavailable(Exception):
+    """The bridge cannot serve the request now (learners failed, stopping, or still lagging)."""
+
+
+@dataclasses.dataclass
+class OpenEpisode:
+    split: str
+    next_step: int = 0  # The step index the next transition must carry.
+    act: tuple[int, Future] | None = None  # The answer to Act at `next_step` (retries get the same one).
+
+
+@dataclasses.dataclass
+class StepData:
+    """One decoded, validated transition."""
+
+    episode: int
+    step: int
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+
+
+class Bridge:
+    """Serves one experiment to external environments.
+
+    Args:
+        runner: a SerialRunner (fresh, or after load_checkpoint) whose components the bridge drives.
+        tolerance: rate-limiter slack in updates (0: lockstep, Algorithm 1 exactly).
+        max_batch, max_wait_s: the Act batching queue.
+        max_open_episodes: episodes begun and not ended kept at once (the oldest is dropped beyond).
+    """
+
+    def __init__(self, runner: SerialRunner, tolerance: int = 0, max_batch: int = 64, max_wait_s: float = 0.002,
+                 max_open_episodes: int = 256) -> None:
+        self.runner, self.config, self.tolerance = runner, runner.config, tolerance
+        self.max_open_episodes = max_open_episodes
+        self.cond = threading.Condition()
+        self.insert_lock = threading.Lock()  # One transition batch at a time: check and insert are atomic.
+        self.model_lock = threading.Lock()  # Forward passes never interleave with an update or a reset.
+        self.env_steps = self.processed = runner.env_steps
+        self.episodes: collections.OrderedDict[int, OpenEpisode] = collections.OrderedDict()
+        self.error: str | None = None
+        self.stopping = False
+        self.checkpoint_path: str | None = None
+        self.batcher = ActBatcher(self._forward, max_batch, max_wait_s)
+        self.worker = threading.Thread(target=self._work, name="avtd-learners", daemon=True)
+        self.worker.start()
+
+    # ----------------------------------------------------------------- helpers
+    @property
+    def done(self) -> bool:
+        return self.env_steps >= self.config.steps
+
+    def _forward(self, agent: int, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        learner, m = self.runner.slots[agent]
+        with self.model_lock:
+            return learner.group.act(m, obs, deterministic, None if deterministic else self.runner.act_generator)
+
+    def _lagging(self) -> bool:
+        if self.tolerance == 0:
+            return self.processed < self.env_steps
+        due = allowed_updates(self.runner.train.inserted, self.config.warmup, self.config.utd)
+        return due - min(lr.updates for lr in self.runner.learners) > self.tolerance
+
+    def _serviceable(self) -> None:
+        if self.error is not None:
+            raise Unavailable(f"learners stopped: {self.error}")
+        if self.stopping:
+            raise Unavailable("the server is stopping")
+
+    def _wait_learners(self, timeout: float | None) -> None:
+        """Waits (holding self.cond) until the learners are within tolerance."""
+        if not self.cond.wait_for(lambda: not self._lagging() or self.error is not None or self.stopping, timeout):
+            raise Unavailable(f"learners are {self.env_steps - self.processed} env steps behind; retry")
+        self._serviceable()
+
+    def _open(self, episode_id: int) -> OpenEpisode:
+        ep = self.episodes.get(episode_id)
+        if ep is None:
+            raise Precondition("episode_id", f"{episode_id} is not an open episode (call BeginEpisode; "
+                                             f"open: {list(self.episodes)[:8]})")
+        return ep
+
+    def _current(self, episode_id: int, step: int) -> OpenEpisode:
+        ep = self._open(episode_id)
+        if step != ep.next_step:
+            raise Precondition("step", f"episode {episode_id} is at step {ep.next_step}; got {step}")
+        return ep
+
+    def _check_budget(self, n: int) -> None:
+        if self.env_steps + n > self.config.steps:
+            raise Precondition("steps", f"the budget of {self.config.steps} env steps is reached "
+                                        f"({self.env_steps} taken)")
+
+    # ----------------------------------------------------------------- the data stream
+    def begin_episode(self, timeout: float | None = None) -> tuple[int, str, int]:
+        """Starts the next episode of the schedule: (episode id, split, reset seed)."""
+        with self.cond:
+            self._serviceable()
+            self._wait_learners(timeout)
+            self._check_budget(1)
+            episode, split = self.runner.collector.schedule.next_episode()
+            self.episodes[episode] = OpenEpisode(split)
+            while len(self.episodes) > self.max_open_episodes:
+                self.episodes.popitem(last=False)  # Abandoned by a client that went away.
+            return episode, split, episode_seed(self.config.seed, episode)
+
+    def act(self, episode_id: int, step: int, obs: np.ndarray,
+            timeout: float | None = None) -> tuple[np.ndarray, int, str, bool]:
+        """The action for step `step` of an open episode: (action, agent, split, warm-up random)."""
+        start = False
+        with self.cond:
+            self._serviceable()
+            ep = self._current(episode_id, step)
+            if ep.act is None or ep.act[0] != step:  # Not a retry: wait for the learners, then choose.
+                self._wait_learners(timeout)
+                ep = self._current(episode_id, step)
+                self._check_budget(1)
+                if ep.act is None or ep.act[0] != step:
+                    agent = self.runner.selector.choose()
+                    fut: Future = Future()
+                    ep.act = (step, fut)
+                    if len(self.runner.train) < self.config.warmup:
+                        fut.set_result((self.runner.collector.random_action(), agent, True))
+                    else:
+                        start = True
+            fut = ep.act[1]
+            split = ep.split
+        if start:
+            try:
+                fut.set_result((self.batcher(obs, agent, False, timeout), agent, False))
+            except Exception as e:  # noqa: BLE001 - the caller and any retry see it
+                fut.set_exception(e)
+        action, agent, random = fut.result(timeout)
+        return action, agent, split, random
+
+    def act_eval(self, obs: np.ndarray, agent_name: str, timeout: float | None = None) -> tuple[np.ndarray, int]:
+        """The deterministic action of `agent_name` ('' = the selected agent); not part of the data stream."""
+        self._serviceable()
+        names = list(self.config.agents)
+        if agent_name and agent_name not in names:
+            raise BadMessage("agent", f"unknown agent {agent_name!r}; agents: {', '.join(names)}")
+        greedy = self.runner.selector.greedy
+        agent = names.index(agent_name) if agent_name else (0 if greedy is None else greedy)
+        return self.batcher(obs, agent, True, timeout), agent
+
+    def add(self, steps: list[StepData], timeout: float | None = None) -> int:
+        """Inserts a batch of validated transitions, all or nothing; returns how many."""
+        with self.insert_lock, self.cond:
+            self._serviceable()
+            self._check_budget(len(steps))
+            expected: dict[int, int] = {}
+            ended: set[int] = set()
+            for i, s in enumerate(steps):  # Check the whole batch before inserting any of it.
+                if s.episode in ended:
+                    raise Precondition(f"transitions[{i}].episode_id",
+                                       f"episode {s.episode} ended earlier in this batch")
+                if s.episode in expected:
+                    nxt = expected[s.episode]
+                elif s.episode in self.episodes:
+                    nxt = self.episodes[s.episode].next_step
+                else:
+                    raise Precondition(f"transitions[{i}].episode_id", f"{s.episode} is not an open episode "
+                                                                        "(call BeginEpisode)")
+                if s.step != nxt:
+                    raise Precondition(f"transitions[{i}].step",
+                                       f"episode {s.episode} expects step {nxt}; got {s.step}")
+                expected[s.episode] = s.step + 1
+                if s.terminated or s.truncated:
+                    ended.add(s.episode)
+            for s in steps:
+                self._wait_learners(timeout)
+                self._insert(s)
+        return len(steps)
+
+    def _insert(self, s: StepData) -> None:
+        ep = self.episodes[s.episode]
+        buffer = self.runner.train if ep.split == "train" else self.runner.heldout
+        buffer.add(s.obs, s.action, s.reward, s.next_obs, s.terminated, s.truncated, s.episode)
+        ep.next_step += 1
+        self.env_steps += 1
+        self.runner.env_steps = self.env_steps
+        if s.terminated or s.truncated:
+            self.runner.episodes[ep.split] += 1
+            del self.episodes[s.episode]
+        self.cond.notify_all()
+
+    # ----------------------------------------------------------------- the learners' thread
+    def _work(self) -> None:
+        cfg, runner = self.config, self.runner
+        try:
+            while True:
+                with self.cond:
+                    self.cond.wait_for(lambda: self.processed < self.env_steps or self.stopping)
+                    if self.processed >= self.env_steps:
+                        return
+                    s = self.processed + 1
+                    due = allowed_updates(runner.train.inserted, cfg.warmup, cfg.utd)
+                with self.model_lock:
+                    for lr in runner.learners:
+                        if due > lr.updates:
+                            lr.update(runner.train, due - lr.updates)
+                    for lr in runner.learners:
+                        lr.maybe_reset(s)
+                    if s % cfg.avtd.validate_every == 0:
+                        runner.update_scores()
+                    if s % cfg.eval_every == 0 or s == cfg.steps:
+                        runner.evaluate()
+                with self.cond:
+                    self.processed = s
+                    # Periodic checkpoints at an episode boundary, as the serial loop takes them.
+                    at_boundary = not self.episodes and self.processed == self.env_steps
+                    if s == cfg.steps or (runner.next_checkpoint and s >= runner.next_checkpoint and at_boundary):
+                        self._save_locked()
+                        if runner.next_checkpoint and s >= runner.next_checkpoint:
+                            runner.next_checkpoint += cfg.checkpoint_every
+                    self.cond.notify_all()
+        except Exception as e:  # noqa: BLE001 - reported through Status and every later call
+            with self.cond:
+                self.error = f"{type(e).__name__}: {e}"
+                self.cond.notify_all()
+
+    def _save_locked(self) -> str:
+        with self.model_lock:
+            self.checkpoint_path = str(self.runner.save_checkpoint())
+        return self.checkpoint_path
+
+    # ----------------------------------------------------------------- control
+    def checkpoint(self, timeout: float | None = None) -> tuple[str, int]:
+        """Writes a checkpoint once the learners have caught up (open episodes restart on resume)."""
+        with self.insert_lock, self.cond:
+            if not self.cond.wait_for(lambda: self.processed >= self.env_steps or self.error is not None, timeout):
+                raise Unavailable("learners did not catch up in time for a checkpoint")
+            if self.error is not None:
+                raise Unavailable(f"learners stopped: {self.error}")
+            return self._save_locked(), self.env_steps
+
+    def stop(self, checkpoint: bool = True, timeout: float | None = 60.0) -> tuple[str, int]:
+        """Lets the learners finish the steps received, writes a checkpoint, and ends the worker."""
+        with self.insert_lock, self.cond:
+            self.stopping = True
+            self.cond.notify_all()
+        self.worker.join(timeout)
+        self.batcher.close()
+        path = ""
+        with self.cond:
+            if checkpoint and self.error is None:
+                path = self._save_locked()
+            return path, self.env_steps
+
+    def status(self) -> dict:
+        runner = self.runner
+        with self.cond:
+            updates = [runner.slots[a][0].updates for a in range(len(runner.slots))]
+            scores = runner.selector.scores
+            greedy = runner.selector.greedy
+            fracs = runner.selector.selected_fractions()
+            return {
+                "env_steps": self.env_steps, "train_transitions": runner.train.inserted,
+                "heldout_transitions": runner.heldout.inserted, "train_episodes": runner.episodes["train"],
+                "heldout_episodes": runner.episodes["heldout"],
+                "greedy_agent": "" if greedy is None else self.config.agents[greedy],
+                "agents": [{"name": n, "valid_td": float("nan") if scores is None else float(scores[a]),
+                            "updates": updates[a], "selected_frac": fracs[n], "greedy": a == greedy}
+                           for a, n in enumerate(self.config.agents)],
+                "learner": {"alive": self.worker.is_alive(), "min_updates": min(updates),
+                            "updates_due": allowed_updates(runner.train.inserted, self.config.warmup, self.config.utd),
+                            "pending_steps": self.env_steps - self.processed, "error": self.error or ""},
+                "done": self.done and self.processed >= self.env_steps, "open_episodes": len(self.episodes),
+                "last_eval_return": float(runner.last_eval.get("eval_return", float("nan")) or float("nan")),
+                "run_dir": str(runner.run_dir),
+                "act_requests": self.batcher.requests, "act_batches": self.batcher.batches,
+            }

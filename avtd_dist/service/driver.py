@@ -1,0 +1,207 @@
+"""The driver: connects to Ray, places the actors, logs each evaluation, stops everything cleanly.
+
+`run_service(config, run_dir, resume)` is what `avtd-dist train|resume --backend ray` runs. The run
+directory is the serial runner's (config.json, metrics.jsonl with the same records, checkpoints/):
+the replay's segments and the learners' checkpoints live in checkpoints/, so a stopped or killed
+run resumes with `avtd-dist resume RUN_DIR` to its exact step budget.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import ray
+from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError
+
+from avtd_dist import rundir
+from avtd_dist.config import ExperimentConfig
+from avtd_dist.envs import env_dims, make_env
+from avtd_dist.service import placement
+from avtd_dist.service.blocks import default_block_size
+from avtd_dist.service.env_core import learner_groups
+from avtd_dist.service.env_worker import EnvWorker
+from avtd_dist.service.evaluator import EvaluatorActor
+from avtd_dist.service.learner_actor import LearnerActor
+from avtd_dist.service.replay_actor import ReplayActor
+from avtd_dist.service.selector_actor import SelectorActor
+
+CALL_DEADLINE_S = 600.0  # How long the driver retries an actor that is restarting before it gives up.
+REPLAY_DIR = "replay"
+
+
+class ServiceError(RuntimeError):
+    """The service cannot go on (an actor out of restarts, the cluster gone); the run directory is resumable."""
+
+
+def connect(config: ExperimentConfig) -> bool:
+    """Joins `service.address` / RAY_ADDRESS, or starts a local instance; True if this process started Ray."""
+    if ray.is_initialized():
+        return False
+    address = config.service.address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, logging_level="WARNING")
+        return False
+    # A local instance on loopback only; ray.init() (Ray's local_mode is deprecated and not used).
+    ray.init(include_dashboard=False, logging_level="WARNING", _node_ip_address="127.0.0.1")
+    return True
+
+
+def call(ref_factory: Any, what: str, timeout: float = 120.0, deadline_s: float = CALL_DEADLINE_S) -> Any:
+    """ray.get(ref_factory()), retried while the actor restarts (its handle stays valid)."""
+    deadline = time.monotonic() + deadline_s
+    while True:
+        try:
+            return ray.get(ref_factory(), timeout=timeout)
+        except (RayActorError, GetTimeoutError) as e:
+            if time.monotonic() > deadline:
+                raise ServiceError(f"{what}: no answer for {deadline_s:.0f}s ({type(e).__name__}: {e})") from None
+            time.sleep(0.5)
+
+
+class Service:
+    """The actors of one run. `start()` places them; `run()` drives the run to its budget; `stop()` ends it."""
+
+    def __init__(self, config: ExperimentConfig, run_dir: Path, block_size: int | None = None) -> None:
+        self.config, self.run_dir = config, Path(run_dir)
+        env = make_env(config.env, config.seed)
+        self.obs_dim, self.act_dim = env_dims(env)
+        env.close()
+        self.block_size = block_size or default_block_size(self.obs_dim, self.act_dim)
+        self.log = rundir.MetricsLog(self.run_dir)
+        self.groups = learner_groups(config)
+        self.stop_requested = False
+        self.started = time.time()
+        self.last_record: dict[str, Any] = {}
+        self.handles: list[Any] = []
+
+    def start(self) -> None:
+        cfg, sv = self.config, self.config.service
+        nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+        p = placement.plan(cfg, nodes)  # ConfigError before any actor starts.
+        ckpt = self.run_dir / rundir.CHECKPOINTS
+        c = cfg.to_dict()
+        common = {"max_restarts": sv.max_restarts, "max_task_retries": 0}
+        tag = uuid.uuid4().hex[:8]
+        names = {"replay": f"avtd-replay-{tag}", "env": f"avtd-env-{tag}",
+                 "learners": [f"avtd-learner{j}-{tag}" for j in range(len(self.groups))]}
+        self.replay = ray.remote(ReplayActor).options(num_cpus=p.small["replay"], max_concurrency=32,
+                                                      name=names["replay"], **common).remote(
+            self.obs_dim, self.act_dim, cfg.steps, str(ckpt / REPLAY_DIR), self.block_size)
+        threads = cfg.torch_threads or p.torch_threads
+        self.learners = [
+            ray.remote(LearnerActor).options(num_cpus=p.learner_cpus, num_gpus=p.learner_gpus, max_concurrency=8,
+                                             name=names["learners"][j], **common).remote(
+                c, j, g, self.obs_dim, self.act_dim, self.block_size, str(ckpt), names["replay"], threads)
+            for j, g in enumerate(self.groups)]
+        self.env_worker = ray.remote(EnvWorker).options(num_cpus=p.small["env_worker"], max_concurrency=4,
+                                                        name=names["env"], **common).remote(
+            c, names["replay"], names["learners"])
+        self.selector = ray.remote(SelectorActor).options(num_cpus=p.small["selector"], max_concurrency=4,
+                                                          name=f"avtd-selector-{tag}", **common).remote(
+            c, names["learners"], names["env"])
+        self.evaluator = ray.remote(EvaluatorActor).options(num_cpus=p.small["evaluator"],
+                                                            name=f"avtd-eval-{tag}", **common).remote(
+            c, self.obs_dim, self.act_dim, names["learners"])
+        self.handles = [self.replay, *self.learners, self.env_worker, self.selector, self.evaluator]
+        # Fail here, not later, if an actor cannot start at all (bad environment on a worker node…).
+        for h in self.handles:
+            call(lambda h=h: h.pid.remote(), "starting the service's actors", deadline_s=300)
+
+    def pids(self) -> dict[str, int]:
+        names = ["replay", *[f"learner{j}" for j in range(len(self.learners))], "env_worker", "selector", "evaluator"]
+        return {n: call(lambda h=h: h.pid.remote(), n) for n, h in zip(names, self.handles)}
+
+    # ----------------------------------------------------------------- the run
+    def _log_points(self) -> None:
+        logged = self.last_record.get("env_steps", 0)
+        for t, point in call(lambda: self.replay.eval_points.remote(logged), "replay"):
+            record = call(lambda p=point: self.evaluator.evaluate.remote(p, self.started), f"evaluation at {t}",
+                          timeout=900)
+            self.log.write(record)
+            self.last_record = record
+            self.selector.observe_record.remote(record)
+            for learner in self.learners:
+                learner.release.remote(t)
+
+    def run(self) -> dict[str, Any]:
+        cfg = self.config
+        previous = self.log.read()
+        self.last_record = previous[-1] if previous else {}
+        if previous:  # A resumed run: snapshots its checkpoints kept of logged evaluations can go.
+            for learner in self.learners:
+                learner.release.remote(self.last_record["env_steps"])
+        handler_set = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, self._on_sigint) if handler_set else None
+        bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, unit="step", dynamic_ncols=True)
+        try:
+            while not self.stop_requested:
+                self._log_points()
+                status = call(lambda: self.env_worker.status.remote(), "env worker")
+                if bar is not None:
+                    bar.n = status["env_steps"]
+                    bar.set_postfix({"greedy": self.last_record.get("greedy_agent"),
+                                     "return": self.last_record.get("eval_return")}, refresh=True)
+                if status["finished"] and self.last_record.get("env_steps", 0) >= cfg.steps:
+                    break
+                time.sleep(0.2)
+        finally:
+            if handler_set:
+                signal.signal(signal.SIGINT, old)
+            if bar is not None:
+                bar.close()
+        self.stop()
+        return self.last_record
+
+    def _on_sigint(self, signum: int, frame: object) -> None:
+        self.stop_requested = True
+
+    def stop(self) -> None:
+        """Stops collection, then training; every learner writes a final checkpoint."""
+        call(lambda: self.env_worker.stop.remote(), "env worker", timeout=300)
+        for learner in self.learners:
+            call(lambda h=learner: h.stop.remote(), "learner", timeout=300)
+        call(lambda: self.selector.stop.remote(), "selector")
+
+    def kill(self) -> None:
+        for h in self.handles:
+            ray.kill(h, no_restart=True)
+        self.handles = []
+
+
+def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[str, Any]:
+    """Runs (or resumes: the replay's segments and learner checkpoints are picked up) one experiment on Ray."""
+    run_dir = Path(run_dir)
+    if not resume and any((run_dir / rundir.CHECKPOINTS).glob("*")):
+        raise ServiceError(f"{run_dir} already holds service state; use `avtd-dist resume {run_dir}`")
+    started_here = connect(config)
+    service = None
+    try:
+        service = Service(config, run_dir)
+        service.start()
+        record = service.run()
+        if service.stop_requested:
+            print(f"stopped; every learner wrote its checkpoint. Continue with: avtd-dist resume {run_dir}",
+                  file=sys.stderr)
+        return record
+    except (RaySystemError, ServiceError, ConnectionError) as e:
+        raise SystemExit(f"avtd-dist: error: the Ray service failed: {e}\n"
+                         f"the run directory is resumable: avtd-dist resume {run_dir}") from None
+    finally:
+        if service is not None:
+            try:
+                service.kill()
+            except Exception:  # noqa: BLE001 - the cluster may be gone already.
+                pass
+        if started_here:
+            ray.shutdown()

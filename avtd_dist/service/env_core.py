@@ -1,0 +1,123 @@
+"""The env worker's work without Ray: the ε-rule, env stepping with the schedule, local actor copies.
+
+It uses the serial runner's random streams (selector [seed, 5], collector [seed, 3], the action
+generator seed·7 + 4), so in lockstep it takes the serial runner's actions. A restarted worker
+continues from the replay's counts: the next episode of the schedule, fresh streams keyed by the step.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from avtd_dist.collector import Collector
+from avtd_dist.config import ExperimentConfig
+from avtd_dist.envs import make_env
+from avtd_dist.networks import TanhGaussianActor
+from avtd_dist.schedule import EpisodeSchedule
+from avtd_dist.selection import Selector
+from avtd_dist.service.resend import ResendBuffer
+from avtd_dist.service.timeline import HELDOUT, TRAIN, columns
+
+
+def learner_groups(config: ExperimentConfig) -> list[list[int]]:
+    """The agents of each learner, as the serial runner groups them."""
+    k, g = len(config.agents), config.service.agents_per_learner
+    return [list(range(i, min(k, i + g))) for i in range(0, k, g)]
+
+
+class PolicyBank:
+    """Local copies of every learner's actor; acts exactly as SACGroup.act does."""
+
+    def __init__(self, config: ExperimentConfig, obs_dim: int, act_dim: int) -> None:
+        groups = learner_groups(config)
+        self.actors = [TanhGaussianActor(len(g), obs_dim, act_dim, config.sac.hidden_dims) for g in groups]
+        for actor in self.actors:  # Until the first sync: a zero policy (uniform-ish noise), never garbage.
+            for p in actor.parameters():
+                p.data.zero_()
+        self.slots = [(j, m) for j, g in enumerate(groups) for m in range(len(g))]
+        self.versions = [-1] * len(groups)  # Learner update count each copy was taken at.
+
+    def load(self, j: int, weights: dict[str, torch.Tensor], updates: int) -> None:
+        self.actors[j].load_state_dict(weights)
+        self.versions[j] = updates
+
+    @torch.no_grad()
+    def act(self, agent: int, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        j, m = self.slots[agent]
+        x = torch.as_tensor(obs, dtype=torch.float32).view(1, -1)
+        mean, log_std = self.actors[j].forward_member(m, x)
+        noise = torch.randn(mean.shape, generator=generator)
+        return torch.tanh(mean + log_std.exp() * noise).numpy()[0]
+
+
+class EnvCore:
+    """Args:
+        config: the experiment.
+        state: ReplayStore.worker_state() (all zeros for a fresh run).
+    """
+
+    def __init__(self, config: ExperimentConfig, state: dict[str, Any]) -> None:
+        self.config = config
+        seed, s = config.seed, int(state["env_steps"])
+        fresh = s == 0
+        env = make_env(config.env, seed)
+        schedule = EpisodeSchedule(config.avtd.heldout_every, episodes_started=int(state["next_episode"]))
+        self.collector = Collector(env, schedule, seed)
+        self.obs_dim, self.act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+        self.selector = Selector.from_config(config, np.random.default_rng([seed, 5] if fresh else [seed, 5, s]))
+        counts = np.zeros(len(config.agents), np.int64)
+        counts[: len(state["counts"])] += np.asarray(state["counts"], np.int64)[: len(config.agents)]
+        self.selector.counts = counts
+        self.act_generator = torch.Generator().manual_seed(seed * 7 + 4 if fresh else seed * 7 + 4 + 1_000_003 * s)
+        if not fresh:  # Fresh warm-up noise after a restart (the lost stream is not replayed).
+            self.collector.rng = np.random.default_rng([seed, 3, s])
+        self.bank = PolicyBank(config, self.obs_dim, self.act_dim)
+        self.env_steps = s
+        self.train_inserted, self.heldout_inserted = int(state["train_inserted"]), int(state["heldout_inserted"])
+        self.episodes = dict(state["episodes"])
+        self.nan_base = int(state["nan_rejections"])  # The collector counts this incarnation's.
+        self.resend = ResendBuffer(s)
+        self.score_tag = 0  # Env step of the scores in use.
+
+    def step(self) -> None:
+        """One env step with the acting agent of the ε-rule; its record joins the resend buffer."""
+        cfg = self.config
+        agent = self.selector.choose()
+        warm = self.train_inserted < cfg.warmup
+        policy = None if warm else (lambda obs: self.bank.act(agent, obs, self.act_generator))
+        step = self.collector.step(agent, policy)
+        self.env_steps += 1
+        inserted = not step.rejected
+        if inserted:
+            if step.split == "train":
+                self.train_inserted += 1
+            else:
+                self.heldout_inserted += 1
+        for split, _, _ in self.collector.finished:
+            self.episodes[split] += 1
+        self.collector.finished.clear()
+        record = step.transition()
+        record.update(split=TRAIN if step.split == "train" else HELDOUT, inserted=inserted, agent=agent,
+                      done=step.rejected or step.terminated or step.truncated)
+        self.resend.append(record)
+
+    def set_scores(self, tag: int, scores: list[float]) -> None:
+        self.selector.update_scores(np.asarray(scores, np.float64))
+        self.score_tag = tag
+
+    def eval_point(self) -> dict[str, Any]:
+        """What the evaluation of this step needs from the env worker (SerialRunner.evaluate)."""
+        greedy = self.selector.greedy
+        return {"env_steps": self.env_steps, "greedy": greedy, "fractions": self.selector.selected_fractions(),
+                "train_episodes": self.episodes["train"], "heldout_episodes": self.episodes["heldout"],
+                "train_transitions": self.train_inserted, "heldout_transitions": self.heldout_inserted,
+                "nan_rejections": self.nan_base + self.collector.nan_rejections, "time": time.time()}
+
+    def chunk(self) -> tuple[int, dict[str, np.ndarray], dict[int, dict[str, Any]]]:
+        """The unacknowledged records as one columnar chunk, with the unacknowledged events."""
+        seq, records, events = self.resend.pending()
+        return seq, columns(records, self.obs_dim, self.act_dim), events

@@ -1,0 +1,160 @@
+"""EnvWorker: env steps, the ε-rule, the episode schedule, local actor copies (a thin adapter over EnvCore).
+
+Its thread steps the environment, sends numbered records to the replay (re-sending whatever is
+not acknowledged), syncs the actors' weights every `weight_sync_every` steps and waits while the
+rate limiter says so. In lockstep (tolerance 0, sync every step) it also waits, after every step,
+for every learner to finish that step and, when scores are due, for the selector's scores of it:
+the serial runner's order of events.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+import traceback
+from typing import Any
+
+import ray
+import torch
+from ray.exceptions import GetTimeoutError, RayActorError
+
+from avtd_dist.config import ExperimentConfig
+from avtd_dist.service.env_core import EnvCore
+from avtd_dist.service.rate_limiter import RateLimiter
+from avtd_dist.service.timeline import eval_due, resolve, scores_due
+
+RPC_ERRORS = (RayActorError, GetTimeoutError)
+DOWN_RETRY_S = 2.0  # A learner that did not answer is asked again after this long.
+LEARNER_TIMEOUT_S = 30.0  # A learner this long silent is taken as down (restarting) for now.
+SCORES_TIMEOUT_S = 60.0
+
+
+class EnvWorker:
+    def __init__(self, config: dict[str, Any], replay: Any, learners: list[Any]) -> None:
+        torch.set_num_threads(1)
+        self.config = cfg = ExperimentConfig.from_dict(config)
+        self.replay, self.learners = resolve(replay), [resolve(h) for h in learners]
+        self.core = EnvCore(cfg, ray.get(replay.worker_state.remote()))
+        self.limiter = RateLimiter.from_config(cfg)
+        self.lockstep = cfg.service.tolerance == 0 and cfg.service.weight_sync_every == 1
+        n = len(learners)
+        self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
+        self.cond = threading.Condition()
+        self.pending_scores: tuple[int, list[float]] | None = None
+        self.stopping, self.finished, self.error = False, False, None
+        self.wait_time = 0.0  # Seconds blocked on learners (the rate limiter).
+        self.thread = threading.Thread(target=self._run, name="env-worker", daemon=True)
+        self.thread.start()
+
+    # ----------------------------------------------------------------- talking to the others
+    def _flush(self) -> None:
+        """Sends every unacknowledged record until the replay has acknowledged them all."""
+        while True:
+            seq, chunk, events = self.core.chunk()
+            if not len(chunk["split"]) and not events:
+                return
+            try:
+                ack = ray.get(self.replay.insert.remote(seq, chunk, events), timeout=120)
+            except RPC_ERRORS:
+                time.sleep(0.5)  # The replay is restarting; the same records go again.
+                continue
+            self.core.resend.ack(ack)
+            if ack >= self.core.resend.next_seq and not self.core.resend.events:
+                return
+
+    def _live(self) -> list[int]:
+        now = time.monotonic()
+        return [j for j in range(len(self.learners)) if self.retry_at[j] <= now]
+
+    def _sync(self, js: list[int], min_steps: int = 0, min_updates: list[int] | None = None,
+              weights: bool = False, wait_s: float = 0.0) -> None:
+        refs = {j: self.learners[j].sync.remote(min_steps, (min_updates or [0] * len(self.learners))[j], weights,
+                                                wait_s) for j in js}
+        deadline = time.monotonic() + wait_s + LEARNER_TIMEOUT_S
+        for j, ref in refs.items():
+            try:
+                info = ray.get(ref, timeout=max(0.1, deadline - time.monotonic()))
+            except RPC_ERRORS:
+                self.retry_at[j] = time.monotonic() + DOWN_RETRY_S  # Not live: not waited for until it answers.
+                continue
+            self.updates[j], self.steps_done[j] = info["updates"], info["steps_done"]
+            if weights:
+                self.core.bank.load(j, info["weights"], info["updates"])
+
+    def _rate_limit(self) -> None:
+        """Blocks while a live learner is more than `tolerance` updates behind (the limiter's env side)."""
+        t = time.perf_counter()
+        while not self.stopping:
+            live = self._live()
+            n = self.core.train_inserted
+            if not self.limiter.env_must_wait(n, [self.updates[j] for j in live]):
+                break
+            self._flush()
+            need = max(0, self.limiter.target(n) - self.limiter.tolerance)
+            lagging = [j for j in live if self.updates[j] < need]
+            self._sync(lagging, min_updates=[need] * len(self.learners), wait_s=1.0)
+        self.wait_time += time.perf_counter() - t
+
+    def set_scores(self, tag: int, scores: list[float]) -> None:
+        """The selector's scores (NaN: not to be chosen), tagged with the step they were measured at."""
+        with self.cond:
+            self.pending_scores = (tag, scores)
+            self.cond.notify_all()
+
+    def _apply_scores(self, wait_for: int | None = None) -> None:
+        with self.cond:
+            if wait_for is not None:
+                ok = self.cond.wait_for(lambda: self.pending_scores is not None and self.pending_scores[0] >= wait_for
+                                        or self.stopping, timeout=SCORES_TIMEOUT_S)
+                if not ok:
+                    print(f"env worker: no scores for step {wait_for} after {SCORES_TIMEOUT_S:.0f}s; going on")
+            if self.pending_scores is not None:
+                self.core.set_scores(*self.pending_scores)
+                self.pending_scores = None
+
+    # ----------------------------------------------------------------- the loop
+    def _run(self) -> None:
+        cfg, sv, core = self.config, self.config.service, self.core
+        try:
+            self._sync(self._live(), weights=True, wait_s=0.0)
+            while core.env_steps < cfg.steps and not self.stopping:
+                self._apply_scores()
+                core.step()
+                s = core.env_steps
+                if self.lockstep:
+                    self._flush()
+                    self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
+                    if scores_due(cfg, s, core.train_inserted, core.heldout_inserted):
+                        self._apply_scores(wait_for=s)
+                else:
+                    if s % sv.weight_sync_every == 0:
+                        self._sync(self._live(), weights=True)
+                    if core.resend.unsent >= sv.chunk_size:
+                        self._flush()
+                    self._rate_limit()
+                if eval_due(cfg, s):
+                    core.resend.add_event(s, core.eval_point())
+                    self._flush()
+            self._flush()
+            self.finished = core.env_steps >= cfg.steps
+        except Exception as e:  # noqa: BLE001 - die loudly so Ray restarts the worker from the replay's state.
+            traceback.print_exc()
+            self.error = repr(e)
+            os._exit(1)
+
+    def status(self) -> dict[str, Any]:
+        return {"env_steps": self.core.env_steps, "acked": self.core.resend.acked, "finished": self.finished,
+                "wait_s": self.wait_time, "lockstep": self.lockstep, "error": self.error}
+
+    def stop(self) -> dict[str, Any]:
+        """Stops stepping; everything taken so far is in the replay when this returns."""
+        self.stopping = True
+        with self.cond:
+            self.cond.notify_all()
+        self.thread.join(timeout=120)
+        self._flush()
+        return self.status()
+
+    def pid(self) -> int:
+        return os.getpid()

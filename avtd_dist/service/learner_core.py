@@ -1,0 +1,167 @@
+"""A learner's work in the service: replay the step timeline on a local replica, under the rate limiter.
+
+At env step s a LearnerCore does what SerialRunner.step does for its agents at s: show the step's
+transition to its replica, run updates up to UTD × (inserted − warm-up), apply Reset, recompute
+its selection scores when due and keep a snapshot for the evaluation when due. It gets there at its
+own pace (the env worker waits for it only as far as the rate limiter says), so with tolerance 0 it
+computes exactly what the serial runner computes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from avtd_dist.config import ExperimentConfig
+from avtd_dist.learner import Learner
+from avtd_dist.service.blocks import BlockBuffer
+from avtd_dist.service.rate_limiter import RateLimiter
+from avtd_dist.service.timeline import TRAIN, eval_due, scores_due
+
+
+def _clone(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in sd.items()}
+
+
+class LearnerCore:
+    """Learner `index` of the service, hosting agents `indices`.
+
+    Args:
+        config: the experiment.
+        index: the learner's number (its checkpoint file).
+        indices: which of config.agents it hosts.
+        obs_dim, act_dim: environment dimensions.
+        block_size: the replay's block size.
+        checkpoint_dir: where learner-<index>.pt lives (None: no checkpoints).
+    """
+
+    def __init__(self, config: ExperimentConfig, index: int, indices: Sequence[int], obs_dim: int, act_dim: int,
+                 block_size: int, checkpoint_dir: Path | None) -> None:
+        self.config, self.index = config, index
+        self.learner = Learner(config, indices, obs_dim, act_dim)
+        self.names = self.learner.names
+        self.limiter = RateLimiter.from_config(config)
+        self.train = BlockBuffer(obs_dim, act_dim, block_size)
+        self.heldout = BlockBuffer(obs_dim, act_dim, block_size)
+        self.steps_done = 0  # Env steps processed.
+        self.pend_split = np.zeros(0, np.int8)
+        self.pend_inserted = np.zeros(0, bool)
+        self.pos = 0  # Into the pending arrays.
+        self.exposed = False  # Whether the step at `pos` has shown its transition to the replica.
+        self.report: dict[str, Any] | None = None  # The latest selection scores, tagged with their step.
+        self.snapshots: dict[int, dict[str, Any]] = {}  # Evaluation snapshots not yet released.
+        self.update_time = 0.0  # Seconds spent in update math.
+        self.every = config.service.learner_checkpoint_every
+        self.next_checkpoint = self.every
+        self.path = None if checkpoint_dir is None else checkpoint_dir / f"learner-{index}.pt"
+        self.restored = self.load_checkpoint()
+
+    @property
+    def updates(self) -> int:
+        return self.learner.updates
+
+    @property
+    def pending(self) -> int:
+        return len(self.pend_split) - self.pos
+
+    def cursors(self) -> tuple[int, tuple[int, int], tuple[int, int]]:
+        """What to ask the replay for: (next step, (train blocks, available), (heldout blocks, available))."""
+        return (self.steps_done + self.pending, (len(self.train.blocks), self.train.available),
+                (len(self.heldout.blocks), self.heldout.available))
+
+    def receive(self, data: dict[str, Any], train_blocks: list[Any], heldout_blocks: list[Any]) -> None:
+        """Applies a ReplayStore.since answer (with its blocks resolved to arrays)."""
+        self.train.extend(train_blocks, data["train"][1])
+        self.heldout.extend(heldout_blocks, data["heldout"][1])
+        if len(data["split"]):
+            self.pend_split = np.concatenate([self.pend_split[self.pos :], data["split"]])
+            self.pend_inserted = np.concatenate([self.pend_inserted[self.pos :], data["inserted"]])
+            self.pos = 0
+
+    # ----------------------------------------------------------------- the work, one unit at a time
+    def _update(self) -> None:
+        t = time.perf_counter()
+        self.learner.update(self.train, 1)
+        self.update_time += time.perf_counter() - t
+
+    def step_once(self) -> bool:
+        """One unit of work (one update, or the bookkeeping that ends a step); False when idle."""
+        if self.pending == 0:
+            # Nothing new: a learner may run ahead of the ratio by the tolerance (Reverb's slack).
+            if self.train.available >= self.train.inserted > 0 and \
+                    self.updates < self.limiter.learner_limit(self.train.inserted):
+                self._update()
+                return True
+            return False
+        split, inserted = int(self.pend_split[self.pos]), bool(self.pend_inserted[self.pos])
+        is_train = split == TRAIN
+        if not self.exposed:
+            if inserted:
+                buffer = self.train if is_train else self.heldout
+                buffer.inserted += 1
+                assert buffer.inserted <= buffer.available, "timeline ahead of the replica"
+            self.exposed = True
+        if is_train and inserted and self.updates < self.limiter.target(self.train.inserted):
+            self._update()
+            return True
+        self._finish_step(self.steps_done + 1)
+        return True
+
+    def _finish_step(self, s: int) -> None:
+        cfg = self.config
+        self.learner.maybe_reset(s)
+        if scores_due(cfg, s, self.train.inserted, len(self.heldout)):
+            scores = self.learner.score(cfg.avtd.selection, self.train, self.heldout)
+            self.report = {"env_steps": s, "scores": [float(x) for x in scores], "updates": self.updates}
+        if eval_due(cfg, s):
+            self.snapshots[s] = self.snapshot(s)
+        self.steps_done, self.pos, self.exposed = s, self.pos + 1, False
+        if self.path is not None and self.every and self.updates >= self.next_checkpoint:
+            self.save_checkpoint()
+            self.next_checkpoint = (self.updates // self.every + 1) * self.every
+
+    def snapshot(self, s: int) -> dict[str, Any]:
+        """What the evaluation of step s needs from this learner, taken at s (SerialRunner.evaluate)."""
+        diag = self.learner.diagnostics(self.train, self.heldout)
+        group = self.learner.group
+        return {"env_steps": s, "diag": {k: [float(x) for x in v] for k, v in diag.items()},
+                "updates": self.updates, "resets": list(group.resets),
+                "actor": _clone(group.actor.state_dict()), "critic": _clone(group.critic.state_dict())}
+
+    def sync_info(self, weights: bool) -> dict[str, Any]:
+        """Progress for the env worker's rate limiter, with the actor weights if asked."""
+        info: dict[str, Any] = {"steps_done": self.steps_done, "updates": self.updates}
+        if weights:
+            info["weights"] = self.learner.group.actor_state()
+        return info
+
+    # ----------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        return {"learner": self.learner.state_dict(), "steps_done": self.steps_done,
+                "train_visible": self.train.inserted, "heldout_visible": self.heldout.inserted,
+                "snapshots": self.snapshots, "next_checkpoint": self.next_checkpoint, "names": self.names}
+
+    def save_checkpoint(self) -> None:
+        assert self.path is not None
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(self.path)  # Atomic: a crash mid-write leaves the previous checkpoint.
+
+    def load_checkpoint(self) -> bool:
+        """Restores the last checkpoint; the replica is then refilled from the replay up to it."""
+        if self.path is None or not self.path.exists():
+            return False
+        state = torch.load(self.path, weights_only=False)
+        if state["names"] != self.names:
+            raise ValueError(f"{self.path} holds agents {state['names']}, this learner hosts {self.names}")
+        self.learner.load_state_dict(state["learner"])
+        self.steps_done = state["steps_done"]
+        self.train.inserted, self.heldout.inserted = state["train_visible"], state["heldout_visible"]
+        self.snapshots = state["snapshots"]
+        self.next_checkpoint = state["next_checkpoint"]
+        return True

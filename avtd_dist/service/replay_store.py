@@ -1,0 +1,174 @@
+"""The replay's state: D, D_heldout and the step timeline; idempotent, sequence-numbered, durable.
+
+`insert(seq, chunk)` accepts the records it does not have yet and acknowledges the highest
+contiguous sequence number; duplicates are ignored and a chunk past a gap is refused (the sender
+re-sends from the acknowledgement). Every accepted chunk is written to the run directory before it
+is acknowledged or shown to a learner, so a restarted replay has everything it ever acknowledged.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from avtd_dist.replay import FIELDS
+from avtd_dist.service.blocks import Arrays, BlockBuffer
+from avtd_dist.service.timeline import HELDOUT, STEP_DTYPES, STEP_FIELDS, TRAIN, select
+
+COMPACT_EVERY = 256  # Segment files folded into one snapshot file past this many.
+
+
+class ReplayStore:
+    """Args:
+        obs_dim, act_dim: transition dimensions.
+        steps: the env-step budget (the timeline's length).
+        directory: where segments and snapshots live (None: memory only, for tests).
+        block_size: transitions per sealed block.
+        seal: BlockBuffer's seal (the replay actor's puts blocks in the object store).
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, steps: int, directory: Path | None, block_size: int,
+                 seal: Any = None) -> None:
+        self.obs_dim, self.act_dim, self.steps = obs_dim, act_dim, steps
+        self.timeline = {k: np.zeros(steps, STEP_DTYPES[k]) for k in STEP_FIELDS}
+        self.episode = np.full(steps, -1, np.int64)
+        self.n = 0  # Env steps held: the next expected sequence number.
+        self.train = BlockBuffer(obs_dim, act_dim, block_size, seal)
+        self.heldout = BlockBuffer(obs_dim, act_dim, block_size, seal)
+        self.events: dict[int, dict[str, Any]] = {}
+        self.duplicates = 0  # Records received again and ignored (re-sends).
+        self.directory = directory
+        self.segments: list[Path] = []
+        if directory is not None:
+            directory.mkdir(parents=True, exist_ok=True)
+            self._load()
+
+    # ----------------------------------------------------------------- writing
+    def insert(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]] | None = None,
+               persist: bool = True) -> int:
+        """Accepts records seq, seq+1, … that are new; returns the acknowledgement (the next expected seq)."""
+        n = len(chunk["split"])
+        if seq > self.n:
+            return self.n  # A gap: refuse; the sender re-sends from our acknowledgement.
+        skip = self.n - seq
+        self.duplicates += min(skip, n)
+        fresh = {k: v[skip:] for k, v in chunk.items()} if skip else chunk
+        m = max(0, n - skip)
+        if self.n + m > self.steps:
+            raise ValueError(f"records up to step {self.n + m} exceed the budget of {self.steps} steps")
+        new_events = {int(t): e for t, e in (events or {}).items() if int(t) not in self.events}
+        if m == 0 and not new_events:
+            return self.n
+        if persist and self.directory is not None:
+            self._write_segment(self.n, fresh, new_events)
+        sl = slice(self.n, self.n + m)
+        for k in STEP_FIELDS:
+            self.timeline[k][sl] = fresh[k]
+        self.episode[sl] = fresh["episode"]
+        ins = fresh["inserted"].astype(bool)
+        self.train.append(select(fresh, ins & (fresh["split"] == TRAIN)))
+        self.heldout.append(select(fresh, ins & (fresh["split"] == HELDOUT)))
+        self.n += m
+        self.events.update({t: e for t, e in new_events.items() if t <= self.n})
+        return self.n
+
+    # ----------------------------------------------------------------- reading
+    def since(self, step_cursor: int, train_have: tuple[int, int], heldout_have: tuple[int, int]) -> dict[str, Any]:
+        """The timeline after `step_cursor` and the data a replica (blocks, available) lacks, consistently."""
+        return {
+            "n": self.n,
+            "split": self.timeline["split"][step_cursor : self.n].copy(),
+            "inserted": self.timeline["inserted"][step_cursor : self.n].copy(),
+            "train": self.train.since(*train_have),
+            "heldout": self.heldout.since(*heldout_have),
+        }
+
+    def worker_state(self) -> dict[str, Any]:
+        """What a (re)started env worker continues from: the steps, counts and the episode schedule."""
+        tl, n = self.timeline, self.n
+        split, done = tl["split"][:n], tl["done"][:n]
+        return {
+            "env_steps": n, "train_inserted": self.train.available, "heldout_inserted": self.heldout.available,
+            "counts": np.bincount(tl["agent"][:n].astype(np.int64), minlength=1).tolist(),
+            "next_episode": int(self.episode[:n].max()) + 1 if n else 0,
+            "episodes": {"train": int((done & (split == TRAIN)).sum()), "heldout": int((done & (split == HELDOUT)).sum())},
+            "nan_rejections": int((~tl["inserted"][:n]).sum()),
+        }
+
+    def eval_points(self, after: int) -> list[tuple[int, dict[str, Any]]]:
+        return sorted((t, e) for t, e in self.events.items() if t > after)
+
+    def check(self) -> dict[str, Any]:
+        """The invariants of the data path: a contiguous timeline whose inserted rows are exactly D and D_heldout."""
+        tl, n = self.timeline, self.n
+        ins = tl["inserted"][:n]
+        train_rows = int((ins & (tl["split"][:n] == TRAIN)).sum())
+        heldout_rows = int((ins & (tl["split"][:n] == HELDOUT)).sum())
+        episodes = self.episode[:n]
+        return {
+            "env_steps": n, "train": self.train.available, "heldout": self.heldout.available,
+            "consistent": train_rows == self.train.available and heldout_rows == self.heldout.available,
+            "no_gaps": bool((episodes >= 0).all()), "episodes_ordered": bool((np.diff(episodes) >= 0).all()),
+            "duplicates_ignored": self.duplicates,
+        }
+
+    # ----------------------------------------------------------------- persistence
+    def _write_segment(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> None:
+        assert self.directory is not None
+        path = self.directory / f"seg-{seq:012d}.npz"
+        tmp = path.with_name(path.name + ".tmp")
+        with tmp.open("wb") as f:
+            np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),
+                     **chunk)
+        tmp.replace(path)  # Atomic: a crash mid-write leaves no half segment.
+        self.segments.append(path)
+        if len(self.segments) > COMPACT_EVERY:
+            self._compact(extra=(seq, chunk, events))
+
+    def _compact(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]]) -> None:
+        """Folds every segment into one snapshot of steps [0, n) plus the segment being inserted."""
+        assert self.directory is not None
+        seq, chunk, events = extra
+        whole = self._as_chunk()
+        m = len(chunk["split"])
+        merged = {k: np.concatenate([whole[k], chunk[k]]) for k in whole}
+        all_events = {**self.events, **events}
+        path = self.directory / "snapshot.npz"
+        tmp = path.with_name("snapshot.npz.tmp")
+        with tmp.open("wb") as f:
+            np.savez(f, seq=np.int64(0), events=np.array(json.dumps({str(t): e for t, e in all_events.items()})),
+                     **merged)
+        tmp.replace(path)
+        assert seq == self.n and len(merged["split"]) == self.n + m
+        for seg in self.segments:
+            seg.unlink(missing_ok=True)
+        self.segments = []
+
+    def _as_chunk(self) -> Arrays:
+        """Steps [0, n) in the insert format (non-inserted rows carry zeros)."""
+        n, tl = self.n, self.timeline
+        out: Arrays = {k: tl[k][:n].copy() for k in STEP_FIELDS}
+        data = {k: np.zeros((n, *v.shape[1:]), v.dtype) for k, v in self.train.tail.items()}
+        for split, buf in ((TRAIN, self.train), (HELDOUT, self.heldout)):
+            rows = np.flatnonzero(tl["inserted"][:n] & (tl["split"][:n] == split))
+            part = buf.chunk(0, buf.available)
+            for k in FIELDS:
+                data[k][rows] = part[k]
+        data["episode"] = self.episode[:n].copy()
+        out.update(data)
+        return out
+
+    def _load(self) -> None:
+        assert self.directory is not None
+        files = sorted(self.directory.glob("seg-*.npz"))
+        snapshot = self.directory / "snapshot.npz"
+        for path in ([snapshot] if snapshot.exists() else []) + files:
+            with np.load(path) as data:
+                chunk = {k: data[k] for k in data.files if k not in ("seq", "events")}
+                events = {int(t): e for t, e in json.loads(str(data["events"])).items()}
+                self.insert(int(data["seq"]), chunk, events, persist=False)
+        self.segments = [f for f in files]
+        self.duplicates = 0

@@ -1,0 +1,81 @@
+"""The selector's bookkeeping: the learners' latest score reports, which are stale, the greedy agent."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class Report:
+    env_steps: int
+    scores: list[float]
+    received: float  # time.monotonic() when it arrived.
+
+
+class ScoreBoard:
+    """Per-learner reports → one score vector; NaN for agents whose learner is down or whose report is stale.
+
+    A report is stale when its learner is down (its last poll failed), or when it is more than
+    `stale_steps` env steps older than the newest report: a learner that restarted from an
+    older checkpoint is not followed until it has measured again (DESIGN.md §4).
+
+    Args:
+        groups: the agent indices of each learner.
+        stale_steps: how far behind the newest report one may be.
+    """
+
+    def __init__(self, groups: list[list[int]], stale_steps: int) -> None:
+        self.groups, self.stale_steps = groups, stale_steps
+        self.k = sum(len(g) for g in groups)
+        self.reports: list[Report | None] = [None] * len(groups)
+        self.down: list[bool] = [False] * len(groups)
+
+    def offer(self, j: int, report: dict[str, Any] | None) -> bool:
+        """A learner's answer to a poll (None: it has no report, e.g. it just restarted). True if new."""
+        self.down[j] = False
+        if report is None:
+            changed = self.reports[j] is not None
+            self.reports[j] = None
+            return changed
+        old = self.reports[j]
+        if old is not None and old.env_steps == report["env_steps"] and old.scores == report["scores"]:
+            return False
+        self.reports[j] = Report(int(report["env_steps"]), list(report["scores"]), time.monotonic())
+        return True
+
+    def mark_down(self, j: int) -> bool:
+        changed = not self.down[j]
+        self.down[j] = True
+        return changed
+
+    @property
+    def newest(self) -> int:
+        return max((r.env_steps for r in self.reports if r is not None), default=0)
+
+    def fresh(self, j: int) -> bool:
+        r = self.reports[j]
+        return r is not None and not self.down[j] and r.env_steps >= self.newest - self.stale_steps
+
+    def tag(self) -> int:
+        """The step every fresh report has reached (the scores are complete for it)."""
+        fresh = [r.env_steps for j, r in enumerate(self.reports) if r is not None and self.fresh(j)]
+        return min(fresh, default=0)
+
+    def vector(self) -> list[float]:
+        out = [math.nan] * self.k
+        for j, group in enumerate(self.groups):
+            r = self.reports[j]
+            if r is not None and self.fresh(j):
+                for i, s in zip(group, r.scores):
+                    out[i] = s
+        return out
+
+    def greedy(self) -> int | None:
+        v = np.asarray(self.vector(), np.float64)
+        v = np.where(np.isfinite(v), v, np.nan)
+        return None if np.isnan(v).all() else int(np.nanargmin(v))

@@ -1,0 +1,109 @@
+"""The data path without Ray: blocks sample like ReplayBuffer, the replay is idempotent and durable, re-sends fill gaps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avtd_dist.replay import FIELDS, ReplayBuffer
+from avtd_dist.service.blocks import BlockBuffer
+from avtd_dist.service.replay_store import ReplayStore
+from avtd_dist.service.resend import ResendBuffer
+from avtd_dist.service.timeline import HELDOUT, TRAIN, columns
+
+OBS, ACT = 3, 1
+
+
+def records(start: int, n: int, heldout_every: int = 5, reject: set[int] | None = None) -> list[dict]:
+    """Made-up per-step records; step s is held out when s // 10 % heldout_every == heldout_every - 1."""
+    rng = np.random.default_rng(start)
+    out = []
+    for s in range(start, start + n):
+        ep = s // 10
+        out.append({"obs": rng.normal(size=OBS), "action": rng.uniform(-1, 1, ACT), "reward": float(s),
+                    "next_obs": rng.normal(size=OBS), "terminated": 0.0, "truncated": float(s % 10 == 9),
+                    "episode": ep, "split": HELDOUT if ep % heldout_every == heldout_every - 1 else TRAIN,
+                    "inserted": s not in (reject or set()), "agent": s % 2, "done": s % 10 == 9})
+    return out
+
+
+def chunk(start: int, n: int, **kw) -> dict[str, np.ndarray]:  # noqa: ANN003
+    return columns(records(start, n, **kw), OBS, ACT)
+
+
+def test_blocks_sample_exactly_like_the_replay_buffer():
+    ref, blocks = ReplayBuffer(OBS, ACT, 1000), BlockBuffer(OBS, ACT, block_size=64)
+    data = chunk(0, 300)
+    ref.add_many({k: data[k] for k in FIELDS})
+    blocks.append({k: data[k] for k in FIELDS})
+    assert len(blocks.blocks) == 4 and blocks.tail_len == 300 - 256
+    a = ref.sample(128, np.random.default_rng(1))
+    b = blocks.sample(128, np.random.default_rng(1))
+    for x, y in zip(a, b):
+        assert np.array_equal(x.numpy(), y.numpy())
+
+
+def test_replica_follows_the_replay_incrementally():
+    src, replica = BlockBuffer(OBS, ACT, 64), BlockBuffer(OBS, ACT, 64)
+    data = chunk(0, 500)
+    for lo, hi in [(0, 10), (10, 70), (70, 71), (71, 200), (200, 500)]:
+        src.append({k: data[k][lo:hi] for k in FIELDS})
+        handles, tail = src.since(len(replica.blocks), replica.available)
+        replica.extend(list(handles), tail)
+        assert replica.available == src.available == hi
+    idx = np.arange(500)
+    assert np.array_equal(replica.field("reward", idx), data["reward"])
+    assert replica.private_bytes() == src.private_bytes()  # Only the open tail is a replica's own.
+
+
+def test_insert_is_idempotent_and_refuses_gaps(tmp_path):
+    store = ReplayStore(OBS, ACT, 200, tmp_path, block_size=64)
+    assert store.insert(0, chunk(0, 30)) == 30
+    assert store.insert(0, chunk(0, 30)) == 30  # A re-send of the same records: ignored.
+    assert store.insert(40, chunk(40, 10)) == 30  # Past a gap: refused, the ack says where to go on.
+    assert store.insert(20, chunk(20, 30)) == 50  # Overlapping: only the new part is taken.
+    assert store.duplicates == 40
+    check = store.check()
+    assert check["env_steps"] == 50 and check["consistent"] and check["no_gaps"]
+    assert store.train.available + store.heldout.available == 50
+    assert np.array_equal(store.train.chunk(0, 40)["reward"], np.arange(40, dtype=np.float32))
+
+
+def test_replay_restart_reloads_everything_it_acknowledged(tmp_path, monkeypatch):
+    import avtd_dist.service.replay_store as rs
+
+    monkeypatch.setattr(rs, "COMPACT_EVERY", 3)  # Exercise the snapshot + segments path too.
+    store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=64)
+    for s in range(0, 100, 10):
+        store.insert(s, chunk(s, 10, reject={33}), {s + 10: {"env_steps": s + 10}} if s % 50 == 40 else None)
+    again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=64)
+    assert again.n == 100 and again.worker_state() == store.worker_state()
+    assert [t for t, _ in again.eval_points(0)] == [50, 100]
+    for name in FIELDS:
+        assert np.array_equal(again.train.chunk(0, 10**6)[name], store.train.chunk(0, 10**6)[name])
+    assert again.worker_state()["nan_rejections"] == 1 and again.worker_state()["next_episode"] == 10
+
+
+def test_resend_after_a_lost_ack_and_a_replay_restart_leaves_no_gap_and_no_duplicate(tmp_path):
+    sender, store = ResendBuffer(), ReplayStore(OBS, ACT, 100, tmp_path, block_size=64)
+    recs = records(0, 60)
+    for r in recs[:20]:
+        sender.append(r)
+    seq, pending, _ = sender.pending()
+    sender.ack(store.insert(seq, columns(pending, OBS, ACT)))  # A: sent and acknowledged.
+    for r in recs[20:35]:
+        sender.append(r)
+    seq, pending, _ = sender.pending()
+    store.insert(seq, columns(pending, OBS, ACT))  # B: stored, but the acknowledgement is lost.
+    for r in recs[35:]:
+        sender.append(r)  # C: not sent yet.
+    assert sender.acked == 20 and sender.next_seq == 60
+    restarted = ReplayStore(OBS, ACT, 100, tmp_path, block_size=64)  # The replay dies and reloads.
+    seq, pending, _ = sender.pending()
+    sender.ack(restarted.insert(seq, columns(pending, OBS, ACT)))  # B and C again.
+    assert sender.acked == 60 and not sender.records
+    assert restarted.duplicates == 15 and restarted.n == 60 and restarted.check()["consistent"]
+    got = np.sort(np.concatenate([restarted.train.chunk(0, 100)["reward"], restarted.heldout.chunk(0, 100)["reward"]]))
+    assert np.array_equal(got, np.arange(60, dtype=np.float32))  # Every step once.
+    with pytest.raises(ValueError):
+        sender.ack(61)  # Never acknowledges what was never sent.

@@ -1,0 +1,81 @@
+"""Fault tolerance on a real local Ray instance: SIGKILL of a learner, the replay, the selector and the env worker.
+
+One run, each actor's worker process killed in turn mid-run: the run still finishes its exact
+step budget, the replay holds every step exactly once, and every learner's update count is
+UTD × (training transitions − warm-up) within the tolerance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from avtd_dist import rundir
+from avtd_dist.config import AVTDConfig, ServiceConfig
+from avtd_dist.service.driver import Service, call
+from avtd_dist.service.rate_limiter import RateLimiter
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+TOLERANCE = 16
+
+
+def wait_for_steps(service: Service, steps: int, timeout: float = 300) -> int:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        n = call(lambda: service.replay.status.remote(), "replay")["env_steps"]
+        if n >= steps:
+            return n
+        time.sleep(0.2)
+    raise AssertionError(f"the run did not reach {steps} steps in {timeout}s")
+
+
+def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, tmp_path, make_config):
+    config = make_config(
+        backend="ray", steps=1600, warmup=100, eval_every=400,
+        avtd=AVTDConfig(validate_every=50, heldout_every=2),
+        service=ServiceConfig(tolerance=TOLERANCE, weight_sync_every=5, chunk_size=16, learner_checkpoint_every=100,
+                              max_restarts=2))
+    run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "faults")))
+    service = Service(config, run, block_size=256)  # Small blocks: sealing and re-mapping happen in the run.
+    service.start()
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(record=service.run()), daemon=True)
+    runner.start()
+    killed = []
+    try:
+        for name, at in (("learner0", 300), ("replay", 650), ("selector", 950), ("env_worker", 1200)):
+            wait_for_steps(service, at)
+            pid = service.pids()[name]
+            os.kill(pid, signal.SIGKILL)
+            killed.append((name, pid))
+            # Ray restarts it in a new process.
+            deadline = time.monotonic() + 120
+            while service.pids()[name] == pid:
+                assert time.monotonic() < deadline, f"{name} was not restarted"
+                time.sleep(0.5)
+        runner.join(timeout=600)
+        assert not runner.is_alive(), "the run did not finish after the kills"
+        check = call(lambda: service.replay.check.remote(), "replay")
+        learners = [call(lambda h=h: h.stats.remote(), "learner") for h in service.learners]
+    finally:
+        service.kill()
+    assert [n for n, _ in killed] == ["learner0", "replay", "selector", "env_worker"]
+    # The exact budget, every step once, D and D_heldout exactly the inserted steps of the timeline.
+    assert check["env_steps"] == config.steps
+    assert check["consistent"] and check["no_gaps"] and check["episodes_ordered"]
+    assert check["train"] + check["heldout"] == config.steps  # Pendulum never yields NaN: every step inserted.
+    limiter = RateLimiter.from_config(config)
+    for stats in learners:
+        assert stats["steps_done"] == config.steps
+        assert limiter.within_tolerance(check["train"], stats["updates"]), (stats["updates"], check["train"])
+    assert learners[0]["restored"]  # Learner 0 came back from its checkpoint, not from scratch.
+    records = rundir.MetricsLog(run).read()
+    assert [r["env_steps"] for r in records] == [400, 800, 1200, 1600]
+    assert result["record"]["env_steps"] == config.steps
+    assert records[-1]["train_transitions"] == check["train"]

@@ -1,0 +1,53 @@
+"""The service on a real local Ray instance: lockstep agrees with the serial runner; bad requests fail fast."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import pytest
+
+from avtd_dist import rundir
+from avtd_dist.config import ConfigError, ServiceConfig
+from avtd_dist.runners.serial import SerialRunner
+from avtd_dist.service.driver import Service, run_service
+
+pytestmark = pytest.mark.ray
+
+KEYS = ("env_steps", "greedy_agent", "train_episodes", "heldout_episodes", "train_transitions", "heldout_transitions")
+
+
+@pytest.mark.slow
+def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config):
+    config = make_config(steps=400, eval_every=200)
+    serial_dir = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "serial")))
+    SerialRunner(config, serial_dir).run()
+    ray_config = dataclasses.replace(config, backend="ray", run_dir=str(tmp_path / "ray"))
+    ray_dir = rundir.create(ray_config)
+    final = run_service(ray_config, ray_dir, resume=False)
+    serial, ours = rundir.MetricsLog(serial_dir).read(), rundir.MetricsLog(ray_dir).read()
+    assert [r["env_steps"] for r in ours] == [200, 400] and final == ours[-1]
+    assert set(ours[0]) == set(serial[0]) and set(ours[0]["agents"]["ln"]) == set(serial[0]["agents"]["ln"])
+    assert ours[-1]["greedy_agent"] is not None
+    for a, b in zip(serial, ours):
+        assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
+        assert b["eval_return"] == pytest.approx(a["eval_return"], rel=1e-5)
+        for name in config.agents:
+            x, y = a["agents"][name], b["agents"][name]
+            assert (x["updates"], x["selected_frac"]) == (y["updates"], y["selected_frac"])
+            assert (x["valid_td"] is None) == (y["valid_td"] is None)
+            assert x["valid_td"] is None or y["valid_td"] == pytest.approx(x["valid_td"], rel=1e-5)
+    # The learners' final checkpoints are in the run directory, and the replay's segments.
+    assert sorted(p.name for p in (ray_dir / "checkpoints").glob("learner-*.pt")) == ["learner-0.pt", "learner-1.pt"]
+    assert any((ray_dir / "checkpoints" / "replay").glob("seg-*.npz"))
+
+
+def test_a_request_the_cluster_cannot_place_fails_fast(ray_local, tmp_path, make_config):
+    config = make_config(backend="ray", service=ServiceConfig(learner_gpus=1.0))
+    run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "gpu")))
+    t = time.monotonic()
+    with pytest.raises(ConfigError, match="learner_gpus.*2 GPUs.*cluster has 0"):
+        Service(config, run).start()
+    with pytest.raises(ConfigError, match="learner_cpus"):
+        Service(dataclasses.replace(config, service=ServiceConfig(learner_cpus=1.5)), run).start()
+    assert time.monotonic() - t < 10  # No actor was started, nothing waited for resources.

@@ -1,0 +1,330 @@
+"""SACGroup: TD errors against a direct computation, dropout wiring, save/restore, resets, fusion."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from avtd_dist.agent import SACGroup
+from avtd_dist.config import ExperimentConfig, SACConfig, ServiceConfig
+from avtd_dist.learner import Learner
+from avtd_dist.replay import ReplayBuffer
+from avtd_dist.specs import parse_agent_spec
+from avtd_dist.types import Batch
+
+OBS_DIM, ACT_DIM = 3, 2
+
+
+def group_of(specs: list[str], seeds: list[int] | None = None, **sac: object) -> SACGroup:
+    cfg = SACConfig(hidden_dims=(16, 16), batch_size=8, **sac)  # type: ignore[arg-type]
+    return SACGroup([parse_agent_spec(s) for s in specs], OBS_DIM, ACT_DIM, cfg,
+                    seeds if seeds is not None else list(range(len(specs))))
+
+
+# ----------------------------------------------------------------- a forward pass written out by hand
+def _ln(h: torch.Tensor) -> torch.Tensor:
+    mu = h.mean(-1, keepdim=True)
+    return (h - mu) / torch.sqrt(((h - mu) ** 2).mean(-1, keepdim=True) + 1e-5)
+
+
+def hand_q(critic, c: int, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+    """Critic member c at (obs, act) [B, ·] from its raw parameters (no dropout, LN if its spec has it)."""
+    x = torch.cat([obs, act], -1)
+    for i, layer in enumerate(critic.hidden):
+        h = x @ layer.weight[c] + layer.bias[c]
+        if critic.specs[c].layer_norm:
+            h = _ln(h) * critic.ln_scale[i][c] + critic.ln_bias[i][c]
+        x = F.relu(h)
+    return (x @ critic.out.weight[c] + critic.out.bias[c]).squeeze(-1)
+
+
+def hand_actor(actor, m: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: ANN001
+    x = obs
+    for layer in actor.hidden:
+        x = F.relu(x @ layer.weight[m] + layer.bias[m])
+    mean, log_std = (x @ actor.head.weight[m] + actor.head.bias[m]).chunk(2, -1)
+    return mean, log_std.clamp(-10, 2)
+
+
+def hand_td(group: SACGroup, m: int, batch: Batch, noise: torch.Tensor | None) -> float:
+    """Agent m's mean squared TD error; noise None is the deterministic backup a′ = tanh(μ(s′))."""
+    with torch.no_grad():
+        mean, log_std = hand_actor(group.actor, m, batch.next_obs)
+        if noise is None:
+            a_next, entropy_term = torch.tanh(mean), 0.0
+        else:
+            u = (mean + log_std.exp() * noise).double()
+            a_next = torch.tanh(u).float()
+            normal = -0.5 * noise.double() ** 2 - log_std.double() - 0.5 * math.log(2 * math.pi)
+            log_prob = (normal - torch.log1p(-torch.tanh(u) ** 2)).sum(-1).float()
+            entropy_term = group.log_alpha[m].exp() * log_prob
+        qn = torch.stack([hand_q(group.target_critic, 2 * m + j, batch.next_obs, a_next) for j in range(2)])
+        y = batch.reward + group.config.gamma * (1 - batch.terminated) * (qn.min(0).values - entropy_term)
+        q = torch.stack([hand_q(group.critic, 2 * m + j, batch.obs, batch.action) for j in range(2)])
+        return float(((q - y) ** 2).mean())
+
+
+def _train(group: SACGroup, make_batch, n: int = 5) -> None:  # noqa: ANN001
+    for i in range(n):
+        group.update(Batch.stack([make_batch(8, seed=100 * i + m) for m in range(group.k)]), update_actor=i % 2 == 0)
+
+
+# ----------------------------------------------------------------- the update
+def test_update_changes_parameters_and_reports_per_agent_info(make_batch) -> None:  # noqa: ANN001
+    group = group_of(["ln", "wd0.01"])
+    critic0 = [p.detach().clone() for p in group.critic_params]
+    actor0 = [p.detach().clone() for p in group.actor_params]
+    target0 = [p.detach().clone() for p in group.target_params]
+    info = group.update(Batch.stack([make_batch(8, 1), make_batch(8, 2)]), update_actor=True)
+    for key in ("critic/loss", "critic/td_error", "critic/q", "actor/loss", "actor/entropy", "alpha/value",
+                "alpha/loss"):
+        assert info[key].shape == (2,), key
+        assert torch.isfinite(info[key]).all(), key
+    assert all(not torch.equal(a, p) for a, p in zip(critic0, group.critic_params, strict=True))
+    assert any(not torch.equal(a, p) for a, p in zip(actor0, group.actor_params, strict=True))
+    # Polyak: θ̄ moved by τ·(θ − θ̄) toward the updated critic.
+    for t0, t, c in zip(target0, group.target_params, group.critic_params, strict=True):
+        assert torch.allclose(t, 0.995 * t0 + 0.005 * c.detach(), atol=1e-6)
+    assert group.critic_updates == 1 and group.actor_updates == 1
+    info = group.update(Batch.stack([make_batch(8, 3), make_batch(8, 4)]), update_actor=False)
+    assert "actor/loss" not in info and group.actor_updates == 1
+
+
+def test_alpha_update_direction(make_batch) -> None:  # noqa: ANN001
+    # A huge target entropy (entropy below target) must raise α; a very low one must lower it.
+    for target, sign in ((50.0, 1), (-50.0, -1)):
+        group = group_of(["none"], target_entropy=target)
+        group.update(make_batch(8), update_actor=True)
+        assert sign * float(group.log_alpha.detach()[0]) > 0
+
+
+@pytest.mark.parametrize("backup", ["deterministic", "entropy"])
+def test_td_error_equals_a_direct_computation(backup: str, make_batch) -> None:  # noqa: ANN001
+    group = group_of(["ln", "none"], backup=backup)
+    _train(group, make_batch)
+    batch = make_batch(32, seed=9, terminated_frac=0.5)
+    states = [g.get_state() for g in group.diag_generators]
+    td = group.td_error(batch)
+    noises = [None, None]
+    if backup == "entropy":
+        # Replay the diagnostics streams: the same a′ noise, one [B, |A|] draw per agent.
+        for g, s in zip(group.diag_generators, states, strict=True):
+            g.set_state(s)
+        noises = [torch.randn(32, ACT_DIM, generator=g) for g in group.diag_generators]
+    for m in range(2):
+        assert float(td[m]) == pytest.approx(hand_td(group, m, batch, noises[m]), rel=1e-4)
+
+
+def test_terminated_zeroes_the_bootstrap_in_the_agent(make_batch) -> None:  # noqa: ANN001
+    group = group_of(["none"], backup="deterministic")
+    _train(group, make_batch)
+    batch = make_batch(16, seed=4)
+    ended = batch._replace(terminated=torch.ones(16))
+    with torch.no_grad():
+        q = torch.stack([hand_q(group.critic, j, batch.obs, batch.action) for j in range(2)])
+    # Terminated everywhere: y = r, whatever the next state.
+    assert float(group.td_error(ended)[0]) == pytest.approx(float(((q - batch.reward) ** 2).mean()), rel=1e-5)
+    moved = ended._replace(next_obs=batch.next_obs + 10.0)
+    assert float(group.td_error(moved)[0]) == pytest.approx(float(group.td_error(ended)[0]), rel=1e-6)
+    # Not terminated (a truncation is stored as terminated = 0): the bootstrap counts.
+    assert float(group.td_error(batch._replace(terminated=torch.zeros(16)))[0]) != pytest.approx(
+        float(group.td_error(ended)[0]), rel=1e-3)
+
+
+def test_validation_td_of_the_learner_equals_a_direct_computation_on_the_heldout_set(fill_buffer) -> None:  # noqa: ANN001
+    cfg = ExperimentConfig(agents=("ln", "wd0.01"), sac=SACConfig(hidden_dims=(16, 16), batch_size=8,
+                           backup="deterministic"), service=ServiceConfig(agents_per_learner=2), progress=False)
+    learner = Learner(cfg, [0, 1], OBS_DIM, ACT_DIM)
+    train, heldout = ReplayBuffer(OBS_DIM, ACT_DIM, 500), ReplayBuffer(OBS_DIM, ACT_DIM, 200)
+    fill_buffer(train, 300, seed=1)
+    fill_buffer(heldout, 150, seed=2)
+    learner.update(train, 20)
+    valid = learner.td_error(heldout, None)
+    full = heldout.all()
+    assert float(full.terminated.sum()) > 0  # Some terminations in the held-out set.
+    for m in range(2):
+        assert float(valid[m]) == pytest.approx(hand_td(learner.group, m, full, None), rel=1e-4)
+    # The score the selector gets for valid_td is this very number.
+    assert np.allclose(learner.score("valid_td", train, heldout), valid)
+    assert np.isnan(learner.td_error(ReplayBuffer(OBS_DIM, ACT_DIM, 10), None)).all()
+
+
+# ----------------------------------------------------------------- dropout wiring (DroQ)
+def _record_dropout(module: torch.nn.Module, log: list[bool]) -> None:
+    """Logs, for every forward call, whether its output differs from the same call with dropout off."""
+    def hook(mod, args, kwargs, out):  # noqa: ANN001, ANN202
+        obs, act = args[0], args[1]
+        with torch.no_grad():
+            plain = type(mod).forward(mod, obs, act, None)
+        log.append(not torch.allclose(out, plain))
+
+    module.register_forward_hook(hook, with_kwargs=True)
+
+
+@pytest.mark.parametrize(("spec", "active"), [("droq0.2", True), ("do0.2", True), ("ln", False)])
+def test_dropout_is_on_in_target_critic_and_actor_pass_exactly_when_the_spec_has_it(
+        spec: str, active: bool, make_batch) -> None:  # noqa: ANN001
+    group = group_of([spec])
+    online, target = [], []
+    _record_dropout(group.critic, online)
+    _record_dropout(group.target_critic, target)
+    group.update(make_batch(8), update_actor=True)
+    # Calls: the critic loss and the actor loss on the online critic, the target on the target critic.
+    assert online == [active, active], online
+    assert target == [active], target
+    online.clear(), target.clear()
+    group.td_error(make_batch(8), dropout=False)
+    assert online == [False] and target == [False]
+    online.clear(), target.clear()
+    group.td_error(make_batch(8), dropout=True)
+    assert online == [active] and target == [active]
+    online.clear()
+    group.q_values(make_batch(8).obs, make_batch(8).action)
+    assert online == [False]
+
+
+# ----------------------------------------------------------------- save → restore
+def test_save_restore_gives_an_identical_next_update(make_batch) -> None:  # noqa: ANN001
+    specs = ["ln+wd0.01", "droq0.01", "sn"]
+    a = group_of(specs, seeds=[1, 2, 3])
+    _train(a, make_batch, n=6)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = group_of(specs, seeds=[50, 60, 70])  # Different init and streams, all overwritten by the load.
+    b.load_state_dict(torch.load(buf, weights_only=False))
+    batch = Batch.stack([make_batch(8, seed=77 + m) for m in range(3)])
+    info_a, info_b = a.update(batch, update_actor=True), b.update(batch, update_actor=True)
+    assert info_a.keys() == info_b.keys()
+    for k in info_a:
+        assert torch.equal(info_a[k], info_b[k]), k
+    for name, sa, sb in (("critic", a.critic, b.critic), ("target", a.target_critic, b.target_critic),
+                         ("actor", a.actor, b.actor)):
+        for (n, x), y in zip(sa.state_dict().items(), sb.state_dict().values(), strict=True):
+            assert torch.equal(x, y), f"{name}.{n}"
+    assert torch.equal(a.log_alpha, b.log_alpha)
+    for oa, ob in ((a.critic_opt, b.critic_opt), (a.actor_opt, b.actor_opt), (a.alpha_opt, b.alpha_opt)):
+        assert torch.equal(oa.steps, ob.steps)
+        assert all(torch.equal(x, y) for x, y in zip(oa.exp_avg_sq, ob.exp_avg_sq, strict=True))
+    obs = np.ones(OBS_DIM, np.float32)
+    ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    assert np.array_equal(a.act(1, obs, False, ga), b.act(1, obs, False, gb))
+
+
+def test_load_refuses_a_checkpoint_of_other_agents() -> None:
+    with pytest.raises(ValueError):
+        group_of(["ln"]).load_state_dict(group_of(["wd0.01"]).state_dict())
+
+
+# ----------------------------------------------------------------- acting
+def test_act_deterministic_is_tanh_of_mean_and_in_bounds() -> None:
+    group = group_of(["none", "ln"])
+    obs = np.random.default_rng(0).normal(size=(5, OBS_DIM)).astype(np.float32) * 10
+    det = group.act(1, obs, deterministic=True)
+    with torch.no_grad():
+        mean, _ = hand_actor(group.actor, 1, torch.from_numpy(obs))
+    assert np.allclose(det, np.tanh(mean.numpy()), atol=1e-5)
+    sto = group.act(1, obs, deterministic=False, generator=torch.Generator().manual_seed(0))
+    assert sto.shape == (5, ACT_DIM) and np.all(np.abs(sto) <= 1) and not np.allclose(sto, det)
+    assert group.act(0, obs[0], deterministic=True).shape == (ACT_DIM,)
+
+
+# ----------------------------------------------------------------- resets
+def _orthogonal(w: torch.Tensor, gain: float) -> bool:
+    small = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T
+    return bool(torch.allclose(small, gain**2 * torch.eye(small.shape[0]), atol=1e-4))
+
+
+def test_reset_reinitializes_the_whole_agent_but_not_the_buffer_nor_the_other_agent(fill_buffer) -> None:  # noqa: ANN001
+    cfg = ExperimentConfig(agents=("ln+reset1000", "droq0.01"), sac=SACConfig(hidden_dims=(16, 16), batch_size=8),
+                           service=ServiceConfig(agents_per_learner=2), progress=False)
+    learner = Learner(cfg, [0, 1], OBS_DIM, ACT_DIM)
+    group = learner.group
+    buffer = ReplayBuffer(OBS_DIM, ACT_DIM, 200)
+    fill_buffer(buffer, 200)
+    learner.update(buffer, 6)
+    buffer_before = {k: np.copy(v) for k, v in buffer.state_dict().items()}
+
+    def snapshot() -> dict[str, torch.Tensor]:
+        out = {f"critic.{n}": t.clone() for n, t in group.critic.state_dict().items()}
+        out |= {f"target.{n}": t.clone() for n, t in group.target_critic.state_dict().items()}
+        out |= {f"actor.{n}": t.clone() for n, t in group.actor.state_dict().items()}
+        out["log_alpha"] = group.log_alpha.detach().clone()
+        for name, opt in (("copt", group.critic_opt), ("aopt", group.actor_opt), ("alopt", group.alpha_opt)):
+            out |= {f"{name}.m{i}": t.clone() for i, t in enumerate(opt.exp_avg)}
+            out |= {f"{name}.v{i}": t.clone() for i, t in enumerate(opt.exp_avg_sq)}
+            out[f"{name}.steps"] = opt.steps.clone()
+        return out
+
+    assert learner.maybe_reset(999) == [] and learner.maybe_reset(1500) == []
+    before = snapshot()
+    assert learner.maybe_reset(1000) == ["ln+reset1000"]
+    after = snapshot()
+    assert group.resets == [1, 0]
+    for key, old in before.items():
+        new = after[key]
+        if key.startswith(("critic.", "target.", "copt.")) and old.dim() and old.shape[0] == 4:
+            mine, other = slice(0, 2), slice(2, 4)  # Critic members 0, 1 are agent 0's twins.
+        else:
+            mine, other = slice(0, 1), slice(1, 2)
+        assert torch.equal(new[other], old[other]), f"{key}: the other agent changed"
+        if key.startswith(("copt.", "aopt.", "alopt.")):
+            assert torch.count_nonzero(new[mine]) == 0, f"{key}: optimizer state not reset"
+    # Fresh networks: orthogonal weights (gain √2; the policy head gain 1), zero biases, LN (1, 0).
+    for layer in group.critic.hidden:
+        assert all(_orthogonal(layer.weight[c].detach(), math.sqrt(2)) for c in (0, 1))
+        assert torch.count_nonzero(layer.bias[:2]) == 0
+    assert all(_orthogonal(group.critic.out.weight[c].detach(), math.sqrt(2)) for c in (0, 1))
+    for scale, bias in zip(group.critic.ln_scale, group.critic.ln_bias, strict=True):
+        assert torch.all(scale[:2] == 1) and torch.count_nonzero(bias[:2]) == 0
+    assert all(_orthogonal(layer.weight[0].detach(), math.sqrt(2)) for layer in group.actor.hidden)
+    assert _orthogonal(group.actor.head.weight[0].detach(), 1.0)
+    assert not torch.equal(after["actor.hidden.0.weight"][0], before["actor.hidden.0.weight"][0])
+    # Targets equal the fresh critics; α is back to its initial value.
+    for n, t in group.target_critic.state_dict().items():
+        assert torch.equal(t[:2], group.critic.state_dict()[n][:2]), n
+    assert float(group.log_alpha.detach()[0]) == pytest.approx(math.log(cfg.sac.init_temperature))
+    # The buffer is untouched and training goes on from it.
+    for k, v in buffer.state_dict().items():
+        assert np.array_equal(v, buffer_before[k]), k
+    learner.update(buffer, 1)
+    assert group.critic_opt.steps.tolist() == [1, 1, 7, 7] and group.actor_opt.steps.tolist() == [1, 7]
+
+
+# ----------------------------------------------------------------- fused group = separate agents
+def test_fused_group_computes_what_separate_agents_compute(make_batch) -> None:  # noqa: ANN001
+    specs, seeds = ["ln+wd0.01", "droq0.01"], [11, 12]
+    fused = group_of(specs, seeds)
+    alone = [group_of([s], [sd]) for s, sd in zip(specs, seeds, strict=True)]
+    for i in range(4):
+        batches = [make_batch(8, seed=10 * i + m) for m in range(2)]
+        fused.update(Batch.stack(batches), update_actor=i % 2 == 0)
+        for g, b in zip(alone, batches, strict=True):
+            g.update(b, update_actor=i % 2 == 0)
+    for m, g in enumerate(alone):
+        for pf, pa in zip(fused.critic_params, g.critic_params, strict=True):
+            assert torch.allclose(pf[2 * m : 2 * m + 2], pa, atol=1e-5)
+        for pf, pa in zip(fused.actor_params, g.actor_params, strict=True):
+            assert torch.allclose(pf[m : m + 1], pa, atol=1e-5)
+        assert torch.allclose(fused.log_alpha[m], g.log_alpha[0], atol=1e-6)
+
+
+def test_learner_keeps_the_actor_update_period(fill_buffer) -> None:  # noqa: ANN001
+    cfg = ExperimentConfig(agents=("ln",), actor_update_period=3, sac=SACConfig(hidden_dims=(8, 8), batch_size=4),
+                           progress=False)
+    learner = Learner(cfg, [0], OBS_DIM, ACT_DIM)
+    buffer = ReplayBuffer(OBS_DIM, ACT_DIM, 50)
+    fill_buffer(buffer, 50)
+    learner.update(buffer, 7)
+    assert (learner.updates, learner.group.actor_updates) == (7, 2)  # Actor after critic updates 3 and 6.
+    assert learner.group.actor_opt.steps.tolist() == [2.0] and learner.group.critic_opt.steps.tolist() == [7.0, 7.0]
+
+
+def test_group_needs_one_seed_per_agent() -> None:
+    with pytest.raises(ValueError):
+        SACGroup([parse_agent_spec("ln")], OBS_DIM, ACT_DIM, SACConfig(), [1, 2])
