@@ -218,7 +218,8 @@ class ExperimentConfig:
                 if key == "sac" and "hidden_dims" in fields:
                     fields["hidden_dims"] = tuple(fields["hidden_dims"])
                 data[key] = cls(**fields)
-        data["agents"] = tuple(data.get("agents", ()))
+        if "agents" in data:
+            data["agents"] = tuple(data["agents"])
         known = {f.name for f in dataclasses.fields(ExperimentConfig)}
         unknown = set(data) - known
         _require(not unknown, "config", f"unknown fields {sorted(unknown)}")

@@ -34,10 +34,10 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
                 o.append(obs)
                 a.append(action)
                 r.append(reward)
+            if not (np.all(np.isfinite(next_obs)) and np.isfinite(reward)):
+                break  # A non-finite step ends the episode and adds nothing to its return.
             total += float(reward)
             obs, done = next_obs, terminated or truncated
-            if not (np.all(np.isfinite(obs)) and np.isfinite(reward)):
-                break
         out.returns.append(total)
         if i < keep:
             out.obs.append(np.asarray(o, np.float32))
