@@ -189,7 +189,8 @@ class ExperimentConfig:
         _require(self.mc_trajectories >= 1, "mc_trajectories", f"must be ≥ 1; got {self.mc_trajectories}")
         _require(self.checkpoint_every >= 0, "checkpoint_every", f"must be ≥ 0; got {self.checkpoint_every}")
         _require(self.backend in ("serial", "ray"), "backend", f"must be serial or ray; got {self.backend!r}")
-        _require(self.device == "cpu" or self.device.startswith("cuda"), "device", f"must be cpu or cuda[:N]; got {self.device!r}")
+        _require(self.device == "cpu" or self.device.startswith("cuda"), "device",
+                 f"must be cpu or cuda[:N]; got {self.device!r}")
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):
