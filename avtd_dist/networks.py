@@ -180,14 +180,17 @@ class EnsembleCritic(nn.Module):
 
         Each agent draws its own masks from its own generator, so a fused group draws exactly the
         masks that separate agents would (torch's F.dropout uses the global RNG). Agents without
-        dropout draw nothing, so their streams match an agent run alone.
+        dropout draw nothing, so their streams match an agent run alone. A unit is kept when a
+        uniform 31-bit integer falls below keep·2³¹ (P(keep) exact to 5e-10): integer draws cost
+        a fraction of torch.bernoulli's per-element float sampling on the CPU.
         """
         per = self.members_per_spec
         masks = []
         for first in range(start, stop, per):
             keep = 1.0 - self.specs[first].dropout
-            mask = torch.empty((per, *shape), device=self.keep_prob.device)
-            masks.append(mask.bernoulli_(keep, generator=generators[first // per]).mul_(1.0 / keep))
+            bits = torch.empty((per, *shape), dtype=torch.int32, device=self.keep_prob.device)
+            bits.random_(generator=generators[first // per])  # Uniform on [0, 2³¹).
+            masks.append((bits < round(keep * 2.0**31)).to(torch.float32).mul_(1.0 / keep))
         return masks[0] if len(masks) == 1 else torch.cat(masks)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
@@ -195,6 +198,7 @@ class EnsembleCritic(nn.Module):
         """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied."""
         x = torch.cat([obs, act], dim=-1)
         runs = self._segments_cache
+        sizes = [stop - start for start, stop, *_ in runs]
         for i, layer in enumerate(self.hidden):
             weight = None
             if i == self.sn_layer and self.sn_mode != "none":
@@ -203,14 +207,18 @@ class EnsembleCritic(nn.Module):
                     sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
                 weight = layer.weight / sigma.view(-1, 1, 1)
             h = layer(x, weight)
+            # split (not slicing) so that autograd joins the runs' gradients with one cat.
+            hs = h.split(sizes) if len(runs) > 1 else (h,)
+            if self.ln_mode != "none":
+                scales = self.ln_scale[i].split(sizes) if len(runs) > 1 else (self.ln_scale[i],)
+                biases = self.ln_bias[i].split(sizes) if len(runs) > 1 else (self.ln_bias[i],)
             parts = []
-            for start, stop, ln, do, _ in runs:
-                part = h if len(runs) == 1 else h[start:stop]
+            for r, (start, stop, ln, do, _) in enumerate(runs):
+                part = hs[r]
                 if do and dropout is not None:
                     part = part * self._masks(tuple(part.shape[1:]), start, stop, dropout)
                 if ln:
-                    part = torch.addcmul(self.ln_bias[i][start:stop], F.layer_norm(part, part.shape[-1:]),
-                                         self.ln_scale[i][start:stop])
+                    part = torch.addcmul(biases[r], F.layer_norm(part, part.shape[-1:]), scales[r])
                 parts.append(F.relu(part))
             x = parts[0] if len(parts) == 1 else torch.cat(parts)
         if self.fn_mode != "none":
@@ -221,7 +229,7 @@ class EnsembleCritic(nn.Module):
             if self.fn_mode == "all":
                 x = fn(x)
             else:
-                x = torch.cat([fn(x[a:b]) if f else x[a:b] for a, b, _, _, f in runs])
+                x = torch.cat([fn(part) if run[4] else part for run, part in zip(runs, x.split(sizes))])
         return x
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-from avtd_dist.cli import UsageError
+from avtd_dist.config import ConfigError
 
 # Each case's module has `main(argv) -> int`; imported only when chosen (torch, SB3 and Ray are heavy).
 CASES: dict[str, tuple[str, str]] = {
@@ -33,7 +33,7 @@ def main(argv: list[str]) -> int:
         return 0 if argv else 2
     case, rest = argv[0], list(argv[1:])
     if case not in CASES:
-        raise UsageError(f"unknown bench case {case!r}; allowed: {', '.join(CASES)}")
+        raise ConfigError("bench", f"unknown case {case!r}; allowed: {', '.join(CASES)}")
     module_name = CASES[case][0]
     try:
         module = importlib.import_module(module_name)

@@ -27,13 +27,13 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
 
 
 def check_positive(args: argparse.Namespace, *names: str) -> None:
-    from avtd_dist.cli import UsageError
+    from avtd_dist.config import ConfigError
 
     for name in names:
         value = getattr(args, name)
         values = value if isinstance(value, list) else [value]
         if any(v is None or v < 1 for v in values):
-            raise UsageError(f"--{name.replace('_', '-')} must be ≥ 1; got {value}")
+            raise ConfigError(f"--{name.replace('_', '-')}", f"must be ≥ 1; got {value}")
 
 
 def set_threads(threads: int | None) -> int:

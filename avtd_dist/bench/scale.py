@@ -11,7 +11,6 @@ their replicas: each learner's private memory growth against the size of one buf
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import tempfile
 import threading
@@ -44,7 +43,7 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     from avtd_dist.service.driver import Service
 
     config = _config(learners, args, root / f"k{learners}")
-    service = Service(config, rundir.create(config))
+    service: Any = Service(config, rundir.create(config))
     service.start()
     runner = threading.Thread(target=service.run, daemon=True)
     runner.start()
@@ -62,8 +61,8 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     start = next((i for i, (t, _) in enumerate(busy) if t >= busy[0][0] + STEADY_SKIP_S), 0)
     (t0, a), (t1, b) = busy[min(start, len(busy) - 2)], busy[-1]
     dt = t1 - t0
-    updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b))
-    math_frac = [(y["update_s"] - x["update_s"]) / dt for x, y in zip(a, b)]
+    updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b, strict=True))
+    math_frac = [(y["update_s"] - x["update_s"]) / dt for x, y in zip(a, b, strict=True)]
     return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
             "math_fraction": float(np.mean(math_frac)), "threads": b[0]["threads"]}
 
@@ -84,9 +83,9 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
     config = ExperimentConfig(env="Hopper-v5", agents=agents, steps=transitions, warmup=transitions,
                               eval_every=transitions, progress=False)
     block = default_block_size(obs, act)
-    replay = ray.remote(ReplayActor).options(num_cpus=0.05, max_concurrency=16).remote(
+    replay: Any = ray.remote(ReplayActor).options(num_cpus=0.05, max_concurrency=16).remote(
         obs, act, transitions, None, block)
-    learners = [ray.remote(LearnerActor).options(num_cpus=0.05, max_concurrency=4).remote(
+    learners: list[Any] = [ray.remote(LearnerActor).options(num_cpus=0.05, max_concurrency=4).remote(
         config.to_dict(), j, [j], obs, act, block, None, replay, 1) for j in range(k)]
     before = ray.get([h.stats.remote() for h in learners])
     rng = np.random.default_rng(0)
@@ -95,17 +94,18 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
         m = min(4096, transitions - n)
         recs = [{"obs": o, "action": a, "reward": 0.0, "next_obs": o, "terminated": 0.0, "truncated": 0.0,
                  "episode": (n + i) // 1000, "split": 0, "inserted": True, "agent": 0, "done": False}
-                for i, (o, a) in enumerate(zip(rng.normal(size=(m, obs)), rng.uniform(-1, 1, (m, act))))]
+                for i, (o, a) in enumerate(zip(rng.normal(size=(m, obs)), rng.uniform(-1, 1, (m, act)), strict=True))]
         n = ray.get(replay.insert.remote(n, columns(recs, obs, act), {}))
     ray.get([h.sync.remote(transitions, 0, False, 600.0) for h in learners])
     after = ray.get([h.stats.remote() for h in learners])
     for h in [replay, *learners]:
         ray.kill(h)
     copy = transitions * transition_bytes(obs, act)
-    growth = [y["private_bytes"] - x["private_bytes"] for x, y in zip(before, after)]
+    growth = [y["private_bytes"] - x["private_bytes"] for x, y in zip(before, after, strict=True)]
     return {"k": k, "transitions": transitions, "one_copy_mb": copy / 2**20,
             "private_growth_mb": [g / 2**20 for g in growth], "replica_private_mb":
-            [y["replica_private_bytes"] / 2**20 for y in after], "shared_mb": [y["shared_bytes"] / 2**20 for y in after]}
+            [y["replica_private_bytes"] / 2**20 for y in after],
+            "shared_mb": [y["shared_bytes"] / 2**20 for y in after]}
 
 
 def main(argv: list[str]) -> int:
@@ -121,8 +121,8 @@ def main(argv: list[str]) -> int:
     args = p.parse_args(argv)
     import ray
 
-    from avtd_dist.service.driver import connect
     from avtd_dist.config import ExperimentConfig
+    from avtd_dist.service.driver import connect
 
     started = connect(ExperimentConfig(progress=False))
     try:

@@ -26,7 +26,8 @@ def random_buffer(obs_dim: int, act_dim: int, n: int = BUFFER, seed: int = 0) ->
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(obs_dim, act_dim, n)
     buf.add_many({
-        "obs": rng.standard_normal((n, obs_dim), np.float32), "action": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+        "obs": rng.standard_normal((n, obs_dim), np.float32),
+        "action": rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
         "reward": rng.standard_normal(n, np.float32), "next_obs": rng.standard_normal((n, obs_dim), np.float32),
         "terminated": (rng.random(n) < 0.01).astype(np.float32), "truncated": np.zeros(n, np.float32),
         "episode": np.zeros(n, np.int64),

@@ -8,6 +8,7 @@ run resumes with `avtd-dist resume RUN_DIR` to its exact step budget.
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import sys
@@ -46,10 +47,10 @@ def connect(config: ExperimentConfig) -> bool:
         return False
     address = config.service.address or os.environ.get("RAY_ADDRESS")
     if address:
-        ray.init(address=address, logging_level="WARNING")
+        ray.init(address=address, logging_level=logging.WARNING)
         return False
     # A local instance on loopback only; ray.init() (Ray's local_mode is deprecated and not used).
-    ray.init(include_dashboard=False, logging_level="WARNING", _node_ip_address="127.0.0.1")
+    ray.init(include_dashboard=False, logging_level=logging.WARNING, _node_ip_address="127.0.0.1")
     return True
 
 
@@ -60,6 +61,8 @@ def call(ref_factory: Any, what: str, timeout: float = 120.0, deadline_s: float 
         try:
             return ray.get(ref_factory(), timeout=timeout)
         except (RayActorError, GetTimeoutError) as e:
+            if "creation task" in str(e):  # Its constructor raised: Ray does not restart it, so fail now.
+                raise ServiceError(f"{what}: {e}") from None
             if time.monotonic() > deadline:
                 raise ServiceError(f"{what}: no answer for {deadline_s:.0f}s ({type(e).__name__}: {e})") from None
             time.sleep(0.5)
@@ -80,6 +83,11 @@ class Service:
         self.started = time.time()
         self.last_record: dict[str, Any] = {}
         self.handles: list[Any] = []
+        self.replay: Any = None  # Actor handles (Ray's types say little; Any keeps mypy honest here).
+        self.learners: list[Any] = []
+        self.env_worker: Any = None
+        self.selector: Any = None
+        self.evaluator: Any = None
 
     def start(self) -> None:
         cfg, sv = self.config, self.config.service
@@ -116,7 +124,7 @@ class Service:
 
     def pids(self) -> dict[str, int]:
         names = ["replay", *[f"learner{j}" for j in range(len(self.learners))], "env_worker", "selector", "evaluator"]
-        return {n: call(lambda h=h: h.pid.remote(), n) for n, h in zip(names, self.handles)}
+        return {n: call(lambda h=h: h.pid.remote(), n) for n, h in zip(names, self.handles, strict=True)}
 
     # ----------------------------------------------------------------- the run
     def _log_points(self) -> None:

@@ -15,7 +15,7 @@ import torch
 
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
-from avtd_dist.envs import make_env
+from avtd_dist.envs import env_dims, make_env
 from avtd_dist.networks import TanhGaussianActor
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
@@ -67,7 +67,7 @@ class EnvCore:
         env = make_env(config.env, seed)
         schedule = EpisodeSchedule(config.avtd.heldout_every, episodes_started=int(state["next_episode"]))
         self.collector = Collector(env, schedule, seed)
-        self.obs_dim, self.act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+        self.obs_dim, self.act_dim = env_dims(env)
         self.selector = Selector.from_config(config, np.random.default_rng([seed, 5] if fresh else [seed, 5, s]))
         counts = np.zeros(len(config.agents), np.int64)
         counts[: len(state["counts"])] += np.asarray(state["counts"], np.int64)[: len(config.agents)]
@@ -100,9 +100,9 @@ class EnvCore:
         for split, _, _ in self.collector.finished:
             self.episodes[split] += 1
         self.collector.finished.clear()
-        record = step.transition()
-        record.update(split=TRAIN if step.split == "train" else HELDOUT, inserted=inserted, agent=agent,
-                      done=step.rejected or step.terminated or step.truncated)
+        record: dict[str, Any] = {**step.transition(), "split": TRAIN if step.split == "train" else HELDOUT,
+                                  "inserted": inserted, "agent": agent,
+                                  "done": step.rejected or step.terminated or step.truncated}
         self.resend.append(record)
 
     def set_scores(self, tag: int, scores: list[float]) -> None:

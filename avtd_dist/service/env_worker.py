@@ -35,14 +35,15 @@ class EnvWorker:
         torch.set_num_threads(1)
         self.config = cfg = ExperimentConfig.from_dict(config)
         self.replay, self.learners = resolve(replay), [resolve(h) for h in learners]
-        self.core = EnvCore(cfg, ray.get(replay.worker_state.remote()))
+        self.core = EnvCore(cfg, ray.get(self.replay.worker_state.remote()))
         self.limiter = RateLimiter.from_config(cfg)
         self.lockstep = cfg.service.tolerance == 0 and cfg.service.weight_sync_every == 1
         n = len(learners)
         self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
         self.cond = threading.Condition()
         self.pending_scores: tuple[int, list[float]] | None = None
-        self.stopping, self.finished, self.error = False, False, None
+        self.stopping, self.finished = False, False
+        self.error: str | None = None
         self.wait_time = 0.0  # Seconds blocked on learners (the rate limiter).
         self.thread = threading.Thread(target=self._run, name="env-worker", daemon=True)
         self.thread.start()

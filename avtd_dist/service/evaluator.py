@@ -45,7 +45,7 @@ class EvaluatorCore:
             started: the time (time.time()) the service started, for wall_time_s.
         """
         cfg = self.config
-        for model, snap in zip(self.models, snapshots):
+        for model, snap in zip(self.models, snapshots, strict=True):
             model.actor.load_state_dict(snap["actor"])
             model.critic.load_state_dict(snap["critic"])
         greedy = point["greedy"]
@@ -60,11 +60,14 @@ class EvaluatorCore:
         for a in evaluated:
             j, m = self.slots[a]
             group = self.models[j]
-            ro = rollout(self.eval_env, lambda obs, g=group, m=m: g.act(m, obs, True), cfg.eval_episodes, cfg.seed,
-                         keep=cfg.mc_trajectories)
+            def policy(obs: np.ndarray, g: Any = group, m: int = m) -> np.ndarray:
+                return g.act(m, obs, True)
+
+            ro = rollout(self.eval_env, policy, cfg.eval_episodes, cfg.seed, keep=cfg.mc_trajectories)
             returns[a] = float(np.mean(ro.returns))
             if ro.obs and sum(len(o) for o in ro.obs):
-                q = group.q_values(torch.from_numpy(np.concatenate(ro.obs)), torch.from_numpy(np.concatenate(ro.actions)))
+                obs, act = np.concatenate(ro.obs), np.concatenate(ro.actions)
+                q = group.q_values(torch.from_numpy(obs), torch.from_numpy(act))
                 biases[a] = mc_bias(q[m].cpu().numpy(), ro.rewards, cfg.sac.gamma)
         return {
             "env_steps": point["env_steps"],

@@ -23,6 +23,7 @@ from avtd_dist.config import ExperimentConfig
 from avtd_dist.service.learner_core import LearnerCore
 from avtd_dist.service.timeline import resolve
 
+
 def _smaps(keys: tuple[str, ...]) -> int:
     """Sum of /proc/self/smaps_rollup fields, in bytes (Linux)."""
     total = 0

@@ -86,7 +86,7 @@ class LearnerCore:
     # ----------------------------------------------------------------- the work, one unit at a time
     def _update(self) -> None:
         t = time.perf_counter()
-        self.learner.update(self.train, 1)
+        self.learner.update(self.train, 1)  # type: ignore[arg-type]  # BlockBuffer samples as ReplayBuffer.
         self.update_time += time.perf_counter() - t
 
     def step_once(self) -> bool:
@@ -116,7 +116,7 @@ class LearnerCore:
         cfg = self.config
         self.learner.maybe_reset(s)
         if scores_due(cfg, s, self.train.inserted, len(self.heldout)):
-            scores = self.learner.score(cfg.avtd.selection, self.train, self.heldout)
+            scores = self.learner.score(cfg.avtd.selection, self.train, self.heldout)  # type: ignore[arg-type]
             self.report = {"env_steps": s, "scores": [float(x) for x in scores], "updates": self.updates}
         if eval_due(cfg, s):
             self.snapshots[s] = self.snapshot(s)
@@ -127,7 +127,7 @@ class LearnerCore:
 
     def snapshot(self, s: int) -> dict[str, Any]:
         """What the evaluation of step s needs from this learner, taken at s (SerialRunner.evaluate)."""
-        diag = self.learner.diagnostics(self.train, self.heldout)
+        diag = self.learner.diagnostics(self.train, self.heldout)  # type: ignore[arg-type]
         group = self.learner.group
         return {"env_steps": s, "diag": {k: [float(x) for x in v] for k, v in diag.items()},
                 "updates": self.updates, "resets": list(group.resets),

@@ -33,7 +33,7 @@ class ReplayStore:
     def __init__(self, obs_dim: int, act_dim: int, steps: int, directory: Path | None, block_size: int,
                  seal: Any = None) -> None:
         self.obs_dim, self.act_dim, self.steps = obs_dim, act_dim, steps
-        self.timeline = {k: np.zeros(steps, STEP_DTYPES[k]) for k in STEP_FIELDS}
+        self.timeline: dict[str, np.ndarray] = {k: np.zeros(steps, STEP_DTYPES[k]) for k in STEP_FIELDS}
         self.episode = np.full(steps, -1, np.int64)
         self.n = 0  # Env steps held: the next expected sequence number.
         self.train = BlockBuffer(obs_dim, act_dim, block_size, seal)
@@ -94,7 +94,8 @@ class ReplayStore:
             "env_steps": n, "train_inserted": self.train.available, "heldout_inserted": self.heldout.available,
             "counts": np.bincount(tl["agent"][:n].astype(np.int64), minlength=1).tolist(),
             "next_episode": int(self.episode[:n].max()) + 1 if n else 0,
-            "episodes": {"train": int((done & (split == TRAIN)).sum()), "heldout": int((done & (split == HELDOUT)).sum())},
+            "episodes": {"train": int((done & (split == TRAIN)).sum()),
+                         "heldout": int((done & (split == HELDOUT)).sum())},
             "nan_rejections": int((~tl["inserted"][:n]).sum()),
         }
 
@@ -122,7 +123,7 @@ class ReplayStore:
         tmp = path.with_name(path.name + ".tmp")
         with tmp.open("wb") as f:
             np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),
-                     **chunk)
+                     **chunk)  # type: ignore[arg-type]
         tmp.replace(path)  # Atomic: a crash mid-write leaves no half segment.
         self.segments.append(path)
         if len(self.segments) > COMPACT_EVERY:
@@ -140,7 +141,7 @@ class ReplayStore:
         tmp = path.with_name("snapshot.npz.tmp")
         with tmp.open("wb") as f:
             np.savez(f, seq=np.int64(0), events=np.array(json.dumps({str(t): e for t, e in all_events.items()})),
-                     **merged)
+                     **merged)  # type: ignore[arg-type]
         tmp.replace(path)
         assert seq == self.n and len(merged["split"]) == self.n + m
         for seg in self.segments:

@@ -71,7 +71,7 @@ class ScoreBoard:
         for j, group in enumerate(self.groups):
             r = self.reports[j]
             if r is not None and self.fresh(j):
-                for i, s in zip(group, r.scores):
+                for i, s in zip(group, r.scores, strict=True):
                     out[i] = s
         return out
 

@@ -20,9 +20,10 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 CLI = str(Path(sys.executable).parent / "avtd-dist")
 STEPS = 900
-ARGS = ["--backend", "ray", "--env", "Pendulum-v1", "--agents", "ln", "wd0.01", "--steps", str(STEPS), "--warmup", "100",
-        "--utd", "1", "--eval-every", "300", "--eval-episodes", "1", "--mc-trajectories", "1", "--sac.hidden-dims", "32",
-        "32", "--sac.batch-size", "32", "--avtd.validate-every", "50", "--avtd.heldout-every", "2",
+ARGS = ["--backend", "ray", "--env", "Pendulum-v1", "--agents", "ln", "wd0.01", "--steps", str(STEPS),
+        "--warmup", "100", "--utd", "1", "--eval-every", "300", "--eval-episodes", "1", "--mc-trajectories", "1",
+        "--sac.hidden-dims", "32", "32", "--sac.batch-size", "32", "--avtd.validate-every", "50",
+        "--avtd.heldout-every", "2",
         "--service.tolerance", "8", "--service.weight-sync-every", "5", "--service.chunk-size", "16",
         "--service.learner-checkpoint-every", "100", "--torch-threads", "1", "--no-progress"]
 
@@ -40,11 +41,18 @@ def tagged_processes(tag: str) -> list[int]:
     return out
 
 
-def wait_gone(tag: str, timeout: float = 60) -> list[int]:
+def wait_gone(tag: str, timeout: float = 180) -> list[str]:
+    """Waits for the run's processes to end (Ray's reaper ends a killed driver's instance); returns the left ones."""
     deadline = time.monotonic() + timeout
     while (left := tagged_processes(tag)) and time.monotonic() < deadline:
         time.sleep(0.5)
-    return left
+    names = []
+    for pid in left:
+        try:
+            names.append(f"{pid}: " + Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:120])
+        except OSError:
+            continue
+    return names
 
 
 def start(run_dir: Path, tag: str) -> subprocess.Popen:
@@ -111,3 +119,9 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [300, 600, 900]
     assert wait_gone(tag) == []
+    import torch
+
+    for ckpt in sorted((run_dir / "checkpoints").glob("learner-*.pt")):  # UTD held through the stop and resume.
+        state = torch.load(ckpt, weights_only=False)
+        assert state["steps_done"] == STEPS
+        assert abs(state["learner"]["group"]["critic_updates"] - 1 * (check["train"] - 100)) <= 8

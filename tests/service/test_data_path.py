@@ -1,4 +1,4 @@
-"""The data path without Ray: blocks sample like ReplayBuffer, the replay is idempotent and durable, re-sends fill gaps."""
+"""The data path without Ray: blocks sample as ReplayBuffer, replay is idempotent and durable, re-sends fill gaps."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def test_blocks_sample_exactly_like_the_replay_buffer():
     assert len(blocks.blocks) == 4 and blocks.tail_len == 300 - 256
     a = ref.sample(128, np.random.default_rng(1))
     b = blocks.sample(128, np.random.default_rng(1))
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.numpy(), y.numpy())
 
 

@@ -66,7 +66,7 @@ def test_components_reproduce_the_serial_runner(tmp_path, make_config, agents_pe
     ours = [rundir._clean(r) for r in run_components(config, block_size)]
     assert [r["env_steps"] for r in ours] == [150, 300]
     assert ours[-1]["greedy_agent"] is not None  # Selection did happen, so the comparison means something.
-    for a, b in zip(serial, ours):
+    for a, b in zip(serial, ours, strict=True):
         assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
         for name in config.agents:
             assert {k: a["agents"][name][k] for k in AGENT_KEYS} == {k: b["agents"][name][k] for k in AGENT_KEYS}

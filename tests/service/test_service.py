@@ -29,7 +29,7 @@ def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make
     assert [r["env_steps"] for r in ours] == [200, 400] and final == ours[-1]
     assert set(ours[0]) == set(serial[0]) and set(ours[0]["agents"]["ln"]) == set(serial[0]["agents"]["ln"])
     assert ours[-1]["greedy_agent"] is not None
-    for a, b in zip(serial, ours):
+    for a, b in zip(serial, ours, strict=True):
         assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
         assert b["eval_return"] == pytest.approx(a["eval_return"], rel=1e-5)
         for name in config.agents:

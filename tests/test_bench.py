@@ -1,0 +1,110 @@
+"""Smoke tests of `avtd-dist bench …` at tiny sizes: each case runs and prints its ratio (no timing asserts)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+import torch
+
+from avtd_dist import bench
+from avtd_dist.bench.flops import update_flops
+from avtd_dist.cli import main
+
+TINY = ["--reps", "1", "--iters", "2", "--batch", "8", "--hidden", "8", "8", "--threads", "1"]
+RATIO = re.compile(r"\d+\.\d+x")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
+    code = main(["bench", *argv])
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def test_update_prints_critic_and_full_ratios_vs_sb3(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "update", *TINY)
+    assert code == 0, out
+    rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
+    assert len(rows) == 2 and all(RATIO.search(r) for r in rows), out
+
+
+def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "fused", *TINY, "--agents", "ln+wd0.01", "droq0.01", "sn")
+    assert code == 0, out
+    assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
+    assert re.search(r"fused vs separate: \d+\.\d+x", out), out
+
+
+def test_flops_reports_a_utilization_for_both_updates(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "flops", *TINY)
+    assert code == 0, out
+    utils = re.findall(r"\| (\d+)% \|", out)
+    assert len(utils) == 2, out
+    assert re.search(r"matmul rate .*: \d+\.\d GFLOP/s", out)
+
+
+def test_analytic_flops_count_every_matmul_of_the_update() -> None:
+    # One hidden layer of 4, obs 2, act 1, batch 1, one critic: hand-count of multiply-adds.
+    c = 3 * 4 + 4 * 1  # Critic forward: (obs+act)→4→1.
+    a = 2 * 4 + 4 * 2  # Actor forward: obs→4→2·|A|.
+    critic_step = a + c + (c + c + (c - 3 * 4))  # Target pass, online forward, backward.
+    actor_step = a + 2 * c + a + (a - 2 * 4)  # Actor fwd, critic fwd+input grads, actor backward.
+    assert update_flops(2, 1, [4], 1, False, critics=1) == 2 * critic_step
+    assert update_flops(2, 1, [4], 1, True, critics=1) == 2 * (critic_step + actor_step)
+    assert update_flops(2, 1, [4], 3, True, agents=5, critics=1) == 15 * update_flops(2, 1, [4], 1, True, critics=1)
+
+
+def test_gpu_says_no_cuda_and_exits_zero_on_a_cpu_machine(capsys: pytest.CaptureFixture[str]) -> None:
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA; the case then really benchmarks")
+    code, out = run(capsys, "gpu")
+    assert code == 0 and "no CUDA" in out
+
+
+@pytest.mark.slow
+def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "e2e", "--env", "Pendulum-v1", "--warmup", "60", "--steps", "2", "--utd", "1",
+                    "--sb3-runs", "1", "--threads", "1")
+    assert code == 0, out
+    assert re.search(r"wall-time ratio avtd / sb3: \d+\.\d+", out), out
+    assert "scaled to 5" in out
+
+
+@pytest.mark.slow
+def test_parity_prints_both_implementations_with_standard_errors(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "parity", "--env", "Pendulum-v1", "--steps", "260", "--warmup", "200", "--seeds", "2",
+                    "--eval-every", "130", "--episodes", "1", "--jobs", "2")
+    assert code == 0, out
+    rows = [line for line in out.splitlines() if line.startswith(("| avtd", "| sb3"))]
+    assert len(rows) == 2, out
+    assert all(re.search(r"-?\d+ ± \d+", r) for r in rows), out
+
+
+def test_bad_input_is_a_one_line_error_with_exit_code_2(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "nope")
+    assert code == 2 and "unknown case 'nope'" in out and "update" in out
+    code, out = run(capsys, "update", "--reps", "0")
+    assert code == 2 and "--reps" in out
+    code, out = run(capsys, "fused", "--agents", "lnx")
+    assert code == 2 and "lnx" in out
+    code, out = run(capsys, "parity", "--env", "Hoper-v5")
+    assert code == 2 and "Hopper-v5" in out  # The closest valid id is named.
+
+
+def test_a_case_whose_module_is_not_built_yet_says_so(capsys: pytest.CaptureFixture[str],
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(bench.CASES, "later", ("avtd_dist.bench.not_written_yet", "a future case"))
+    code, out = run(capsys, "later")
+    assert code == 2 and "avtd_dist.bench.not_written_yet" in out and "not available" in out
+
+
+def test_bench_without_a_case_lists_every_case(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys)
+    assert code == 2
+    for case in ("update", "fused", "flops", "e2e", "parity", "gpu", "scale", "act"):
+        assert f"  {case}" in out
