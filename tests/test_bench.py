@@ -73,6 +73,8 @@ def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> Non
     assert code == 0, out
     assert re.search(r"wall-time ratio avtd / sb3: \d+\.\d+", out), out
     assert "scaled to 5" in out
+    done = int(re.search(r"avtd did (\d+) critic updates", out).group(1))
+    assert done >= 2 * 5  # The timed steps are past the warm-up: every agent updates every step.
 
 
 @pytest.mark.slow

@@ -19,26 +19,28 @@ from pathlib import Path
 from avtd_dist.bench.common import check_positive, machine, set_threads, table
 
 
-def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, seed: int = 0) -> float:
-    """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run."""
+def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, seed: int = 0) -> tuple[float, int]:
+    """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run, and the critic updates done."""
     from avtd_dist import rundir
     from avtd_dist.config import preset
     from avtd_dist.runners.serial import SerialRunner
 
     base = preset("paper-gym")
     with tempfile.TemporaryDirectory(prefix="avtd-e2e-") as tmp:
-        # One step past the timed ones, so the runner's end-of-run evaluation is never reached.
+        # A budget past the timed steps, so the runner's end-of-run evaluation is never reached.
         config = dataclasses.replace(
-            base, env=env, steps=warmup + steps + 1, warmup=warmup, seed=seed, eval_every=10**9,
+            base, env=env, steps=2 * (warmup + steps) + 1, warmup=warmup, seed=seed, eval_every=10**9,
             checkpoint_every=0, progress=False, torch_threads=None, run_dir=str(Path(tmp) / "run"),
             service=dataclasses.replace(base.service, agents_per_learner=agents_per_learner))
         runner = SerialRunner(config, rundir.create(config))
-        while runner.env_steps < warmup:
+        # Warm-up counts training transitions (held-out episodes do not fill D).
+        while runner.train.inserted < warmup:
             runner.step()
-        t0 = time.perf_counter()
-        while runner.env_steps < warmup + steps:
+        t0, start = time.perf_counter(), runner.env_steps
+        done = sum(lr.updates * len(lr.indices) for lr in runner.learners)
+        while runner.env_steps < start + steps:
             runner.step()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, sum(lr.updates * len(lr.indices) for lr in runner.learners) - done
 
 
 def time_sb3(env: str, warmup: int, steps: int, utd: int, seed: int) -> float:
@@ -82,7 +84,7 @@ def main(argv: list[str]) -> int:
         raise ConfigError("env", str(e)) from None
     set_threads(args.threads)
     k = 5
-    ours = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner)
+    ours, ours_updates = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner)
     runs = [time_sb3(args.env, args.warmup, args.steps, args.utd, seed) for seed in range(args.sb3_runs)]
     sb3 = sum(runs) * k / len(runs)
     updates = args.steps * args.utd * k
@@ -91,10 +93,11 @@ def main(argv: list[str]) -> int:
     scaled = "" if len(runs) == k else f" ({len(runs)} timed, scaled to {k})"
     print(table(["side", "wall s", "env steps/s", "critic updates/s"], [
         [f"avtd paper-gym (agents_per_learner {args.agents_per_learner})", f"{ours:.1f}",
-         f"{args.steps / ours:.2f}", f"{updates / ours:.0f}"],
+         f"{args.steps / ours:.2f}", f"{ours_updates / ours:.0f}"],
         [f"sb3 x{k} sequential{scaled}", f"{sb3:.1f}", f"{args.steps / sb3:.2f}",
          f"{updates / sb3:.0f}"],
     ]))
+    print(f"avtd did {ours_updates} critic updates (agent-updates) in the timed steps")
     print(f"wall-time ratio avtd / sb3: {ours / sb3:.2f}")
     return 0
 

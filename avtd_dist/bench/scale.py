@@ -105,7 +105,9 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
     return {"k": k, "transitions": transitions, "one_copy_mb": copy / 2**20,
             "private_growth_mb": [g / 2**20 for g in growth], "replica_private_mb":
             [y["replica_private_bytes"] / 2**20 for y in after],
-            "shared_mb": [y["shared_bytes"] / 2**20 for y in after]}
+            "shared_mb": [y["shared_bytes"] / 2**20 for y in after],
+            "store_private_mb": [y["store_private_bytes"] / 2**20 for y in after],
+            "store_shared_mb": [y["store_shared_bytes"] / 2**20 for y in after]}
 
 
 def main(argv: list[str]) -> int:
@@ -116,6 +118,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--utd", type=int, default=20)
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--skip-throughput", action="store_true", help="only the memory measurement")
     p.add_argument("--memory-k", type=int, default=5, help="learners in the memory measurement (0: skip it)")
     p.add_argument("--memory-transitions", type=int, default=200_000)
     args = p.parse_args(argv)
@@ -128,23 +131,35 @@ def main(argv: list[str]) -> int:
     try:
         load = os.getloadavg()
         with tempfile.TemporaryDirectory(prefix="avtd-scale-") as tmp:
-            rows = [measure_run(k, args, Path(tmp)) for k in (1, 2)]
+            rows = [] if args.skip_throughput else [measure_run(k, args, Path(tmp)) for k in (1, 2)]
         print(f"bench scale: {args.env}, UTD {args.utd}, batch {args.batch}, hidden {args.hidden}, "
               f"{os.cpu_count()} CPUs, load average before {load[0]:.1f}")
-        print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8}")
-        for r in rows:
-            print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
-                  f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s")
-        print(f"scaling 2 vs 1: {rows[1]['updates_per_s'] / rows[0]['updates_per_s']:.2f}x (target 1.8x); "
-              f"update-math fraction {100 * min(r['math_fraction'] for r in rows):.1f}% (target 95%)")
+        if rows:
+            print_rows(rows)
         if args.memory_k:
-            m = measure_memory(args.memory_k, args.memory_transitions)
-            print(f"memory: {m['k']} learners replicating {m['transitions']} Hopper transitions "
-                  f"(one buffer copy {m['one_copy_mb']:.1f} MiB): private growth per learner "
-                  + ", ".join(f"{g:.1f}" for g in m["private_growth_mb"])
-                  + f" MiB (all {sum(m['private_growth_mb']):.1f} MiB vs {m['k'] * m['one_copy_mb']:.1f} MiB "
-                  f"for {m['k']} copies); replica-owned arrays {m['replica_private_mb'][0]:.1f} MiB each")
+            print_memory(measure_memory(args.memory_k, args.memory_transitions))
     finally:
         if started:
             ray.shutdown()
     return 0
+
+
+def print_rows(rows: list[dict[str, Any]]) -> None:
+    print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8}")
+    for r in rows:
+        print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
+              f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s")
+    print(f"scaling 2 vs 1: {rows[1]['updates_per_s'] / rows[0]['updates_per_s']:.2f}x (target 1.8x); "
+          f"update-math fraction {100 * min(r['math_fraction'] for r in rows):.1f}% (target 95%)")
+
+
+def print_memory(m: dict[str, Any]) -> None:
+    k = m["k"]
+    print(f"memory: {k} learners replicating {m['transitions']} Hopper transitions; one buffer copy "
+          f"{m['one_copy_mb']:.1f} MiB ({k} copies: {k * m['one_copy_mb']:.1f} MiB)")
+    print(f"  arrays each replica owns (open tails of D and D_heldout): {m['replica_private_mb'][0]:.1f} MiB")
+    print("  object-store pages mapped per learner, private / shared: "
+          + ", ".join(f"{p:.1f}/{s:.1f}" for p, s in zip(m["store_private_mb"], m["store_shared_mb"], strict=True))
+          + " MiB")
+    print("  whole-process private memory (USS) growth per learner: "
+          + ", ".join(f"{g:.1f}" for g in m["private_growth_mb"]) + " MiB (allocator and RPC buffers included)")

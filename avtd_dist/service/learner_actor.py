@@ -35,6 +35,22 @@ def _smaps(keys: tuple[str, ...]) -> int:
     return total
 
 
+def object_store_memory() -> tuple[int, int]:
+    """(private, shared) bytes of this process's mappings of Ray's shared-memory object store."""
+    private = shared = 0
+    inside = False
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split(maxsplit=1)[0]
+            if "-" in head and not head.endswith(":"):  # A mapping's header line: its path is last.
+                inside = "plasma" in line or "/dev/shm" in line
+            elif inside and head in ("Private_Clean:", "Private_Dirty:"):
+                private += int(line.split()[1]) * 1024
+            elif inside and head in ("Shared_Clean:", "Shared_Dirty:"):
+                shared += int(line.split()[1]) * 1024
+    return private, shared
+
+
 def private_memory() -> int:
     """Memory only this process maps (USS): shared-memory blocks do not count."""
     return _smaps(("Private_Clean", "Private_Dirty"))
@@ -145,8 +161,10 @@ class LearnerActor:
 
     def stats(self) -> dict[str, Any]:
         """Time split and memory, for `bench scale` and the memory measurement."""
+        store_private, store_shared = object_store_memory()
         with self.cond:
-            return {"updates": self.core.updates, "steps_done": self.core.steps_done,
+            return {"store_private_bytes": store_private, "store_shared_bytes": store_shared,
+                    "updates": self.core.updates, "steps_done": self.core.steps_done,
                     "update_s": self.core.update_time, "wait_s": self.wait_time,
                     "wall_s": time.perf_counter() - self.started, "restored": self.core.restored,
                     "replica_private_bytes": self.core.train.private_bytes() + self.core.heldout.private_bytes(),

@@ -142,8 +142,16 @@ class LearnerCore:
 
     # ----------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict[str, Any]:
+        train, heldout = self.train.inserted, self.heldout.inserted
+        if self.exposed and self.pend_inserted[self.pos]:
+            # Stopped inside a step: the restored learner shows its transition again when it redoes the
+            # step (the updates done so far in it stay done; their generator states are in the checkpoint).
+            if self.pend_split[self.pos] == TRAIN:
+                train -= 1
+            else:
+                heldout -= 1
         return {"learner": self.learner.state_dict(), "steps_done": self.steps_done,
-                "train_visible": self.train.inserted, "heldout_visible": self.heldout.inserted,
+                "train_visible": train, "heldout_visible": heldout,
                 "snapshots": self.snapshots, "next_checkpoint": self.next_checkpoint, "names": self.names}
 
     def save_checkpoint(self) -> None:

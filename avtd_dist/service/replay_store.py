@@ -9,6 +9,7 @@ is acknowledged or shown to a learner, so a restarted replay has everything it e
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -119,7 +120,8 @@ class ReplayStore:
     # ----------------------------------------------------------------- persistence
     def _write_segment(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> None:
         assert self.directory is not None
-        path = self.directory / f"seg-{seq:012d}.npz"
+        # Unique names: an events-only segment and the records after it share their first seq.
+        path = self.directory / f"seg-{seq:012d}-{time.time_ns():020d}.npz"
         tmp = path.with_name(path.name + ".tmp")
         with tmp.open("wb") as f:
             np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),

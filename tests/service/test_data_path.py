@@ -76,12 +76,15 @@ def test_replay_restart_reloads_everything_it_acknowledged(tmp_path, monkeypatch
     store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=64)
     for s in range(0, 100, 10):
         store.insert(s, chunk(s, 10, reject={33}), {s + 10: {"env_steps": s + 10}} if s % 50 == 40 else None)
+    # An evaluation point sent alone (after its step's records) and the next records share a first seq.
+    store.insert(100, chunk(100, 0), {100: {"env_steps": 100}})
+    store.insert(100, chunk(100, 5))
     again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=64)
-    assert again.n == 100 and again.worker_state() == store.worker_state()
+    assert again.n == 105 and again.worker_state() == store.worker_state()
     assert [t for t, _ in again.eval_points(0)] == [50, 100]
     for name in FIELDS:
         assert np.array_equal(again.train.chunk(0, 10**6)[name], store.train.chunk(0, 10**6)[name])
-    assert again.worker_state()["nan_rejections"] == 1 and again.worker_state()["next_episode"] == 10
+    assert again.worker_state()["nan_rejections"] == 1 and again.worker_state()["next_episode"] == 11
 
 
 def test_resend_after_a_lost_ack_and_a_replay_restart_leaves_no_gap_and_no_duplicate(tmp_path):
