@@ -65,14 +65,6 @@ def interleaved(cases: dict[str, Callable[[], None]], reps: int, iters: int, war
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def matmul_rate(n: int = 256, batch: int = 256, reps: int = 5, iters: int = 20) -> float:
-    """The machine's fp32 matmul rate (FLOP/s), measured on [batch, n] × [n, n] products, median."""
-    a, b = torch.randn(batch, n), torch.randn(n, n)
-    out = torch.empty(batch, n)
-    seconds = interleaved({"mm": lambda: torch.mm(a, b, out=out)}, reps, iters)["mm"]
-    return 2.0 * batch * n * n / seconds
-
-
 def sb3_sac(env, seed: int, hidden: Sequence[int], batch: int, learning_starts: int = 100,  # noqa: ANN001
             gradient_steps: int = 1, buffer_size: int = 1_000_000, verbose: int = 0):  # noqa: ANN201
     """Stable-Baselines3's SAC with this project's hyperparameters (DESIGN.md §2).

@@ -18,9 +18,9 @@ from avtd_dist.service.replay_store import ReplayStore
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 CLI = str(Path(sys.executable).parent / "avtd-dist")
-STEPS = 900
+STEPS = 1500
 ARGS = ["--backend", "ray", "--env", "Pendulum-v1", "--agents", "ln", "wd0.01", "--steps", str(STEPS),
-        "--warmup", "100", "--utd", "1", "--eval-every", "300", "--eval-episodes", "1", "--mc-trajectories", "1",
+        "--warmup", "100", "--utd", "1", "--eval-every", "500", "--eval-episodes", "1", "--mc-trajectories", "1",
         "--sac.hidden-dims", "32", "32", "--sac.batch-size", "32", "--avtd.validate-every", "50",
         "--avtd.heldout-every", "2",
         "--service.tolerance", "8", "--service.weight-sync-every", "5", "--service.chunk-size", "16",
@@ -62,13 +62,14 @@ def start(run_dir: Path) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True)
 
 
-def wait_for_record(run_dir: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+def wait_for_data(run_dir: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Until the replay has written its first segment (the run is under way), and 3 s more."""
     deadline = time.monotonic() + timeout
-    metrics = run_dir / "metrics.jsonl"
-    while not (metrics.exists() and metrics.read_text().strip()):
+    while not any((run_dir / "checkpoints" / "replay").glob("seg-*.npz")):
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "no evaluation record in time"
-        time.sleep(0.5)
+        assert time.monotonic() < deadline, "no data in time"
+        time.sleep(0.2)
+    time.sleep(3)
 
 
 def resume(run_dir: Path) -> dict:
@@ -90,7 +91,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     run_dir = tmp_path / how
     proc = start(run_dir)
     try:
-        wait_for_record(run_dir, proc)
+        wait_for_data(run_dir, proc)
         if how == "ctrl-c":
             proc.send_signal(signal.SIGINT)
             out, err = proc.communicate(timeout=300)
@@ -123,7 +124,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     check = replay_of(run_dir)
     assert check["env_steps"] == STEPS and check["consistent"] and check["no_gaps"]
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [300, 600, 900]
+    assert [r["env_steps"] for r in records] == [500, 1000, 1500]
     import torch
 
     for ckpt in sorted((run_dir / "checkpoints").glob("learner-*.pt")):  # UTD held through the stop and resume.
