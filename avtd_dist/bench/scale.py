@@ -113,7 +113,7 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="avtd-dist bench scale", description=__doc__.splitlines()[0])
     p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--steps", type=int, default=700, help="env steps per run")
+    p.add_argument("--steps", type=int, default=400, help="env steps per run")
     p.add_argument("--warmup", type=int, default=300)
     p.add_argument("--utd", type=int, default=20)
     p.add_argument("--batch", type=int, default=256)
