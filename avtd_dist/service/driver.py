@@ -196,8 +196,17 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
     service = None
     try:
         service = Service(config, run_dir)
+        # TensorBoard events in the run directory, as the serial backend writes them.
+        from avtd_dist.plots import TensorBoardSink
+
+        previous = service.log.read()
+        board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None)
+        service.log.sinks.append(board)
         service.start()
-        record = service.run()
+        try:
+            record = service.run()
+        finally:
+            board.close()
         if service.stop_requested:
             print(f"stopped; every learner wrote its checkpoint. Continue with: avtd-dist resume {run_dir}",
                   file=sys.stderr)

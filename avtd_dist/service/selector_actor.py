@@ -25,6 +25,7 @@ from avtd_dist.service.timeline import resolve
 POLL_WAIT_S = 1.0
 DOWN_AFTER_S = 10.0  # A poll unanswered this long: the learner is taken as down.
 REPUSH_S = 1.0  # The scores go to the env worker at least this often (a restarted worker gets them).
+OPS_EVERY_S = 2.0  # Operator metrics (updates, rate-limiter waits, env steps) are refreshed this often.
 
 
 class SelectorActor:
@@ -54,7 +55,7 @@ class SelectorActor:
         try:
             outstanding: dict[Any, tuple[int, float]] = {}
             polling = [False] * len(self.learners)
-            last_push = 0.0
+            last_push = last_ops = 0.0
             while not self.stopping:
                 for j, learner in enumerate(self.learners):
                     if not polling[j]:
@@ -84,6 +85,9 @@ class SelectorActor:
                 if changed or now - last_push > REPUSH_S:
                     self._push()
                     last_push = now
+                if self.telemetry is not None and now - last_ops > OPS_EVERY_S:
+                    self._observe_ops()
+                    last_ops = now
         except Exception:  # noqa: BLE001 - die so Ray restarts the selector (it holds no state of its own).
             traceback.print_exc()
             os._exit(1)
@@ -94,6 +98,25 @@ class SelectorActor:
         self.env_worker.set_scores.remote(tag, vector)  # Fire and forget: the next push repeats it.
         if self.telemetry is not None:
             self.telemetry.set_greedy(None if greedy is None else self.config.agents[greedy])
+
+    def _observe_ops(self) -> None:
+        """Live operator numbers between evaluations; a learner that does not answer is skipped."""
+        t = self.telemetry
+        for j, learner in enumerate(self.learners):
+            try:
+                stats = ray.get(learner.stats.remote(), timeout=1.0)
+            except Exception:  # noqa: BLE001 - down or busy: its numbers stay as they were.
+                continue
+            for i in self.board.groups[j]:
+                agent = self.config.agents[i]
+                t.set_learner_updates(agent, int(stats["updates"]))
+                t.set_rate_limiter_wait("learner", float(stats["wait_s"]), agent=agent)
+        try:
+            status = ray.get(self.env_worker.status.remote(), timeout=1.0)
+        except Exception:  # noqa: BLE001 - a restarting env worker: try again next round.
+            return
+        t.set_env_steps(int(status["env_steps"]))
+        t.set_rate_limiter_wait("env_worker", float(status["wait_s"]))
 
     def status(self) -> dict[str, Any]:
         with self.lock:

@@ -40,6 +40,7 @@ def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make
     # The learners' final checkpoints are in the run directory, and the replay's segments.
     assert sorted(p.name for p in (ray_dir / "checkpoints").glob("learner-*.pt")) == ["learner-0.pt", "learner-1.pt"]
     assert any((ray_dir / "checkpoints" / "replay").glob("seg-*.npz"))
+    assert any(ray_dir.glob("events.out.tfevents.*"))  # TensorBoard, as the serial backend writes it.
 
 
 def test_a_request_the_cluster_cannot_place_fails_fast(ray_local, tmp_path, make_config):

@@ -1,0 +1,72 @@
+"""The service's Prometheus endpoint moves between evaluations: live env steps, updates, rate-limiter waits."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import threading
+import time
+import urllib.request
+
+import pytest
+import ray
+
+from avtd_dist import rundir
+from avtd_dist.config import ServiceConfig
+from avtd_dist.service.driver import Service
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+SAMPLE = re.compile(r'^(avtd_[a-z_]+)(?:\{([^}]*)\})? ([-+0-9.eEnaNIf]+)$')
+
+
+def scrape(port: int) -> dict[tuple[str, frozenset], float]:
+    """name and label set → value, from the text exposition."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    out = {}
+    for line in text.splitlines():
+        m = SAMPLE.match(line)
+        if m:
+            labels = frozenset(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))
+            out[(m.group(1), labels)] = float(m.group(3))
+    return out
+
+
+def key(name: str, **labels: str) -> tuple[str, frozenset]:
+    return name, frozenset(labels.items())
+
+
+def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_config):
+    service_cfg = ServiceConfig(tolerance=0, weight_sync_every=1, learner_checkpoint_every=100, metrics_port=0)
+    config = make_config(backend="ray", steps=800, eval_every=400, service=service_cfg)
+    run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run")))
+    service = Service(config, run)
+    service.start()
+    try:
+        port = ray.get(service.selector.metrics_port.remote())
+        done: list[dict] = []
+        worker = threading.Thread(target=lambda: done.append(service.run()), daemon=True)
+        worker.start()
+        steps_seen, scrapes = set(), []
+        deadline = time.monotonic() + 300
+        while worker.is_alive() and time.monotonic() < deadline:
+            try:
+                sample = scrape(port)
+            except OSError:  # The endpoint closes with the selector when the run ends.
+                time.sleep(0.3)
+                continue
+            scrapes.append(sample)
+            steps_seen.add(sample.get(key("avtd_env_steps_total"), 0.0))
+            time.sleep(0.3)
+        worker.join(timeout=60)
+        assert done and done[0]["env_steps"] == 800
+    finally:
+        service.kill()
+    # Values between the evaluations at 400 and 800 steps: the endpoint is fed live, not per evaluation.
+    assert any(0 < s < 800 and s != 400 for s in steps_seen), sorted(steps_seen)
+    last = scrapes[-1]
+    for agent in config.agents:
+        assert last[key("avtd_learner_updates_total", agent=agent)] > 0
+        assert key("avtd_rate_limiter_wait_seconds_total", component="learner", agent=agent) in last
+    # In lockstep the env worker waits on the step-by-step sync, not the limiter: present, maybe 0.
+    assert last[key("avtd_rate_limiter_wait_seconds_total", component="env_worker", agent="")] >= 0
