@@ -62,9 +62,19 @@ class ScoreBoard:
         return r is not None and not self.down[j] and r.env_steps >= self.newest - self.stale_steps
 
     def tag(self) -> int:
-        """The step every fresh report has reached (the scores are complete for it)."""
-        fresh = [r.env_steps for j, r in enumerate(self.reports) if r is not None and self.fresh(j)]
-        return min(fresh, default=0)
+        """The step every fresh report has reached (the scores are complete for it).
+
+        A live learner that has not reported yet holds the tag at 0: otherwise the first scores of
+        one learner would pass for complete, and a lockstep env worker would act on them while the
+        serial runner waits for every agent's.
+        """
+        steps = []
+        for j, r in enumerate(self.reports):
+            if r is None and not self.down[j]:
+                steps.append(0)
+            elif r is not None and self.fresh(j):
+                steps.append(r.env_steps)
+        return min(steps, default=0)
 
     def vector(self) -> list[float]:
         out = [math.nan] * self.k

@@ -31,6 +31,7 @@ def test_stale_or_missing_reports_are_not_selectable():
     board = ScoreBoard([[0], [1, 2]], stale_steps=100)
     assert board.greedy() is None and all(math.isnan(x) for x in board.vector())
     board.offer(0, {"env_steps": 100, "scores": [5.0]})
+    assert board.tag() == 0  # Learner 1 is live but has not reported: the scores are not complete.
     board.offer(1, {"env_steps": 100, "scores": [3.0, 4.0]})
     assert board.greedy() == 1 and board.tag() == 100
     board.mark_down(1)  # Its learner stopped answering: agents 1 and 2 are out.
