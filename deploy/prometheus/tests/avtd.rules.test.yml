@@ -55,10 +55,12 @@ tests:
         exp_alerts: []
 
   # The greedy agent (ln) has a rising validation TD error; wd0.01's is flat but it is not selected.
+  # ln's error rises until 80 min and then stays at 21, so the value the alert reports at 90 min
+  # does not depend on how the recording rule's evaluation lines up with the samples.
   - interval: 1m
     input_series:
       - series: 'avtd_validation_td_error{job="avtd", instance="run:9464", agent="ln"}'
-        values: '1+0.25x120'
+        values: '1+0.25x80 21x40'
       - series: 'avtd_validation_td_error{job="avtd", instance="run:9464", agent="wd0.01"}'
         values: '5x120'
       - series: 'avtd_greedy_agent{job="avtd", instance="run:9464", agent="ln"}'
@@ -78,7 +80,7 @@ tests:
               instance: run:9464
             exp_annotations:
               summary: "validation TD error of the greedy agent on run:9464 keeps rising"
-              description: "Now 23.5; compare the agents on the 'Validation TD error' panel."
+              description: "Now 21; compare the agents on the 'Validation TD error' panel."
     promql_expr_test:
       - expr: avtd:greedy_validation_td_error
         eval_time: 20m
