@@ -111,11 +111,13 @@ class Service:
         self.env_worker = ray.remote(EnvWorker).options(num_cpus=p.small["env_worker"], max_concurrency=4,
                                                         name=names["env"], **common).remote(
             c, names["replay"], names["learners"])
+        watched = {"replay": names["replay"], "env_worker": names["env"], "selector": f"avtd-selector-{tag}",
+                   "evaluator": f"avtd-eval-{tag}", **{f"learner{j}": n for j, n in enumerate(names["learners"])}}
         self.selector = ray.remote(SelectorActor).options(num_cpus=p.small["selector"], max_concurrency=4,
-                                                          name=f"avtd-selector-{tag}", **common).remote(
-            c, names["learners"], names["env"])
+                                                          name=watched["selector"], **common).remote(
+            c, names["learners"], names["env"], watched)
         self.evaluator = ray.remote(EvaluatorActor).options(num_cpus=p.small["evaluator"],
-                                                            name=f"avtd-eval-{tag}", **common).remote(
+                                                            name=watched["evaluator"], **common).remote(
             c, self.obs_dim, self.act_dim, names["learners"])
         self.handles = [self.replay, *self.learners, self.env_worker, self.selector, self.evaluator]
         # Fail here, not later, if an actor cannot start at all (bad environment on a worker node…).

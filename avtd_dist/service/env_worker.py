@@ -124,10 +124,13 @@ class EnvWorker:
                 core.step()
                 s = core.env_steps
                 if self.lockstep:
+                    # Lockstep's limiter is this wait: every learner done with step s, then its scores.
+                    t = time.perf_counter()
                     self._flush()
                     self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
                     if scores_due(cfg, s, core.train_inserted, core.heldout_inserted):
                         self._apply_scores(wait_for=s)
+                    self.wait_time += time.perf_counter() - t
                 else:
                     if s % sv.weight_sync_every == 0:
                         self._sync(self._live(), weights=True)
@@ -146,7 +149,8 @@ class EnvWorker:
 
     def status(self) -> dict[str, Any]:
         return {"env_steps": self.core.env_steps, "acked": self.core.resend.acked, "finished": self.finished,
-                "wait_s": self.wait_time, "lockstep": self.lockstep, "error": self.error}
+                "wait_s": self.wait_time, "lockstep": self.lockstep, "error": self.error,
+                "weight_versions": list(self.core.bank.versions)}
 
     def stop(self) -> dict[str, Any]:
         """Stops stepping; everything taken so far is in the replay when this returns."""

@@ -3,7 +3,9 @@
 Each learner is long-polled (`report(after=…)` answers when it has measured again), so a new
 report reaches the env worker within milliseconds without busy polling. A learner that does not
 answer is marked down and its agents are not selectable until it reports again (DESIGN.md §4).
-When `service.metrics_port` is set the selector also serves the Prometheus endpoint.
+When `service.metrics_port` is set the selector also serves the Prometheus endpoint: the records
+the driver sends it, and every few seconds the live operator numbers (learner updates, rate-limiter
+waits, env steps, weight-sync lag, and each actor's restart count as Ray's control store keeps it).
 """
 
 from __future__ import annotations
@@ -28,10 +30,30 @@ REPUSH_S = 1.0  # The scores go to the env worker at least this often (a restart
 OPS_EVERY_S = 2.0  # Operator metrics (updates, rate-limiter waits, env steps) are refreshed this often.
 
 
+def restart_counts(names: dict[str, str]) -> dict[str, int] | None:
+    """Ray's restart count of each named actor (component → actor name), from the cluster's control store.
+
+    The count lives in the GCS, so it survives the restart of the selector that reports it.
+    None when the control store cannot be read (the metric then keeps its last value).
+    """
+    try:
+        from ray._private import state  # The GCS actor table; the public state API needs the dashboard.
+
+        table = state.actors()
+    except Exception:  # noqa: BLE001 - best effort: operator metrics never stop the selector.
+        return None
+    by_name = {info.get("Name"): int(info.get("NumRestarts", 0)) for info in table.values()}
+    return {component: by_name[name] for component, name in names.items() if name in by_name}
+
+
 class SelectorActor:
-    def __init__(self, config: dict[str, Any], learners: list[Any], env_worker: Any) -> None:
+    def __init__(self, config: dict[str, Any], learners: list[Any], env_worker: Any,
+                 actor_names: dict[str, str] | None = None) -> None:
+        """`actor_names`: component ("replay", "learner0", …, "env_worker", "selector", "evaluator") → the
+        Ray actor name whose restarts `avtd_actor_restarts_total` counts."""
         self.config = cfg = ExperimentConfig.from_dict(config)
         self.learners, self.env_worker = [resolve(h) for h in learners], resolve(env_worker)
+        self.actor_names = dict(actor_names or {})
         self.board = ScoreBoard(learner_groups(cfg), stale_steps=2 * cfg.avtd.validate_every)
         self.lock = threading.Lock()
         self.telemetry = self._telemetry(cfg)
@@ -101,22 +123,40 @@ class SelectorActor:
 
     def _observe_ops(self) -> None:
         """Live operator numbers between evaluations; a learner that does not answer is skipped."""
-        t = self.telemetry
+        t, agents = self.telemetry, self.config.agents
+        self._observe_restarts()
+        updates: dict[int, int] = {}
         for j, learner in enumerate(self.learners):
             try:
                 stats = ray.get(learner.stats.remote(), timeout=1.0)
             except Exception:  # noqa: BLE001 - down or busy: its numbers stay as they were.
                 continue
+            updates[j] = int(stats["updates"])
             for i in self.board.groups[j]:
-                agent = self.config.agents[i]
-                t.set_learner_updates(agent, int(stats["updates"]))
-                t.set_rate_limiter_wait("learner", float(stats["wait_s"]), agent=agent)
+                t.set_learner_updates(agents[i], updates[j])
+                t.set_rate_limiter_wait("learner", float(stats["wait_s"]), agent=agents[i])
         try:
             status = ray.get(self.env_worker.status.remote(), timeout=1.0)
         except Exception:  # noqa: BLE001 - a restarting env worker: try again next round.
             return
         t.set_env_steps(int(status["env_steps"]))
         t.set_rate_limiter_wait("env_worker", float(status["wait_s"]))
+        for j, version in enumerate(status.get("weight_versions", ())):
+            if j in updates and version >= 0:  # -1: the env worker has no copy of this learner's weights yet.
+                for i in self.board.groups[j]:
+                    t.set_weight_sync_lag(agents[i], max(0, updates[j] - int(version)))
+
+    def _observe_restarts(self) -> None:
+        counts = restart_counts(self.actor_names)
+        if counts is None:
+            return
+        for component, n in counts.items():
+            if component.startswith("learner"):  # learner<j>: one series per agent it hosts.
+                j = int(component.removeprefix("learner"))
+                for i in self.board.groups[j]:
+                    self.telemetry.set_restarts("learner", n, agent=self.config.agents[i])
+            else:
+                self.telemetry.set_restarts(component, n)
 
     def status(self) -> dict[str, Any]:
         with self.lock:

@@ -2,7 +2,8 @@
 
 One run, each actor's worker process killed in turn mid-run: the run still finishes its exact
 step budget, the replay holds every step exactly once, and every learner's update count is
-UTD × (training transitions − warm-up) within the tolerance.
+UTD × (training transitions − warm-up) within the tolerance. Each restart shows on the Prometheus
+endpoint as `avtd_actor_restarts_total{component=…}` (the selector's own too, once it is back).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import threading
 import time
 
 import pytest
+from prom_text import key, scrape
+from ray_head import free_ports
 
 from avtd_dist import rundir
 from avtd_dist.config import AVTDConfig, ServiceConfig
@@ -35,12 +38,29 @@ def wait_for_steps(service: Service, steps: int, timeout: float = 300) -> int:
     raise AssertionError(f"the run did not reach {steps} steps in {timeout}s")
 
 
+def wait_for_restart_metric(port: int, name: str, agents: tuple[str, ...], timeout: float = 60) -> None:
+    """`avtd_actor_restarts_total` counts the restart (a restarted selector serves the same port again)."""
+    component = "learner" if name.startswith("learner") else name
+    wanted = [key("avtd_actor_restarts_total", component=component, agent=a) for a in (agents or ("",))]
+    deadline, last = time.monotonic() + timeout, {}
+    while time.monotonic() < deadline:
+        try:
+            last = scrape(port)
+        except OSError:
+            last = {}
+        if all(last.get(k, 0) >= 1 for k in wanted):
+            return
+        time.sleep(0.5)
+    raise AssertionError(f"restart of {name} not counted: {[(k, last.get(k)) for k in wanted]}")
+
+
 def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, tmp_path, make_config):
+    (port,) = free_ports(1)
     config = make_config(
-        backend="ray", steps=1600, warmup=100, eval_every=400,
+        backend="ray", steps=2000, warmup=100, eval_every=500,
         avtd=AVTDConfig(validate_every=50, heldout_every=2),
         service=ServiceConfig(tolerance=TOLERANCE, weight_sync_every=5, chunk_size=16, learner_checkpoint_every=100,
-                              max_restarts=2))
+                              max_restarts=2, metrics_port=port))
     run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "faults")))
     service = Service(config, run, block_size=256)  # Small blocks: sealing and re-mapping happen in the run.
     service.start()
@@ -59,6 +79,9 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
             while service.pids()[name] == pid:
                 assert time.monotonic() < deadline, f"{name} was not restarted"
                 time.sleep(0.5)
+            # The Prometheus endpoint counts it (learner 0's restart under each agent it hosts).
+            hosted = tuple(config.agents[i] for i in service.groups[0]) if name == "learner0" else ()
+            wait_for_restart_metric(port, name, hosted)
         runner.join(timeout=600)
         assert not runner.is_alive(), "the run did not finish after the kills"
         check = call(lambda: service.replay.check.remote(), "replay")
@@ -76,6 +99,6 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
         assert limiter.within_tolerance(check["train"], stats["updates"]), (stats["updates"], check["train"])
     assert learners[0]["restored"]  # Learner 0 came back from its checkpoint, not from scratch.
     records = rundir.MetricsLog(run).read()
-    assert [r["env_steps"] for r in records] == [400, 800, 1200, 1600]
+    assert [r["env_steps"] for r in records] == [500, 1000, 1500, 2000]
     assert result["record"]["env_steps"] == config.steps
     assert records[-1]["train_transitions"] == check["train"]

@@ -3,38 +3,18 @@
 from __future__ import annotations
 
 import dataclasses
-import re
 import threading
 import time
-import urllib.request
 
 import pytest
 import ray
+from prom_text import key, scrape
 
 from avtd_dist import rundir
 from avtd_dist.config import ServiceConfig
 from avtd_dist.service.driver import Service
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
-
-SAMPLE = re.compile(r'^(avtd_[a-z_]+)(?:\{([^}]*)\})? ([-+0-9.eEnaNIf]+)$')
-
-
-def scrape(port: int) -> dict[tuple[str, frozenset], float]:
-    """name and label set → value, from the text exposition."""
-    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-    out = {}
-    for line in text.splitlines():
-        m = SAMPLE.match(line)
-        if m:
-            labels = frozenset(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))
-            out[(m.group(1), labels)] = float(m.group(3))
-    return out
-
-
-def key(name: str, **labels: str) -> tuple[str, frozenset]:
-    return name, frozenset(labels.items())
-
 
 def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_config):
     service_cfg = ServiceConfig(tolerance=0, weight_sync_every=1, learner_checkpoint_every=100, metrics_port=0)
@@ -68,5 +48,12 @@ def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_
     for agent in config.agents:
         assert last[key("avtd_learner_updates_total", agent=agent)] > 0
         assert key("avtd_rate_limiter_wait_seconds_total", component="learner", agent=agent) in last
-    # In lockstep the env worker waits on the step-by-step sync, not the limiter: present, maybe 0.
-    assert last[key("avtd_rate_limiter_wait_seconds_total", component="env_worker", agent="")] >= 0
+        # The env worker's copy of each actor is at most one sync behind its learner (lockstep syncs every step).
+        assert 0 <= last[key("avtd_weight_sync_lag_updates", agent=agent)] <= 10 * config.utd
+        assert last[key("avtd_actor_restarts_total", component="learner", agent=agent)] == 0
+    for component in ("replay", "env_worker", "selector", "evaluator"):
+        assert last[key("avtd_actor_restarts_total", component=component, agent="")] == 0
+    # In lockstep the env worker's limiter is the step-by-step wait for the learners: counted, and it grows.
+    waits = [s[k] for s in scrapes if (k := key("avtd_rate_limiter_wait_seconds_total", component="env_worker",
+                                                 agent="")) in s]
+    assert waits[-1] > 0 and waits == sorted(waits), waits
