@@ -75,7 +75,10 @@ class SACGroup:
         with torch.no_grad():
             # Init runs on the CPU generator's stream when the device is CPU; on CUDA the
             # generator lives on the device, so draw on a CPU generator seeded from it.
-            cpu_g = g if g.device.type == "cpu" else torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g, device=g.device)))
+            if g.device.type == "cpu":
+                cpu_g = g
+            else:
+                cpu_g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g, device=g.device)))
             self.actor.init_member(m, cpu_g)
             for c in range(NUM_CRITICS):
                 self.critic.init_member(m * NUM_CRITICS + c, cpu_g)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -105,12 +106,21 @@ def cmd_resume(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="avtd-dist resume")
     parser.add_argument("run_dir")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--ray-address", default=None, metavar="ADDR",
+                        help="Ray backend: the cluster to continue on, e.g. after the run's cluster went away; "
+                             "'local' starts a local instance (default: the run's service.address, else "
+                             "RAY_ADDRESS, else local)")
     args = parser.parse_args(list(argv))
     from avtd_dist import rundir
 
     config = rundir.open_existing(args.run_dir)
     if args.no_progress:
         config = dataclasses.replace(config, progress=False)
+    if args.ray_address is not None:
+        if args.ray_address == "local":
+            os.environ.pop("RAY_ADDRESS", None)
+        address = None if args.ray_address == "local" else args.ray_address
+        config = dataclasses.replace(config, service=dataclasses.replace(config.service, address=address))
     validate(config)
     final = run_experiment(config, Path(args.run_dir), resume=True)
     print(json.dumps({"run_dir": args.run_dir, "env_steps": final.get("env_steps"),

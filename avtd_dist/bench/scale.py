@@ -62,7 +62,9 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     (t0, a), (t1, b) = busy[min(start, len(busy) - 2)], busy[-1]
     dt = t1 - t0
     updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b, strict=True))
-    math_frac = [(y["update_s"] - x["update_s"]) / dt for x, y in zip(a, b, strict=True)]
+    # Each learner's fraction on its own clock (`wall_s` is read under the same lock as `update_s`),
+    # so the latency of the stats calls does not enter it.
+    math_frac = [(y["update_s"] - x["update_s"]) / (y["wall_s"] - x["wall_s"]) for x, y in zip(a, b, strict=True)]
     return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
             "math_fraction": float(np.mean(math_frac)), "threads": b[0]["threads"]}
 
@@ -87,7 +89,7 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
         obs, act, transitions, None, block)
     learners: list[Any] = [ray.remote(LearnerActor).options(num_cpus=0.05, max_concurrency=4).remote(
         config.to_dict(), j, [j], obs, act, block, None, replay, 1) for j in range(k)]
-    before = ray.get([h.stats.remote() for h in learners])
+    before = ray.get([h.stats.remote(memory=True) for h in learners])
     rng = np.random.default_rng(0)
     n = 0
     while n < transitions:
@@ -97,7 +99,7 @@ def measure_memory(k: int, transitions: int) -> dict[str, Any]:
                 for i, (o, a) in enumerate(zip(rng.normal(size=(m, obs)), rng.uniform(-1, 1, (m, act)), strict=True))]
         n = ray.get(replay.insert.remote(n, columns(recs, obs, act), {}))
     ray.get([h.sync.remote(transitions, 0, False, 600.0) for h in learners])
-    after = ray.get([h.stats.remote() for h in learners])
+    after = ray.get([h.stats.remote(memory=True) for h in learners])
     for h in [replay, *learners]:
         ray.kill(h)
     copy = transitions * transition_bytes(obs, act)
@@ -118,6 +120,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--utd", type=int, default=20)
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--repeats", type=int, default=3, help="runs of each learner count, interleaved; medians")
     p.add_argument("--skip-throughput", action="store_true", help="only the memory measurement")
     p.add_argument("--memory-k", type=int, default=5, help="learners in the memory measurement (0: skip it)")
     p.add_argument("--memory-transitions", type=int, default=200_000)
@@ -131,11 +134,12 @@ def main(argv: list[str]) -> int:
     try:
         load = os.getloadavg()
         with tempfile.TemporaryDirectory(prefix="avtd-scale-") as tmp:
-            rows = [] if args.skip_throughput else [measure_run(k, args, Path(tmp)) for k in (1, 2)]
+            runs = [] if args.skip_throughput else [measure_run(k, args, Path(tmp) / f"rep{r}")
+                                                    for r in range(args.repeats) for k in (1, 2)]
         print(f"bench scale: {args.env}, UTD {args.utd}, batch {args.batch}, hidden {args.hidden}, "
               f"{os.cpu_count()} CPUs, load average before {load[0]:.1f}")
-        if rows:
-            print_rows(rows)
+        if runs:
+            print_rows(runs)
         if args.memory_k:
             print_memory(measure_memory(args.memory_k, args.memory_transitions))
     finally:
@@ -144,13 +148,21 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def print_rows(rows: list[dict[str, Any]]) -> None:
+def print_rows(runs: list[dict[str, Any]]) -> None:
+    """Every run, then the medians over the repetitions (1 and 2 learners ran alternately)."""
     print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8}")
-    for r in rows:
+    for r in runs:
         print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
               f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s")
-    print(f"scaling 2 vs 1: {rows[1]['updates_per_s'] / rows[0]['updates_per_s']:.2f}x (target 1.8x); "
-          f"update-math fraction {100 * min(r['math_fraction'] for r in rows):.1f}% (target 95%)")
+    med = {k: {f: float(np.median([r[f] for r in runs if r["learners"] == k])) for f in ("updates_per_s",
+                                                                                        "math_fraction")}
+           for k in (1, 2)}
+    n = sum(r["learners"] == 1 for r in runs)
+    print(f"medians over {n} runs each: updates/s {med[1]['updates_per_s']:.1f} (1 learner), "
+          f"{med[2]['updates_per_s']:.1f} (2); update math {100 * med[1]['math_fraction']:.1f}% (1), "
+          f"{100 * med[2]['math_fraction']:.1f}% (2)")
+    print(f"scaling 2 vs 1: {med[2]['updates_per_s'] / med[1]['updates_per_s']:.2f}x (target 1.8x); "
+          f"update-math fraction {100 * min(m['math_fraction'] for m in med.values()):.1f}% (target 95%)")
 
 
 def print_memory(m: dict[str, Any]) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -35,6 +36,8 @@ from avtd_dist.service.selector_actor import SelectorActor
 
 CALL_DEADLINE_S = 600.0  # How long the driver retries an actor that is restarting before it gives up.
 REPLAY_DIR = "replay"
+GCS_LOST_AFTER_S = 20.0  # The cluster counts as gone when its GCS refuses connections this long.
+EXIT_CLUSTER_GONE = 3
 
 
 class ServiceError(RuntimeError):
@@ -189,12 +192,60 @@ class Service:
         self.handles = []
 
 
+class ClusterWatch:
+    """Ends the driver with a clear message when the cluster's GCS goes away.
+
+    Ray's own reaction to a lost GCS is to terminate the driver after 60 s with a log line about
+    gcs_server.out; this watch gets there first. It opens a TCP connection to the GCS every
+    `every_s`; when none has succeeded for `lost_after_s` it prints what failed and the resume
+    command, and exits with EXIT_CLUSTER_GONE. The run directory needs nothing from this process:
+    the replay persisted every chunk before acknowledging it and the learners wrote checkpoints.
+    """
+
+    def __init__(self, gcs_address: str, run_dir: Path, lost_after_s: float = GCS_LOST_AFTER_S,
+                 every_s: float = 2.0) -> None:
+        host, _, port = gcs_address.rpartition(":")
+        self.target, self.run_dir = (host.strip("[]"), int(port)), run_dir
+        self.lost_after_s, self.every_s = lost_after_s, every_s
+        self.stopping = threading.Event()
+        self.thread = threading.Thread(target=self._watch, name="cluster-watch", daemon=True)
+
+    def start(self) -> ClusterWatch:
+        self.thread.start()
+        return self
+
+    def reachable(self) -> bool:
+        try:
+            with socket.create_connection(self.target, timeout=min(2.0, self.every_s)):
+                return True
+        except OSError:
+            return False
+
+    def _watch(self) -> None:
+        last_ok = time.monotonic()
+        while not self.stopping.wait(self.every_s):
+            if self.reachable():
+                last_ok = time.monotonic()
+            elif time.monotonic() - last_ok > self.lost_after_s:
+                host, port = self.target
+                sys.stdout.flush()
+                print(f"avtd-dist: error: the Ray service failed: the cluster went away (its GCS at {host}:{port} "
+                      f"has refused connections for {self.lost_after_s:.0f}s)\n"
+                      f"the run directory is resumable: avtd-dist resume {self.run_dir} "
+                      f"[--ray-address ADDR|local]", file=sys.stderr, flush=True)
+                os._exit(EXIT_CLUSTER_GONE)
+
+    def stop(self) -> None:
+        self.stopping.set()
+
+
 def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[str, Any]:
     """Runs (or resumes: the replay's segments and learner checkpoints are picked up) one experiment on Ray."""
     run_dir = Path(run_dir)
     if not resume and any((run_dir / rundir.CHECKPOINTS).glob("*")):
         raise ServiceError(f"{run_dir} already holds service state; use `avtd-dist resume {run_dir}`")
     started_here = connect(config)
+    watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir).start()
     service = None
     try:
         service = Service(config, run_dir)
@@ -217,6 +268,7 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
         raise SystemExit(f"avtd-dist: error: the Ray service failed: {e}\n"
                          f"the run directory is resumable: avtd-dist resume {run_dir}") from None
     finally:
+        watch.stop()
         if service is not None:
             try:
                 service.kill()

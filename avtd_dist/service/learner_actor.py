@@ -8,6 +8,7 @@ arguments: it loads its checkpoint and refills its replica from the replay.
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -73,6 +74,7 @@ class LearnerActor:
                                 None if checkpoint_dir is None else Path(checkpoint_dir))
         self.replay = resolve(replay)
         self.cond = threading.Condition()
+        self.wake_at = math.inf  # Update count a sync() caller waits for (steps wake waiters anyway).
         self.stopping = False
         self.started = time.perf_counter()
         self.wait_time = 0.0  # Seconds spent waiting for the replay.
@@ -109,7 +111,9 @@ class LearnerActor:
         try:
             idle, units = True, FETCH_EVERY
             while not self.stopping:
-                if idle or units >= FETCH_EVERY or self.core.pending == 0:
+                # Poll the replay when idle (a long poll) and every FETCH_EVERY units otherwise, also
+                # while caught up and running ahead on the tolerance: one RPC per update would cost ~7%.
+                if idle or units >= FETCH_EVERY:
                     try:
                         self._fetch(IDLE_WAIT_S if idle else 0.0)
                     except (RayActorError, GetTimeoutError):
@@ -117,8 +121,13 @@ class LearnerActor:
                         continue
                     units = 0
                 with self.cond:
+                    steps = self.core.steps_done
                     idle = not self.core.step_once()
-                    self.cond.notify_all()
+                    # Waiters want a finished step (its report, its snapshot) or an update count: wake
+                    # them only then. A wake-up per update makes them take the GIL off this loop ~5%.
+                    if idle or self.core.steps_done != steps or self.core.updates >= self.wake_at:
+                        self.wake_at = math.inf
+                        self.cond.notify_all()
                 units += 1
         except Exception:  # noqa: BLE001 - a broken learner must die so Ray restarts it from its checkpoint.
             traceback.print_exc()
@@ -127,8 +136,14 @@ class LearnerActor:
     # ----------------------------------------------------------------- answers
     def sync(self, min_steps: int = 0, min_updates: int = 0, weights: bool = False, wait_s: float = 0.0) -> dict:
         """Progress (and actor weights), once at least min_steps steps and min_updates updates are done."""
+        def ready() -> bool:
+            if self.core.steps_done >= min_steps and self.core.updates >= min_updates:
+                return True
+            self.wake_at = min(self.wake_at, min_updates)  # The loop wakes us at that count (or a step's end).
+            return False
+
         with self.cond:
-            self.cond.wait_for(lambda: self.core.steps_done >= min_steps and self.core.updates >= min_updates,
+            self.cond.wait_for(ready,
                                timeout=wait_s)
             return self.core.sync_info(weights)
 
@@ -159,17 +174,23 @@ class LearnerActor:
                 self.core.save_checkpoint()
             return self.core.sync_info(False)
 
-    def stats(self) -> dict[str, Any]:
-        """Time split and memory, for `bench scale` and the memory measurement."""
-        store_private, store_shared = object_store_memory()
+    def stats(self, memory: bool = False) -> dict[str, Any]:
+        """Progress and time split; with `memory`, the memory figures of the replica measurement too.
+
+        The memory figures read /proc/self/smaps (tens of ms in a process this size), so they are
+        opt-in and taken outside the lock the update loop holds.
+        """
         with self.cond:
-            return {"store_private_bytes": store_private, "store_shared_bytes": store_shared,
-                    "updates": self.core.updates, "steps_done": self.core.steps_done,
-                    "update_s": self.core.update_time, "wait_s": self.wait_time,
-                    "wall_s": time.perf_counter() - self.started, "restored": self.core.restored,
-                    "replica_private_bytes": self.core.train.private_bytes() + self.core.heldout.private_bytes(),
-                    "private_bytes": private_memory(), "shared_bytes": shared_memory(),
-                    "pss_bytes": _smaps(("Pss",)), "threads": torch.get_num_threads()}
+            out = {"updates": self.core.updates, "steps_done": self.core.steps_done,
+                   "update_s": self.core.update_time, "wait_s": self.wait_time,
+                   "wall_s": time.perf_counter() - self.started, "restored": self.core.restored,
+                   "replica_private_bytes": self.core.train.private_bytes() + self.core.heldout.private_bytes(),
+                   "threads": torch.get_num_threads()}
+        if memory:
+            store_private, store_shared = object_store_memory()
+            out.update(store_private_bytes=store_private, store_shared_bytes=store_shared,
+                       private_bytes=private_memory(), shared_bytes=shared_memory(), pss_bytes=_smaps(("Pss",)))
+        return out
 
     def pid(self) -> int:
         return os.getpid()
