@@ -64,9 +64,15 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b, strict=True))
     # Each learner's fraction on its own clock (`wall_s` is read under the same lock as `update_s`),
     # so the latency of the stats calls does not enter it.
-    math_frac = [(y["update_s"] - x["update_s"]) / (y["wall_s"] - x["wall_s"]) for x, y in zip(a, b, strict=True)]
+    walls = [y["wall_s"] - x["wall_s"] for x, y in zip(a, b, strict=True)]
+    math_frac = [(y["update_s"] - x["update_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
+    # The loop thread's CPU time against its wall time: the rest it did not run (descheduled while
+    # the OS ran another process on its core, waiting for the GIL, or blocked in a replay poll), in
+    # an update or between updates.
+    off_cpu = [1.0 - (y["thread_cpu_s"] - x["thread_cpu_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
     return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
-            "math_fraction": float(np.mean(math_frac)), "threads": b[0]["threads"]}
+            "math_fraction": float(np.mean(math_frac)), "off_cpu_fraction": float(np.mean(off_cpu)),
+            "threads": b[0]["threads"]}
 
 
 def measure_memory(k: int, transitions: int) -> dict[str, Any]:
@@ -150,10 +156,11 @@ def main(argv: list[str]) -> int:
 
 def print_rows(runs: list[dict[str, Any]]) -> None:
     """Every run, then the medians over the repetitions (1 and 2 learners ran alternately)."""
-    print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8}")
+    print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8} "
+          f"{'off CPU':>8}")
     for r in runs:
         print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
-              f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s")
+              f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s {100 * r['off_cpu_fraction']:>7.1f}%")
     med = {k: {f: float(np.median([r[f] for r in runs if r["learners"] == k])) for f in ("updates_per_s",
                                                                                         "math_fraction")}
            for k in (1, 2)}

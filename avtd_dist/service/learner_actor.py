@@ -75,6 +75,7 @@ class LearnerActor:
         self.replay = resolve(replay)
         self.cond = threading.Condition()
         self.wake_at = math.inf  # Update count a sync() caller waits for (steps wake waiters anyway).
+        self.thread_cpu = 0.0
         self.stopping = False
         self.started = time.perf_counter()
         self.wait_time = 0.0  # Seconds spent waiting for the replay.
@@ -128,6 +129,7 @@ class LearnerActor:
                     if idle or self.core.steps_done != steps or self.core.updates >= self.wake_at:
                         self.wake_at = math.inf
                         self.cond.notify_all()
+                    self.thread_cpu = time.thread_time()  # This thread's CPU seconds (stats: time off the CPU).
                 units += 1
         except Exception:  # noqa: BLE001 - a broken learner must die so Ray restarts it from its checkpoint.
             traceback.print_exc()
@@ -185,7 +187,7 @@ class LearnerActor:
                    "update_s": self.core.update_time, "wait_s": self.wait_time,
                    "wall_s": time.perf_counter() - self.started, "restored": self.core.restored,
                    "replica_private_bytes": self.core.train.private_bytes() + self.core.heldout.private_bytes(),
-                   "threads": torch.get_num_threads()}
+                   "thread_cpu_s": self.thread_cpu, "threads": torch.get_num_threads()}
         if memory:
             store_private, store_shared = object_store_memory()
             out.update(store_private_bytes=store_private, store_shared_bytes=store_shared,

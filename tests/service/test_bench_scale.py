@@ -20,11 +20,12 @@ def test_bench_scale_runs_both_learner_counts_and_prints_medians(ray_local, caps
             "--hidden", "32", "32", "--repeats", "2", "--memory-k", "2", "--memory-transitions", "4000"]
     assert scale.main(argv) == 0
     out = capsys.readouterr().out
-    rows = re.findall(r"^\s+([12])\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)%\s+([0-9.]+)s$", out, re.M)
+    rows = re.findall(r"^\s+([12])\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)%\s+([0-9.]+)s\s+(-?[0-9.]+)%$", out, re.M)
     assert [r[0] for r in rows] == ["1", "2", "1", "2"], out  # Interleaved repetitions.
-    for learners, total, per, frac, window in rows:
+    for learners, total, per, frac, window, off_cpu in rows:
         assert float(total) > 0 and abs(float(per) * int(learners) - float(total)) < 0.2 * int(learners)
         assert 0 < float(frac) <= 100 and float(window) > 0
+        assert -1 <= float(off_cpu) < 100  # Descheduled time (inside an update or not).
     m = re.search(r"scaling 2 vs 1: ([0-9.]+)x .* update-math fraction ([0-9.]+)%", out)
     assert m and float(m.group(1)) > 0 and 0 < float(m.group(2)) <= 100, out
     assert re.search(r"memory: 2 learners replicating 4000 Hopper transitions", out), out
