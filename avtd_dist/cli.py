@@ -108,8 +108,8 @@ def cmd_resume(argv: Sequence[str]) -> int:
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--ray-address", default=None, metavar="ADDR",
                         help="Ray backend: the cluster to continue on, e.g. after the run's cluster went away; "
-                             "'local' starts a local instance (default: the run's service.address, else "
-                             "RAY_ADDRESS, else local)")
+                             "'local' starts a new local instance (default: the run's service.address, else "
+                             "RAY_ADDRESS, else a new local instance)")
     args = parser.parse_args(list(argv))
     from avtd_dist import rundir
 

@@ -1,9 +1,10 @@
 """`avtd-dist bench scale`: learner throughput with 1 and 2 learner actors, and the replicas' memory.
 
-Part 1 runs the service twice on one local Ray instance, with one learner actor and then two
-(the same agent spec per learner, UTD high, a loose tolerance so the env worker never holds the
-learners back) and measures, over the steady part of each run, the aggregate learner updates/s
-and the fraction of each learner's wall time spent in update math rather than waiting or RPC.
+Part 1 runs the service on one local Ray instance with one learner actor and with two, alternately,
+`--repeats` times each (the same agent spec per learner, UTD high, a loose tolerance so the env
+worker never holds the learners back) and measures, over the steady part of each run, the
+aggregate learner updates/s and the fraction of each learner's wall time spent in update math
+rather than waiting or RPC; the medians over the repetitions are the figures.
 Part 2 fills a replay with synthetic Hopper-sized transitions and lets K learner actors build
 their replicas: each learner's private memory growth against the size of one buffer copy.
 """
@@ -67,8 +68,9 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     walls = [y["wall_s"] - x["wall_s"] for x, y in zip(a, b, strict=True)]
     math_frac = [(y["update_s"] - x["update_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
     # The loop thread's CPU time against its wall time: the rest it did not run (descheduled while
-    # the OS ran another process on its core, waiting for the GIL, or blocked in a replay poll), in
-    # an update or between updates.
+    # the OS ran another process on its core, waiting for the GIL, blocked in a replay poll or at a
+    # sync point of torch's intra-op threads, whose own CPU time is not counted), in an update or
+    # between updates.
     off_cpu = [1.0 - (y["thread_cpu_s"] - x["thread_cpu_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
     return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
             "math_fraction": float(np.mean(math_frac)), "off_cpu_fraction": float(np.mean(off_cpu)),

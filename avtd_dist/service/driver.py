@@ -36,7 +36,7 @@ from avtd_dist.service.selector_actor import SelectorActor
 
 CALL_DEADLINE_S = 600.0  # How long the driver retries an actor that is restarting before it gives up.
 REPLAY_DIR = "replay"
-GCS_LOST_AFTER_S = 20.0  # The cluster counts as gone when its GCS refuses connections this long.
+GCS_LOST_AFTER_S = 45.0  # The cluster counts as gone when its GCS takes no connection this long (Ray: 60 s).
 EXIT_CLUSTER_GONE = 3
 
 
@@ -53,7 +53,8 @@ def connect(config: ExperimentConfig) -> bool:
         ray.init(address=address, logging_level=logging.WARNING)
         return False
     # A local instance on loopback only; ray.init() (Ray's local_mode is deprecated and not used).
-    ray.init(include_dashboard=False, logging_level=logging.WARNING, _node_ip_address="127.0.0.1")
+    # address="local": always a new instance, never one found through /tmp/ray/ray_current_cluster.
+    ray.init(address="local", include_dashboard=False, logging_level=logging.WARNING, _node_ip_address="127.0.0.1")
     return True
 
 
@@ -196,7 +197,8 @@ class ClusterWatch:
     """Ends the driver with a clear message when the cluster's GCS goes away.
 
     Ray's own reaction to a lost GCS is to terminate the driver after 60 s with a log line about
-    gcs_server.out; this watch gets there first. It opens a TCP connection to the GCS every
+    gcs_server.out; this watch gets there first (a GCS that comes back sooner, with Ray's GCS fault
+    tolerance, is survived). It opens a TCP connection to the GCS every
     `every_s`; when none has succeeded for `lost_after_s` it prints what failed and the resume
     command, and exits with EXIT_CLUSTER_GONE. The run directory needs nothing from this process:
     the replay persisted every chunk before acknowledging it and the learners wrote checkpoints.
@@ -230,7 +232,7 @@ class ClusterWatch:
                 host, port = self.target
                 sys.stdout.flush()
                 print(f"avtd-dist: error: the Ray service failed: the cluster went away (its GCS at {host}:{port} "
-                      f"has refused connections for {self.lost_after_s:.0f}s)\n"
+                      f"has not accepted a connection for {self.lost_after_s:.0f}s)\n"
                       f"the run directory is resumable: avtd-dist resume {self.run_dir} "
                       f"[--ray-address ADDR|local]", file=sys.stderr, flush=True)
                 os._exit(EXIT_CLUSTER_GONE)
@@ -245,9 +247,9 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
     if not resume and any((run_dir / rundir.CHECKPOINTS).glob("*")):
         raise ServiceError(f"{run_dir} already holds service state; use `avtd-dist resume {run_dir}`")
     started_here = connect(config)
-    watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir).start()
-    service = None
+    service = watch = None
     try:
+        watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir).start()
         service = Service(config, run_dir)
         # TensorBoard events in the run directory, as the serial backend writes them.
         from avtd_dist.plots import TensorBoardSink
@@ -268,7 +270,8 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
         raise SystemExit(f"avtd-dist: error: the Ray service failed: {e}\n"
                          f"the run directory is resumable: avtd-dist resume {run_dir}") from None
     finally:
-        watch.stop()
+        if watch is not None:
+            watch.stop()
         if service is not None:
             try:
                 service.kill()

@@ -124,7 +124,9 @@ class EnvWorker:
                 core.step()
                 s = core.env_steps
                 if self.lockstep:
-                    # Lockstep's limiter is this wait: every learner done with step s, then its scores.
+                    # Lockstep's limiter is this wait (counted as the env worker's rate-limiter wait, with
+                    # the replay flush and the weight copy it includes): every learner done with step s,
+                    # then its scores.
                     t = time.perf_counter()
                     self._flush()
                     self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)

@@ -63,6 +63,7 @@ def shared_memory() -> int:
 
 FETCH_EVERY = 64  # Units of work between replay polls while there is work.
 IDLE_WAIT_S = 0.5  # Long-poll when idle: the replay answers as soon as a step arrives.
+CAUGHT_UP_FETCH_S = 0.05  # Replay polls while caught up but updating on the tolerance.
 
 
 class LearnerActor:
@@ -110,17 +111,19 @@ class LearnerActor:
 
     def _run(self) -> None:
         try:
-            idle, units = True, FETCH_EVERY
+            idle, units, fetched = True, FETCH_EVERY, 0.0
             while not self.stopping:
-                # Poll the replay when idle (a long poll) and every FETCH_EVERY units otherwise, also
-                # while caught up and running ahead on the tolerance: one RPC per update would cost ~7%.
-                if idle or units >= FETCH_EVERY:
+                # Poll the replay when idle (a long poll), every FETCH_EVERY units while there is work,
+                # and every CAUGHT_UP_FETCH_S while caught up and running ahead on the tolerance (a poll
+                # per update there cost ~7% of the loop; this bounds how late a new step is seen).
+                if idle or units >= FETCH_EVERY or (self.core.pending == 0
+                                                    and time.monotonic() - fetched > CAUGHT_UP_FETCH_S):
                     try:
                         self._fetch(IDLE_WAIT_S if idle else 0.0)
                     except (RayActorError, GetTimeoutError):
                         time.sleep(0.5)  # The replay is restarting: its handle stays valid.
                         continue
-                    units = 0
+                    units, fetched = 0, time.monotonic()
                 with self.cond:
                     steps = self.core.steps_done
                     idle = not self.core.step_once()
@@ -141,7 +144,8 @@ class LearnerActor:
         def ready() -> bool:
             if self.core.steps_done >= min_steps and self.core.updates >= min_updates:
                 return True
-            self.wake_at = min(self.wake_at, min_updates)  # The loop wakes us at that count (or a step's end).
+            if self.core.updates < min_updates:  # The loop wakes us at that count; a step's end wakes us anyway.
+                self.wake_at = min(self.wake_at, min_updates)
             return False
 
         with self.cond:
@@ -172,6 +176,7 @@ class LearnerActor:
         self.stopping = True
         self.thread.join(timeout=60)
         with self.cond:
+            self.cond.notify_all()  # Waiters see the final state now, not at their timeout.
             if self.core.path is not None:
                 self.core.save_checkpoint()
             return self.core.sync_info(False)

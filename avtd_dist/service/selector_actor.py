@@ -28,6 +28,7 @@ POLL_WAIT_S = 1.0
 DOWN_AFTER_S = 10.0  # A poll unanswered this long: the learner is taken as down.
 REPUSH_S = 1.0  # The scores go to the env worker at least this often (a restarted worker gets them).
 OPS_EVERY_S = 2.0  # Operator metrics (updates, rate-limiter waits, env steps) are refreshed this often.
+RESTARTS_EVERY_S = 2.0  # Restart counts (a read of this job's rows of the GCS actor table) this often.
 
 
 def restart_counts(names: dict[str, str]) -> dict[str, int] | None:
@@ -39,7 +40,7 @@ def restart_counts(names: dict[str, str]) -> dict[str, int] | None:
     try:
         from ray._private import state  # The GCS actor table; the public state API needs the dashboard.
 
-        table = state.actors()
+        table = state.actors(job_id=ray.JobID.from_hex(ray.get_runtime_context().get_job_id()))  # This job's.
     except Exception:  # noqa: BLE001 - best effort: operator metrics never stop the selector.
         return None
     by_name = {info.get("Name"): int(info.get("NumRestarts", 0)) for info in table.values()}
@@ -54,6 +55,7 @@ class SelectorActor:
         self.config = cfg = ExperimentConfig.from_dict(config)
         self.learners, self.env_worker = [resolve(h) for h in learners], resolve(env_worker)
         self.actor_names = dict(actor_names or {})
+        self.restarts_read = -RESTARTS_EVERY_S
         self.board = ScoreBoard(learner_groups(cfg), stale_steps=2 * cfg.avtd.validate_every)
         self.lock = threading.Lock()
         self.telemetry = self._telemetry(cfg)
@@ -124,7 +126,13 @@ class SelectorActor:
     def _observe_ops(self) -> None:
         """Live operator numbers between evaluations; a learner that does not answer is skipped."""
         t, agents = self.telemetry, self.config.agents
-        self._observe_restarts()
+        if time.monotonic() - self.restarts_read > RESTARTS_EVERY_S:
+            self._observe_restarts()
+            self.restarts_read = time.monotonic()
+        try:  # The env worker first: a copy's version read before its learner's count never overstates the lag.
+            status = ray.get(self.env_worker.status.remote(), timeout=1.0)
+        except Exception:  # noqa: BLE001 - a restarting env worker: its numbers come next round.
+            status = None
         updates: dict[int, int] = {}
         for j, learner in enumerate(self.learners):
             try:
@@ -135,9 +143,7 @@ class SelectorActor:
             for i in self.board.groups[j]:
                 t.set_learner_updates(agents[i], updates[j])
                 t.set_rate_limiter_wait("learner", float(stats["wait_s"]), agent=agents[i])
-        try:
-            status = ray.get(self.env_worker.status.remote(), timeout=1.0)
-        except Exception:  # noqa: BLE001 - a restarting env worker: try again next round.
+        if status is None:
             return
         t.set_env_steps(int(status["env_steps"]))
         t.set_rate_limiter_wait("env_worker", float(status["wait_s"]))

@@ -38,26 +38,39 @@ def wait_for_steps(service: Service, steps: int, timeout: float = 300) -> int:
     raise AssertionError(f"the run did not reach {steps} steps in {timeout}s")
 
 
-def wait_for_restart_metric(port: int, name: str, agents: tuple[str, ...], timeout: float = 60) -> None:
-    """`avtd_actor_restarts_total` counts the restart (a restarted selector serves the same port again)."""
-    component = "learner" if name.startswith("learner") else name
-    wanted = [key("avtd_actor_restarts_total", component=component, agent=a) for a in (agents or ("",))]
-    deadline, last = time.monotonic() + timeout, {}
-    while time.monotonic() < deadline:
-        try:
-            last = scrape(port)
-        except OSError:
-            last = {}
-        if all(last.get(k, 0) >= 1 for k in wanted):
-            return
-        time.sleep(0.5)
-    raise AssertionError(f"restart of {name} not counted: {[(k, last.get(k)) for k in wanted]}")
+class RestartWatch:
+    """Scrapes the endpoint every 0.3 s while the run lasts; keeps the highest restart count per series.
+
+    A restarted selector serves the same port again; scrapes that fail meanwhile are skipped.
+    """
+
+    def __init__(self, port: int) -> None:
+        self.port, self.seen, self.scrapes = port, {}, 0
+        self.stopping = threading.Event()
+        self.thread = threading.Thread(target=self._watch, daemon=True)
+        self.thread.start()
+
+    def _watch(self) -> None:
+        while not self.stopping.wait(0.3):
+            try:
+                sample = scrape(self.port)
+            except OSError:
+                continue
+            self.scrapes += 1
+            for k, v in sample.items():
+                if k[0] == "avtd_actor_restarts_total":
+                    self.seen[k] = max(v, self.seen.get(k, 0.0))
+
+    def stop(self) -> dict:
+        self.stopping.set()
+        self.thread.join(timeout=10)
+        return self.seen
 
 
 def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, tmp_path, make_config):
     (port,) = free_ports(1)
     config = make_config(
-        backend="ray", steps=2000, warmup=100, eval_every=500,
+        backend="ray", steps=3000, warmup=100, eval_every=750,
         avtd=AVTDConfig(validate_every=50, heldout_every=2),
         service=ServiceConfig(tolerance=TOLERANCE, weight_sync_every=5, chunk_size=16, learner_checkpoint_every=100,
                               max_restarts=2, metrics_port=port))
@@ -66,6 +79,7 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
     service.start()
     result: dict = {}
     runner = threading.Thread(target=lambda: result.update(record=service.run()), daemon=True)
+    watch = RestartWatch(port)
     runner.start()
     killed = []
     try:
@@ -79,16 +93,24 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
             while service.pids()[name] == pid:
                 assert time.monotonic() < deadline, f"{name} was not restarted"
                 time.sleep(0.5)
-            # The Prometheus endpoint counts it (learner 0's restart under each agent it hosts).
-            hosted = tuple(config.agents[i] for i in service.groups[0]) if name == "learner0" else ()
-            wait_for_restart_metric(port, name, hosted)
         runner.join(timeout=600)
         assert not runner.is_alive(), "the run did not finish after the kills"
         check = call(lambda: service.replay.check.remote(), "replay")
         learners = [call(lambda h=h: h.stats.remote(), "learner") for h in service.learners]
     finally:
+        restarts = watch.stop()
         service.kill()
     assert [n for n, _ in killed] == ["learner0", "replay", "selector", "env_worker"]
+    # Every restart showed on the Prometheus endpoint (learner 0's under each agent it hosts); the
+    # learner that was not killed shows none.
+    hosted = [config.agents[i] for i in service.groups[0]]
+    expected = {key("avtd_actor_restarts_total", component="learner", agent=a): 1.0 for a in config.agents}
+    expected.update({key("avtd_actor_restarts_total", component="learner", agent=a): 0.0
+                     for a in config.agents if a not in hosted})
+    expected.update({key("avtd_actor_restarts_total", component=c, agent=""): 1.0
+                     for c in ("replay", "selector", "env_worker")})
+    expected[key("avtd_actor_restarts_total", component="evaluator", agent="")] = 0.0
+    assert {k: restarts.get(k) for k in expected} == expected, (restarts, watch.scrapes)
     # The exact budget, every step once, D and D_heldout exactly the inserted steps of the timeline.
     assert check["env_steps"] == config.steps
     assert check["consistent"] and check["no_gaps"] and check["episodes_ordered"]
@@ -99,6 +121,6 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
         assert limiter.within_tolerance(check["train"], stats["updates"]), (stats["updates"], check["train"])
     assert learners[0]["restored"]  # Learner 0 came back from its checkpoint, not from scratch.
     records = rundir.MetricsLog(run).read()
-    assert [r["env_steps"] for r in records] == [500, 1000, 1500, 2000]
+    assert [r["env_steps"] for r in records] == [750, 1500, 2250, 3000]
     assert result["record"]["env_steps"] == config.steps
     assert records[-1]["train_transitions"] == check["train"]
