@@ -22,6 +22,7 @@ from ray.exceptions import GetTimeoutError, RayActorError
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.rate_limiter import RateLimiter
+from avtd_dist.service.scoreboard import PushOrder
 from avtd_dist.service.timeline import eval_due, resolve, scores_due
 
 RPC_ERRORS = (RayActorError, GetTimeoutError)
@@ -42,6 +43,7 @@ class EnvWorker:
         self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
         self.cond = threading.Condition()
         self.pending_scores: tuple[int, list[float]] | None = None
+        self.score_order = PushOrder()  # The newest push taken (set_scores).
         self.stopping, self.finished = False, False
         self.error: str | None = None
         self.wait_time = 0.0  # Seconds blocked on learners (the rate limiter).
@@ -97,9 +99,16 @@ class EnvWorker:
             self._sync(lagging, min_updates=[need] * len(self.learners), wait_s=1.0)
         self.wait_time += time.perf_counter() - t
 
-    def set_scores(self, tag: int, scores: list[float]) -> None:
-        """The selector's scores (NaN: not to be chosen), tagged with the step they were measured at."""
+    def set_scores(self, tag: int, scores: list[float], order: tuple[int, int] | None = None) -> None:
+        """The selector's scores (NaN: not to be chosen), tagged with the step they were measured at.
+
+        `order` is (selector incarnation, push number). This actor runs calls concurrently, so pushes
+        can arrive out of order; an older one (a partial board from before the last report) must not
+        replace a newer one, or the env worker would act on scores the serial runner never had.
+        """
         with self.cond:
+            if not self.score_order.accept(order):
+                return
             self.pending_scores = (tag, scores)
             self.cond.notify_all()
 
@@ -120,7 +129,10 @@ class EnvWorker:
         try:
             self._sync(self._live(), weights=True, wait_s=0.0)
             while core.env_steps < cfg.steps and not self.stopping:
-                self._apply_scores()
+                # Lockstep takes scores only at the steps the serial runner measures them (waiting for
+                # them below); after a restart, whatever the selector last pushed until then.
+                if not self.lockstep or core.score_tag == 0:
+                    self._apply_scores()
                 core.step()
                 s = core.env_steps
                 if self.lockstep:

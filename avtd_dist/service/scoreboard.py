@@ -89,3 +89,23 @@ class ScoreBoard:
         v = np.asarray(self.vector(), np.float64)
         v = np.where(np.isfinite(v), v, np.nan)
         return None if np.isnan(v).all() else int(np.nanargmin(v))
+
+
+class PushOrder:
+    """Drops score pushes that arrive after a newer one (Ray runs a threaded actor's calls concurrently).
+
+    Each push carries (selector incarnation, push number); incarnations are the selector's start
+    time in ns, so a restarted selector's pushes rank after the old one's. Unnumbered pushes pass.
+    """
+
+    def __init__(self) -> None:
+        self.last: tuple[int, int] | None = None
+
+    def accept(self, order: tuple[int, int] | list[int] | None) -> bool:
+        if order is None:
+            return True
+        key = (int(order[0]), int(order[1]))
+        if self.last is not None and key <= self.last:
+            return False
+        self.last = key
+        return True

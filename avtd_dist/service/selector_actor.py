@@ -56,6 +56,8 @@ class SelectorActor:
         self.learners, self.env_worker = [resolve(h) for h in learners], resolve(env_worker)
         self.actor_names = dict(actor_names or {})
         self.restarts_read = -RESTARTS_EVERY_S
+        # Pushes are ordered by (start time, count): a restarted selector's come after the old one's.
+        self.incarnation, self.pushes = time.time_ns(), 0
         self.board = ScoreBoard(learner_groups(cfg), stale_steps=2 * cfg.avtd.validate_every)
         self.lock = threading.Lock()
         self.telemetry = self._telemetry(cfg)
@@ -119,7 +121,8 @@ class SelectorActor:
     def _push(self) -> None:
         with self.lock:
             tag, vector, greedy = self.board.tag(), self.board.vector(), self.board.greedy()
-        self.env_worker.set_scores.remote(tag, vector)  # Fire and forget: the next push repeats it.
+        self.pushes += 1  # Fire and forget (the next push repeats it); numbered, as calls may overtake.
+        self.env_worker.set_scores.remote(tag, vector, (self.incarnation, self.pushes))
         if self.telemetry is not None:
             self.telemetry.set_greedy(None if greedy is None else self.config.agents[greedy])
 

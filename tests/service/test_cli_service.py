@@ -18,7 +18,7 @@ from avtd_dist.service.replay_store import ReplayStore
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 CLI = str(Path(sys.executable).parent / "avtd-dist")
-STEPS = 1500
+STEPS = 2000
 ARGS = ["--backend", "ray", "--env", "Pendulum-v1", "--agents", "ln", "wd0.01", "--steps", str(STEPS),
         "--warmup", "100", "--utd", "1", "--eval-every", "500", "--eval-episodes", "1", "--mc-trajectories", "1",
         "--sac.hidden-dims", "32", "32", "--sac.batch-size", "32", "--avtd.validate-every", "50",
@@ -63,13 +63,14 @@ def start(run_dir: Path) -> subprocess.Popen:
 
 
 def wait_for_data(run_dir: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
-    """Until the replay has written its first segment (the run is under way), and 3 s more."""
+    """Until the replay has written its first segment (the run is under way), and 0.5 s more (a whole run of
+    these tiny agents can take only seconds)."""
     deadline = time.monotonic() + timeout
     while not any((run_dir / "checkpoints" / "replay").glob("seg-*.npz")):
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline, "no data in time"
         time.sleep(0.2)
-    time.sleep(3)
+    time.sleep(0.5)
 
 
 def resume(run_dir: Path) -> dict:
@@ -124,7 +125,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     check = replay_of(run_dir)
     assert check["env_steps"] == STEPS and check["consistent"] and check["no_gaps"]
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["env_steps"] for r in records] == [500, 1000, 1500]
+    assert [r["env_steps"] for r in records] == [500, 1000, 1500, 2000]
     import torch
 
     for ckpt in sorted((run_dir / "checkpoints").glob("learner-*.pt")):  # UTD held through the stop and resume.

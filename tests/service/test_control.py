@@ -9,7 +9,7 @@ import pytest
 from avtd_dist.config import ConfigError, ServiceConfig
 from avtd_dist.service.placement import SMALL_CPUS, plan
 from avtd_dist.service.rate_limiter import RateLimiter
-from avtd_dist.service.scoreboard import ScoreBoard
+from avtd_dist.service.scoreboard import PushOrder, ScoreBoard
 
 
 @pytest.mark.parametrize("inserted,updates,tol,learner_may,env_waits", [
@@ -43,6 +43,16 @@ def test_stale_or_missing_reports_are_not_selectable():
     assert board.greedy() == 0  # Learner 1's report is 200 steps older than the newest: stale.
     board.offer(1, {"env_steps": 250, "scores": [3.0, 4.0]})
     assert board.greedy() == 1 and board.tag() == 250
+
+
+def test_score_pushes_that_arrive_late_are_dropped():
+    order = PushOrder()
+    assert order.accept((100, 1)) and order.accept((100, 3))
+    assert not order.accept((100, 2))  # Overtaken by push 3: its board is older.
+    assert not order.accept((100, 3))  # A duplicate.
+    assert order.accept([250, 1])  # A restarted selector (later start time) counts from 1 again.
+    assert not order.accept((100, 4))  # The dead selector's last calls, delivered late.
+    assert order.accept(None) and order.accept((250, 2))  # Unnumbered pushes pass and change nothing.
 
 
 def test_fractional_plan_on_a_two_core_laptop_and_impossible_requests(make_config):
