@@ -16,7 +16,9 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
 def test_bench_scale_runs_both_learner_counts_and_prints_medians(ray_local, capsys):
-    argv = ["--env", "Pendulum-v1", "--steps", "500", "--warmup", "100", "--utd", "4", "--batch", "32",
+    # 4,000 updates per run: the window after the 2 s start-up skip holds several stats samples even on
+    # a faster machine (with too few the bench refuses to measure).
+    argv = ["--env", "Pendulum-v1", "--steps", "600", "--warmup", "100", "--utd", "8", "--batch", "32",
             "--hidden", "32", "32", "--repeats", "2", "--memory-k", "2", "--memory-transitions", "4000"]
     assert scale.main(argv) == 0
     out = capsys.readouterr().out
