@@ -117,9 +117,10 @@ def cmd_resume(argv: Sequence[str]) -> int:
     if args.no_progress:
         config = dataclasses.replace(config, progress=False)
     if args.ray_address is not None:
-        if args.ray_address == "local":
+        address = args.ray_address
+        if address == "local":  # Neither the run's address nor RAY_ADDRESS: connect() starts a new instance.
             os.environ.pop("RAY_ADDRESS", None)
-        address = None if args.ray_address == "local" else args.ray_address
+            address = None
         config = dataclasses.replace(config, service=dataclasses.replace(config.service, address=address))
     validate(config)
     final = run_experiment(config, Path(args.run_dir), resume=True)

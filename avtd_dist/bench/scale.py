@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from avtd_dist.bench.common import check_positive
+
 STEADY_SKIP_S = 2.0  # Seconds after the first update that the window leaves out (start-up).
 
 
@@ -133,6 +135,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--memory-k", type=int, default=5, help="learners in the memory measurement (0: skip it)")
     p.add_argument("--memory-transitions", type=int, default=200_000)
     args = p.parse_args(argv)
+    check_positive(args, "steps", "utd", "batch", "hidden", "repeats", "memory_transitions")
     import ray
 
     from avtd_dist.config import ExperimentConfig

@@ -149,8 +149,7 @@ class LearnerActor:
             return False
 
         with self.cond:
-            self.cond.wait_for(ready,
-                               timeout=wait_s)
+            self.cond.wait_for(ready, timeout=wait_s)
             return self.core.sync_info(weights)
 
     def report(self, after: int = -1, wait_s: float = 0.0) -> dict[str, Any] | None:

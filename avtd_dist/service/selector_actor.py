@@ -27,8 +27,7 @@ from avtd_dist.service.timeline import resolve
 POLL_WAIT_S = 1.0
 DOWN_AFTER_S = 10.0  # A poll unanswered this long: the learner is taken as down.
 REPUSH_S = 1.0  # The scores go to the env worker at least this often (a restarted worker gets them).
-OPS_EVERY_S = 2.0  # Operator metrics (updates, rate-limiter waits, env steps) are refreshed this often.
-RESTARTS_EVERY_S = 2.0  # Restart counts (a read of this job's rows of the GCS actor table) this often.
+OPS_EVERY_S = 2.0  # Operator metrics (updates, waits, env steps, lag, restarts) are refreshed this often.
 
 
 def restart_counts(names: dict[str, str]) -> dict[str, int] | None:
@@ -55,7 +54,6 @@ class SelectorActor:
         self.config = cfg = ExperimentConfig.from_dict(config)
         self.learners, self.env_worker = [resolve(h) for h in learners], resolve(env_worker)
         self.actor_names = dict(actor_names or {})
-        self.restarts_read = -RESTARTS_EVERY_S
         # Pushes are ordered by (start time, count): a restarted selector's come after the old one's.
         self.incarnation, self.pushes = time.time_ns(), 0
         self.board = ScoreBoard(learner_groups(cfg), stale_steps=2 * cfg.avtd.validate_every)
@@ -129,9 +127,7 @@ class SelectorActor:
     def _observe_ops(self) -> None:
         """Live operator numbers between evaluations; a learner that does not answer is skipped."""
         t, agents = self.telemetry, self.config.agents
-        if time.monotonic() - self.restarts_read > RESTARTS_EVERY_S:
-            self._observe_restarts()
-            self.restarts_read = time.monotonic()
+        self._observe_restarts()  # This job's rows of the GCS actor table.
         try:  # The env worker first: a copy's version read before its learner's count never overstates the lag.
             status = ray.get(self.env_worker.status.remote(), timeout=1.0)
         except Exception:  # noqa: BLE001 - a restarting env worker: its numbers come next round.
