@@ -19,7 +19,7 @@ import torch
 from avtd_dist import losses
 from avtd_dist.config import SACConfig
 from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
-from avtd_dist.optim import EnsembleAdam
+from avtd_dist.optim import EnsembleAdam, flatten_
 from avtd_dist.specs import RegularizerSpec
 from avtd_dist.types import Batch
 
@@ -64,6 +64,8 @@ class SACGroup:
                                        weight_decay={names.index(n): wd for n, wd in decay.items()})
         self.actor_opt = EnsembleAdam(self.actor_params, self.k, config.actor_lr)
         self.alpha_opt = EnsembleAdam([self.log_alpha], self.k, config.temperature_lr)
+        # The target critic in the online critic's flat layout: the Polyak step is one pass.
+        self.target_flat = flatten_(self.target_params)
         self.critic_updates = 0
         self.actor_updates = 0
         self.resets = [0] * self.k
@@ -108,9 +110,10 @@ class SACGroup:
         return x.repeat_interleave(NUM_CRITICS, dim=0) if self.k > 1 else x.expand(NUM_CRITICS, -1, -1)
 
     def _q(self, critic: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor,
-           generators: Sequence[torch.Generator] | None) -> torch.Tensor:
+           generators: Sequence[torch.Generator] | None, weight_grads: bool = True) -> torch.Tensor:
         """Q of every critic, [K, 2, B]."""
-        return critic(self._pairs(obs), self._pairs(act), generators).view(self.k, NUM_CRITICS, -1)
+        q = critic(self._pairs(obs), self._pairs(act), generators, weight_grads)
+        return q.view(self.k, NUM_CRITICS, -1)
 
     def _target(self, batch: Batch, dropout: Sequence[torch.Generator] | None,
                 noise: Sequence[torch.Generator]) -> torch.Tensor:
@@ -144,10 +147,8 @@ class SACGroup:
         target = self._target(batch, dropout, self.generators)
         q = self._q(self.critic, batch.obs, batch.action, dropout)
         loss, info = losses.critic_loss(q, target)
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        losses.polyak_update(self.target_params, self.critic_params, self.config.tau)
+        self.critic_opt.step(torch.autograd.grad(loss, self.critic_params))
+        losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
         if self.critic.sn_mode != "none":
             self.target_critic.sn_u.copy_(self.critic.sn_u)
             self.target_critic.sn_v.copy_(self.critic.sn_v)
@@ -160,16 +161,13 @@ class SACGroup:
         mean, log_std = self.actor(obs)
         act, logp = losses.tanh_gaussian_sample(mean, log_std, self._noise(tuple(mean.shape[1:]), self.generators))
         # DroQ keeps dropout on in the critic pass of the actor loss too.
-        q = self._q(self.critic, obs, act, dropout)
+        q = self._q(self.critic, obs, act, dropout, weight_grads=False)
         alpha = self.log_alpha.detach().exp().unsqueeze(-1)
         loss, info = losses.actor_loss(q, logp, alpha)
-        grads = torch.autograd.grad(loss, self.actor_params)  # No critic weight gradients needed.
-        for p, g in zip(self.actor_params, grads):
-            p.grad = g
-        self.actor_opt.step()
+        # No critic weight gradients needed.
+        self.actor_opt.step(torch.autograd.grad(loss, self.actor_params))
         t_loss, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
-        self.log_alpha.grad = torch.autograd.grad(t_loss, self.log_alpha)[0]
-        self.alpha_opt.step()
+        self.alpha_opt.step(torch.autograd.grad(t_loss, self.log_alpha))
         self.actor_updates += 1
         info.update(t_info)
         return info

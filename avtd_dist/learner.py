@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from avtd_dist.agent import SACGroup
+from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.specs import parse_agent_spec
@@ -39,6 +40,7 @@ class Learner:
     """
 
     def __init__(self, config: ExperimentConfig, indices: Sequence[int], obs_dim: int, act_dim: int) -> None:
+        keep_freed_memory()
         self.config, self.indices = config, list(indices)
         self.names = [config.agents[i] for i in self.indices]
         specs = [parse_agent_spec(n) for n in self.names]

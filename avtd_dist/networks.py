@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from avtd_dist.critic_kernel import CriticStack, Plan, Run
 from avtd_dist.specs import RegularizerSpec
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
@@ -129,7 +130,7 @@ class EnsembleCritic(nn.Module):
         sn_out = dims[-1]
         self.register_buffer("sn_u", torch.zeros(m, sn_in))
         self.register_buffer("sn_v", torch.zeros(m, sn_out))
-        self._segments_cache = self._segments()
+        self.plan = self._plan()
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -158,54 +159,79 @@ class EnsembleCritic(nn.Module):
         w = self.hidden[self.sn_layer].weight  # type: ignore[index]
         return torch.einsum("mi,mio,mo->m", self.sn_u, w, self.sn_v)
 
-    def _segments(self) -> list[tuple[int, int, bool, bool, bool]]:
-        """Maximal runs of consecutive members that share (LN, dropout on, FN): (start, stop, ln, do, fn).
+    def _plan(self) -> Plan:
+        """Maximal runs of consecutive members that share (LN, dropout on, FN).
 
         A fused group applies each regularizer to the runs that use it, on contiguous slices,
         instead of computing it for every member and selecting with torch.where: the slices cost
         no copy, and members without LN or dropout pay nothing for them.
         """
-        runs: list[tuple[int, int, bool, bool, bool]] = []
+        runs: list[Run] = []
         for m, s in enumerate(self.specs):
             kind = (s.layer_norm, s.dropout > 0, s.feature_norm)
-            if runs and runs[-1][2:] == kind:
-                runs[-1] = (runs[-1][0], m + 1, *kind)
+            if runs and (runs[-1].layer_norm, runs[-1].dropout, runs[-1].feature_norm) == kind:
+                runs[-1] = Run(runs[-1].start, m + 1, *kind)
             else:
-                runs.append((m, m + 1, *kind))
-        return runs
+                runs.append(Run(m, m + 1, *kind))
+        return Plan(tuple(runs), len(self.hidden), self.ln_mode != "none", self.members)
 
-    def _masks(self, shape: tuple[int, ...], start: int, stop: int,
-               generators: Sequence[torch.Generator]) -> torch.Tensor:
-        """Inverted-dropout masks (0 or 1/keep) for members [start, stop), [stop − start, B, H].
+    def draw_masks(self, batch: int, generators: Sequence[torch.Generator] | None,
+                   ) -> list[list[torch.Tensor | None]]:
+        """Inverted-dropout masks (0 or 1/keep) per hidden layer and run: [stop − start, B, H_i] or None.
 
-        Each agent draws its own masks from its own generator, so a fused group draws exactly the
-        masks that separate agents would (torch's F.dropout uses the global RNG). Agents without
-        dropout draw nothing, so their streams match an agent run alone. A unit is kept when a
-        uniform 31-bit integer falls below keep·2³¹ (P(keep) exact to 5e-10): integer draws cost
-        a fraction of torch.bernoulli's per-element float sampling on the CPU.
+        Each agent draws its own masks from its own generator, layer by layer, so a fused group
+        draws exactly the masks that separate agents would (torch's F.dropout uses the global RNG).
+        Agents without dropout draw nothing, so their streams match an agent run alone.
+        A unit is kept when a uniform 16-bit integer falls below round(keep·2¹⁶): four per 64-bit
+        draw, a fraction of the cost of a float draw per unit on the CPU. The mask scales kept
+        units by 2¹⁶/round(keep·2¹⁶), the inverse of that keep probability, so its mean is
+        exactly 1; the probability is the spec's to within 2⁻¹⁷ (8·10⁻⁶).
         """
+        layers = len(self.hidden)
+        if generators is None or self.do_mode == "none":
+            return [[None] * len(self.plan.runs) for _ in range(layers)]
         per = self.members_per_spec
-        masks = []
-        for first in range(start, stop, per):
-            keep = 1.0 - self.specs[first].dropout
-            bits = torch.empty((per, *shape), dtype=torch.int32, device=self.keep_prob.device)
-            bits.random_(generator=generators[first // per])  # Uniform on [0, 2³¹).
-            masks.append((bits < round(keep * 2.0**31)).to(torch.float32).mul_(1.0 / keep))
-        return masks[0] if len(masks) == 1 else torch.cat(masks)
+        out: list[list[torch.Tensor | None]] = []
+        for layer in self.hidden:
+            width = layer.weight.shape[-1]
+            row: list[torch.Tensor | None] = []
+            for run in self.plan.runs:
+                if not run.dropout:
+                    row.append(None)
+                    continue
+                masks = []
+                for first in range(run.start, run.stop, per):
+                    kept = round((1.0 - self.specs[first].dropout) * 65536)
+                    n = per * batch * width
+                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
+                    words.random_(-(2**63), None, generator=generators[first // per])  # All 64 bits.
+                    bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
+                    masks.append((bits < kept - 32768).to(torch.float32).mul_(65536 / kept))
+                row.append(masks[0] if len(masks) == 1 else torch.cat(masks))
+            out.append(row)
+        return out
+
+    def _weights(self) -> list[torch.Tensor]:
+        """The hidden weight matrices as used: the SN layer's divided by σ for SN members."""
+        weights = [layer.weight for layer in self.hidden]
+        if self.sn_layer is not None and self.sn_mode != "none":
+            sigma = self.sigma()
+            if self.sn_mode == "some":
+                sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
+            weights[self.sn_layer] = weights[self.sn_layer] / sigma.view(-1, 1, 1)
+        return weights
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
-        """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied."""
+        """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied.
+
+        Written layer by layer for autograd: the reference that `CriticStack` is held to.
+        """
         x = torch.cat([obs, act], dim=-1)
-        runs = self._segments_cache
-        sizes = [stop - start for start, stop, *_ in runs]
-        for i, layer in enumerate(self.hidden):
-            weight = None
-            if i == self.sn_layer and self.sn_mode != "none":
-                sigma = self.sigma()
-                if self.sn_mode == "some":
-                    sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
-                weight = layer.weight / sigma.view(-1, 1, 1)
+        masks = self.draw_masks(x.shape[1], dropout)
+        runs = self.plan.runs
+        sizes = [r.stop - r.start for r in runs]
+        for i, (layer, weight) in enumerate(zip(self.hidden, self._weights())):
             h = layer(x, weight)
             # split (not slicing) so that autograd joins the runs' gradients with one cat.
             hs = h.split(sizes) if len(runs) > 1 else (h,)
@@ -213,11 +239,11 @@ class EnsembleCritic(nn.Module):
                 scales = self.ln_scale[i].split(sizes) if len(runs) > 1 else (self.ln_scale[i],)
                 biases = self.ln_bias[i].split(sizes) if len(runs) > 1 else (self.ln_bias[i],)
             parts = []
-            for r, (start, stop, ln, do, _) in enumerate(runs):
+            for r, run in enumerate(runs):
                 part = hs[r]
-                if do and dropout is not None:
-                    part = part * self._masks(tuple(part.shape[1:]), start, stop, dropout)
-                if ln:
+                if masks[i][r] is not None:
+                    part = part * masks[i][r]
+                if run.layer_norm:
                     part = torch.addcmul(biases[r], F.layer_norm(part, part.shape[-1:]), scales[r])
                 parts.append(F.relu(part))
             x = parts[0] if len(parts) == 1 else torch.cat(parts)
@@ -229,17 +255,32 @@ class EnsembleCritic(nn.Module):
             if self.fn_mode == "all":
                 x = fn(x)
             else:
-                x = torch.cat([fn(part) if run[4] else part for run, part in zip(runs, x.split(sizes))])
+                x = torch.cat([fn(part) if run.feature_norm else part for run, part in zip(runs, x.split(sizes))])
         return x
 
+    def reference_forward(self, obs: torch.Tensor, act: torch.Tensor,
+                          dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+        """`forward` computed layer by layer under autograd (for tests and as documentation)."""
+        return self.out(self.features(obs, act, dropout)).squeeze(-1)
+
     def forward(self, obs: torch.Tensor, act: torch.Tensor,
-                dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
+                dropout: Sequence[torch.Generator] | None = None, weight_grads: bool = True) -> torch.Tensor:
         """obs [M, B, d] and act [M, B, a] → Q [M, B].
 
         Args:
             dropout: one generator per agent to draw dropout masks with; None turns dropout off.
+            weight_grads: False detaches the critic's parameters, so a backward pass computes the
+                gradient with respect to the inputs only (the actor step's d Q / d a).
         """
-        return self.out(self.features(obs, act, dropout)).squeeze(-1)
+        x = torch.cat([obs, act], dim=-1)
+        masks = self.draw_masks(x.shape[1], dropout)
+        params: list[torch.Tensor] = []
+        for layer, weight in zip(self.hidden, self._weights()):
+            params += [weight, layer.bias]
+        params += [*self.ln_scale, *self.ln_bias, self.out.weight, self.out.bias]
+        if not weight_grads:
+            params = [p.detach() for p in params]
+        return CriticStack.apply(self.plan, masks, x, *params).squeeze(-1)
 
     def decay_mask(self) -> dict[str, torch.Tensor]:
         """Per-member weight-decay coefficients for each decayed parameter ([M, 1, 1]).

@@ -4,6 +4,11 @@ torch's Adam keeps one step count per tensor, so resetting one member of a stack
 leave its bias correction wrong. Here every parameter's leading dimension is the member index;
 `reset_member(m)` zeroes that member's moments and step. With equal steps the arithmetic is
 torch.optim.AdamW's, term for term (decay first, then the Adam update).
+
+The parameters are re-pointed into one flat buffer (`flatten_`), and the moments and gradients
+live in flat buffers of the same layout, so a step is a handful of elementwise passes over one
+tensor rather than that many passes per parameter (Apex's and DeepSpeed's flat-buffer Adam):
+at SAC's sizes the per-tensor kernel calls, not the arithmetic, are what an optimizer step costs.
 """
 
 from __future__ import annotations
@@ -13,12 +18,42 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+# torch's fused Adam kernel (CPU since torch 2.4, CUDA before); the explicit formula otherwise.
+FUSED = hasattr(torch, "_fused_adam_")
+
+
+def flatten_(params: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Moves the parameters' values into one new contiguous buffer and makes each a view of it.
+
+    The Parameter objects stay the same (modules, state dicts and optimizers keep working); only
+    their storage changes. Returns the buffer, whose in-place updates update every parameter.
+    """
+    if not params:
+        return torch.empty(0)
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.data = flat[offset : offset + n].view_as(p)
+        offset += n
+    return flat
+
+
+def views(flat: torch.Tensor, like: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """`flat` cut into views shaped as `like` (the layout `flatten_` gave them)."""
+    out, offset = [], 0
+    for p in like:
+        out.append(flat[offset : offset + p.numel()].view_as(p))
+        offset += p.numel()
+    return out
+
 
 class EnsembleAdam:
     """Adam with decoupled weight decay (AdamW) for parameters stacked along dimension 0.
 
     Args:
-        params: the parameters; each has the members along its first dimension.
+        params: the parameters; each has the members along its first dimension. They are
+            re-pointed into one flat buffer (`self.flat`).
         members: how many members the leading dimension holds.
         lr, betas, eps: as torch.optim.Adam.
         weight_decay: per-parameter per-member coefficients (broadcastable to the parameter), by
@@ -33,8 +68,13 @@ class EnsembleAdam:
             if p.shape[0] != members:
                 raise ValueError(f"parameter of shape {tuple(p.shape)} lacks {members} leading members")
         self.members, self.lr, self.betas, self.eps = members, lr, betas, eps
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.flat = flatten_(self.params)
+        self._exp_avg = torch.zeros_like(self.flat)
+        self._exp_avg_sq = torch.zeros_like(self.flat)
+        self._grad = torch.empty_like(self.flat)
+        self._step = torch.zeros((), dtype=torch.float32, device=self.flat.device)  # The fused kernel's count.
+        self.exp_avg = views(self._exp_avg, self.params)
+        self.exp_avg_sq = views(self._exp_avg_sq, self.params)
         self.steps = torch.zeros(members, dtype=torch.float64)
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
@@ -44,27 +84,41 @@ class EnsembleAdam:
             p.grad = None
 
     @torch.no_grad()
-    def step(self) -> None:
-        params = [p for p in self.params if p.grad is not None]
-        if len(params) != len(self.params):
-            raise RuntimeError("EnsembleAdam.step: every parameter needs a gradient")
-        grads = [p.grad for p in self.params]
+    def step(self, grads: Sequence[torch.Tensor] | None = None) -> None:
+        """One step with `grads` (one per parameter, in order), or with the parameters' `.grad`."""
+        if grads is None:
+            if any(p.grad is None for p in self.params):
+                raise RuntimeError("EnsembleAdam.step: every parameter needs a gradient")
+            grads = [p.grad for p in self.params]  # type: ignore[misc]
+        elif len(grads) != len(self.params):
+            raise ValueError(f"EnsembleAdam.step: {len(grads)} gradients for {len(self.params)} parameters")
+        g = self._grad
+        if len(grads) == 1:
+            g.copy_(grads[0].reshape(-1))
+        else:
+            torch.cat([x.reshape(-1) for x in grads], out=g)
         b1, b2 = self.betas
         self.steps += 1
         for i, mult in self.decay.items():
             self.params[i].mul_(mult)
-        torch._foreach_lerp_(self.exp_avg, grads, 1 - b1)
-        torch._foreach_mul_(self.exp_avg_sq, b2)
-        torch._foreach_addcmul_(self.exp_avg_sq, grads, grads, 1 - b2)
         first = self.steps[0]
         if bool((self.steps == first).all()):
+            if FUSED:
+                # Moments and the bias-corrected step in one pass; the decay was applied above.
+                self._step.fill_(float(first))
+                torch._fused_adam_([self.flat], [g], [self._exp_avg], [self._exp_avg_sq], [], [self._step],
+                                   lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps,
+                                   amsgrad=False, maximize=False)
+                return
+            self._exp_avg.lerp_(g, 1 - b1)
+            self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
             t = float(first)
             bc1, bc2 = 1 - b1**t, 1 - b2**t
-            denom = torch._foreach_sqrt(self.exp_avg_sq)
-            torch._foreach_div_(denom, math.sqrt(bc2))
-            torch._foreach_add_(denom, self.eps)
-            torch._foreach_addcdiv_(self.params, self.exp_avg, denom, -self.lr / bc1)
+            denom = self._exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
+            self.flat.addcdiv_(self._exp_avg, denom, value=-self.lr / bc1)
             return
+        self._exp_avg.lerp_(g, 1 - b1)
+        self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
         # Members at different steps (after a per-member reset): bias corrections per member.
         bc1 = 1 - b1**self.steps
         bc2 = 1 - b2**self.steps

@@ -35,6 +35,9 @@ def main(argv: list[str]) -> int:
     if case not in CASES:
         raise ConfigError("bench", f"unknown case {case!r}; allowed: {', '.join(CASES)}")
     module_name = CASES[case][0]
+    from avtd_dist.allocator import keep_freed_memory
+
+    keep_freed_memory()  # As a learner process has it; the same for both sides of every comparison.
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:

@@ -1,0 +1,180 @@
+"""The critic ensemble's forward pass with a hand-written backward, as one autograd node.
+
+Autograd over the critic's layer-by-layer code records a node per operation and, where members of
+a fused group use different regularizers, splits every activation into runs and joins them again
+with a copy. Here a layer computes x·W + b for all members with one batched matmul and then works
+in place on contiguous member slices: the dropout mask, LayerNorm and its per-member affine, ReLU;
+the backward pass is written out in the same slices. The arithmetic is the layer-by-layer code's
+(`EnsembleCritic.features` is the reference the tests hold it to).
+
+LayerNorm's backward uses torch's fused kernel on the saved normalized activation n̂ with mean 0
+and inverse deviation 1, which gives d/dn̂, then scales by the saved 1/σ: the same gradient as on
+the pre-normalization input, without keeping that input.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+LN_EPS = 1e-5  # torch.nn.functional.layer_norm's default, as in the reference.
+FN_EPS = 1e-6  # The feature-norm floor of EnsembleCritic.
+
+
+@dataclass(frozen=True)
+class Run:
+    """Members [start, stop) that share their regularizers."""
+
+    start: int
+    stop: int
+    layer_norm: bool
+    dropout: bool
+    feature_norm: bool
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The static shape of a critic stack: its runs, hidden layer count and what has parameters."""
+
+    runs: tuple[Run, ...]
+    layers: int
+    has_ln: bool  # LayerNorm parameters exist (some member uses LN).
+    members: int
+
+    def cut(self, t: torch.Tensor) -> list[torch.Tensor]:
+        """t's member slices, one per run (views; t itself for a single run)."""
+        if len(self.runs) == 1:
+            return [t]
+        return [t[r.start : r.stop] for r in self.runs]
+
+
+def _ln_rows(like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean 0 and inverse deviation 1, shaped as native_layer_norm's statistics for `like`."""
+    shape = (*like.shape[:-1], 1)
+    return like.new_zeros(shape), like.new_ones(shape)
+
+
+class CriticStack(torch.autograd.Function):
+    """Q [M, B, 1] of every critic member from x = [s, a] [M, B, d].
+
+    Inputs after (plan, masks, x): W_i and b_i of each hidden layer, then (if plan.has_ln) the LN
+    scale and bias of each hidden layer, then the output layer's weight and bias. `masks[i][r]` is
+    run r's inverted-dropout mask at layer i, or None. Gradients are computed only for inputs that
+    require them (the actor step passes detached critic weights and gets d/dx alone).
+    """
+
+    @staticmethod
+    def forward(ctx, plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch.Tensor,  # noqa: ANN001
+                *params: torch.Tensor) -> torch.Tensor:
+        layers = plan.layers
+        weights, biases = params[0 : 2 * layers : 2], params[1 : 2 * layers : 2]
+        scales = params[2 * layers : 3 * layers] if plan.has_ln else ()
+        shifts = params[3 * layers : 4 * layers] if plan.has_ln else ()
+        w_out, b_out = params[-2], params[-1]
+        inputs, normed, rstds = [], [], []
+        h_in = x
+        for i in range(layers):
+            h = torch.baddbmm(biases[i], h_in, weights[i])
+            scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+            shift_parts = plan.cut(shifts[i]) if plan.has_ln else None
+            layer_n, layer_r = [], []
+            for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
+                mask = masks[i][r]
+                if mask is not None:
+                    part.mul_(mask)
+                if run.layer_norm:
+                    n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], None, None, LN_EPS)
+                    torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
+                    layer_n.append(n)
+                    layer_r.append(rstd)
+                else:
+                    layer_n.append(None)
+                    layer_r.append(None)
+            h.relu_()
+            inputs.append(h_in)
+            normed.append(layer_n)
+            rstds.append(layer_r)
+            h_in = h
+        norms: list[torch.Tensor | None] = []
+        for run, part in zip(plan.runs, plan.cut(h_in)):
+            if run.feature_norm:
+                # f = y / max(‖y‖, ε), in place; f > 0 exactly where y > 0, so f serves ReLU's backward.
+                norm = part.norm(dim=-1, keepdim=True)
+                part.div_(norm.clamp_min(FN_EPS))
+                norms.append(norm)
+            else:
+                norms.append(None)
+        q = torch.baddbmm(b_out, h_in, w_out)
+        ctx.plan, ctx.masks, ctx.normed, ctx.rstds, ctx.norms = plan, masks, normed, rstds, norms
+        ctx.save_for_backward(*inputs, h_in, *weights, *scales, w_out)
+        return q
+
+    @staticmethod
+    def backward(ctx, grad_q: torch.Tensor):  # noqa: ANN001, ANN205
+        plan: Plan = ctx.plan
+        layers = plan.layers
+        saved = ctx.saved_tensors
+        inputs, feature = saved[:layers], saved[layers]
+        weights = saved[layers + 1 : 2 * layers + 1]
+        scales = saved[2 * layers + 1 : 3 * layers + 1] if plan.has_ln else ()
+        w_out = saved[-1]
+        needs = ctx.needs_input_grad[2:]  # x, then params in order.
+        need_x = needs[0]
+        need_w = needs[1 : 2 * layers + 1 : 2]
+        need_b = needs[2 : 2 * layers + 1 : 2]
+        need_ln = any(needs[2 * layers + 1 : 4 * layers + 1]) if plan.has_ln else False
+        need_wo, need_bo = needs[-2], needs[-1]
+
+        grad_w_out = torch.bmm(feature.transpose(1, 2), grad_q) if need_wo else None
+        grad_b_out = grad_q.sum(1, keepdim=True) if need_bo else None
+        # d/d(feature): an outer product, as a broadcast multiply.
+        grad = grad_q * w_out.transpose(1, 2)
+        for run, part, gpart, norm in zip(plan.runs, plan.cut(feature), plan.cut(grad), ctx.norms):
+            if norm is not None:
+                # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
+                dot = (part * gpart).sum(-1, keepdim=True).mul_(norm > FN_EPS)
+                gpart.sub_(part * dot).div_(norm.clamp_min(FN_EPS))
+        grads_w: list[torch.Tensor | None] = [None] * layers
+        grads_b: list[torch.Tensor | None] = [None] * layers
+        grads_scale: list[torch.Tensor | None] = [None] * layers
+        grads_shift: list[torch.Tensor | None] = [None] * layers
+        grad_x = None
+        outputs = [*inputs[1:], feature]
+        for i in reversed(range(layers)):
+            dz = torch.ops.aten.threshold_backward(grad, outputs[i], 0)
+            if plan.has_ln and need_ln:
+                grads_scale[i] = torch.zeros_like(scales[i])
+                grads_shift[i] = torch.zeros_like(scales[i])
+            scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+            for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
+                if run.layer_norm:
+                    n, rstd = ctx.normed[i][r], ctx.rstds[i][r]
+                    if need_ln:
+                        sl = slice(run.start, run.stop)
+                        torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])  # type: ignore[index]
+                        torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])  # type: ignore[index]
+                    zero, one = _ln_rows(n)
+                    dn = dpart * scale_parts[r]  # type: ignore[index]
+                    dh = torch.ops.aten.native_layer_norm_backward(
+                        dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]
+                    dpart.copy_(dh.mul_(rstd))
+                mask = ctx.masks[i][r]
+                if mask is not None:
+                    dpart.mul_(mask)
+            if need_w[i]:
+                grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz)
+            if need_b[i]:
+                grads_b[i] = dz.sum(1, keepdim=True)
+            if i > 0:
+                grad = torch.bmm(dz, weights[i].transpose(1, 2))
+            elif need_x:
+                grad_x = torch.bmm(dz, weights[0].transpose(1, 2))
+        param_grads: list[torch.Tensor | None] = []
+        for w, b in zip(grads_w, grads_b):
+            param_grads += [w, b]
+        if plan.has_ln:
+            param_grads += [*grads_scale, *grads_shift]
+        param_grads += [grad_w_out, grad_b_out]
+        return (None, None, grad_x, *param_grads)

@@ -1,0 +1,109 @@
+"""CriticStack (the critic's hand-written backward) computes what autograd computes over the layer-by-layer code."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from avtd_dist.networks import EnsembleCritic
+from avtd_dist.specs import parse_agent_spec
+
+OBS, ACT, B = 5, 2, 12
+# Runs of every kind, not contiguous by kind: LN, none, LN+dropout, SN, FN, SN+FN+LN, dropout alone.
+MIXED = ["ln+wd0.01", "wd0.01", "droq0.03", "sn", "ln", "fn", "do0.1", "none", "sn+fn+ln", "droq0.2+wd0.001"]
+CASES = {
+    "mixed": MIXED,
+    "all ln": ["ln", "ln+wd0.01"],
+    "all droq": ["droq0.5"],
+    "plain": ["none"],
+    "all fn": ["fn", "fn"],
+    "all sn": ["sn"],
+}
+
+
+def critic(names: list[str], hidden: tuple[int, ...] = (16, 16), dtype: torch.dtype = torch.float32) -> EnsembleCritic:
+    c = EnsembleCritic([parse_agent_spec(n) for n in names], OBS, ACT, hidden)
+    g = torch.Generator().manual_seed(0)
+    for m in range(c.members):
+        c.init_member(m, g)
+    with torch.no_grad():  # Non-trivial LN affine and biases, so their gradients are exercised.
+        for p in c.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    return c.to(dtype)
+
+
+def inputs(c: EnsembleCritic, dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(c.members, B, OBS, generator=g, dtype=dtype)
+    act = (torch.rand(c.members, B, ACT, generator=g, dtype=dtype) * 2 - 1).requires_grad_(True)
+    return obs, act
+
+
+def gens(c: EnsembleCritic, seed: int) -> list[torch.Generator]:
+    return [torch.Generator().manual_seed(seed + i) for i in range(c.members // c.members_per_spec)]
+
+
+@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("dropout", [False, True])
+def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, dropout: bool) -> None:
+    c = critic(CASES[case])
+    obs, act = inputs(c)
+    c.power_iteration()
+    params = list(c.parameters())
+    w = torch.randn(c.members, B, generator=torch.Generator().manual_seed(2))  # A generic dL/dQ.
+
+    q = c(obs, act, gens(c, 7) if dropout else None)
+    grads = torch.autograd.grad((q * w).sum(), [act, *params], allow_unused=True)
+    q_ref = c.reference_forward(obs, act, gens(c, 7) if dropout else None)
+    grads_ref = torch.autograd.grad((q_ref * w).sum(), [act, *params], allow_unused=True)
+
+    assert torch.allclose(q, q_ref, atol=1e-6, rtol=1e-5)
+    names = ["act"] + [n for n, _ in c.named_parameters()]
+    for name, g, r in zip(names, grads, grads_ref, strict=True):
+        if r is None:  # Unused by the reference (never for these critics), then zero here.
+            assert g is None or torch.count_nonzero(g) == 0, name
+            continue
+        assert g is not None, name
+        assert torch.allclose(g, r, atol=1e-5, rtol=1e-4), f"{case}: d/d{name} differs by {(g - r).abs().max()}"
+    # Not vacuous: the gradients are not all zero.
+    assert all(torch.count_nonzero(g) > 0 for g in grads if g is not None)
+
+
+def test_input_gradient_alone_when_the_weights_are_detached() -> None:
+    c = critic(MIXED)
+    obs, act = inputs(c)
+    q = c(obs, act, gens(c, 3), weight_grads=False)
+    (d_act,) = torch.autograd.grad(q.sum(), [act])
+    q_ref = c.reference_forward(obs, act, gens(c, 3))
+    (d_ref,) = torch.autograd.grad(q_ref.sum(), [act])
+    assert torch.allclose(d_act, d_ref, atol=1e-5, rtol=1e-4)
+    for p in c.parameters():
+        assert p.grad is None
+
+
+@pytest.mark.parametrize("case", ["mixed", "all ln"])
+def test_gradcheck_in_double_precision(case: str) -> None:
+    """Finite differences against the hand-written backward itself (no dropout: masks are fixed anyway)."""
+    c = critic(CASES[case], hidden=(6, 5), dtype=torch.float64)
+    obs, act = inputs(c, torch.float64)
+    c.power_iteration()
+    params = [p.detach().clone().requires_grad_(True) for p in c.parameters()]
+    names = [n for n, _ in c.named_parameters()]
+
+    def q_of(a: torch.Tensor, *ps: torch.Tensor) -> torch.Tensor:
+        state = dict(zip(names, ps, strict=True))
+        return torch.func.functional_call(c, state, (obs, a))
+
+    assert torch.autograd.gradcheck(q_of, (act.detach().clone().requires_grad_(True), *params), eps=1e-6,
+                                    atol=1e-5, rtol=1e-4)
+
+
+def test_dropout_masks_are_inverted_with_mean_one_and_the_spec_keep_rate() -> None:
+    c = critic(["do0.2"], hidden=(256, 256))
+    masks = c.draw_masks(4096, gens(c, 5))
+    for layer in masks:
+        (m,) = layer
+        assert m is not None and m.shape == (2, 4096, 256)
+        kept = (m > 0).float().mean().item()
+        assert kept == pytest.approx(0.8, abs=2e-3)  # 2M draws: s.e. 3e-4.
+        assert torch.unique(m).tolist() == pytest.approx([0.0, 65536 / round(0.8 * 65536)])
