@@ -131,7 +131,7 @@ class CriticStack(torch.autograd.Function):
         grad_b_out = grad_q.sum(1, keepdim=True) if need_bo else None
         # d/d(feature): an outer product, as a broadcast multiply.
         grad = grad_q * w_out.transpose(1, 2)
-        for run, part, gpart, norm in zip(plan.runs, plan.cut(feature), plan.cut(grad), ctx.norms):
+        for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), ctx.norms):
             if norm is not None:
                 # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
                 dot = (part * gpart).sum(-1, keepdim=True).mul_(norm > FN_EPS)
