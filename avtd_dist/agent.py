@@ -166,8 +166,10 @@ class SACGroup:
         loss, info = losses.actor_loss(q, logp, alpha)
         # No critic weight gradients needed.
         self.actor_opt.step(torch.autograd.grad(loss, self.actor_params))
-        t_loss, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
-        self.alpha_opt.step(torch.autograd.grad(t_loss, self.log_alpha))
+        with torch.no_grad():
+            _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
+        # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.
+        self.alpha_opt.step([t_info["alpha/loss"]])
         self.actor_updates += 1
         info.update(t_info)
         return info

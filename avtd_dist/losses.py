@@ -10,6 +10,37 @@ import torch.nn.functional as F
 LOG_2 = math.log(2.0)
 
 
+class _TanhGaussian(torch.autograd.Function):
+    """`tanh_gaussian_sample` with its derivatives written out (one autograd node, not fifteen).
+
+    With u = μ + σ·ε, a = tanh(u) and log π = Σ [−ε²/2 − log σ − log(2π)/2 − 2(log 2 − u − softplus(−2u))]:
+    ∂a/∂u = 1 − a², ∂ log π/∂u = 2a (the correction's derivative is −2 tanh u), ∂u/∂μ = 1,
+    ∂u/∂ log σ = σ·ε, and ∂ log π/∂ log σ has the extra −1 of the Gaussian's normalizer.
+    """
+
+    @staticmethod
+    def forward(ctx, mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):  # noqa: ANN001, ANN205
+        std = log_std.exp()
+        u = torch.addcmul(mean, std, noise)
+        gauss = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        correction = 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
+        a = torch.tanh(u)
+        ctx.save_for_backward(a, std, noise)
+        return a, (gauss - correction).sum(-1)
+
+    @staticmethod
+    def backward(ctx, grad_a: torch.Tensor | None, grad_logp: torch.Tensor | None):  # noqa: ANN001, ANN205
+        a, std, noise = ctx.saved_tensors
+        grad_u = torch.zeros_like(a) if grad_a is None else grad_a * (1.0 - a * a)
+        if grad_logp is not None:
+            gl = grad_logp.unsqueeze(-1)
+            grad_u = grad_u + 2.0 * gl * a
+        grad_log_std = grad_u * std * noise
+        if grad_logp is not None:
+            grad_log_std = grad_log_std - gl
+        return grad_u, grad_log_std, None
+
+
 def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
                          ) -> tuple[torch.Tensor, torch.Tensor]:
     """a = tanh(μ + σ·ε) and log π(a|s), summed over the action dimension.
@@ -17,6 +48,12 @@ def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch
     The change of variables subtracts Σ log(1 − tanh(u)²), computed stably as
     2·(log 2 − u − softplus(−2u)) (SAC paper, Appendix C, eq. 21).
     """
+    return _TanhGaussian.apply(mean, log_std, noise)
+
+
+def tanh_gaussian_sample_reference(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
+                                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The same formula op by op under autograd (the reference the tests hold the node to)."""
     u = mean + log_std.exp() * noise
     gauss = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
     correction = 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from avtd_dist.critic_kernel import CriticStack, Plan, Run
+from avtd_dist.mlp_kernel import MLPStack, Plan, Run
 from avtd_dist.specs import RegularizerSpec
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
@@ -70,7 +70,17 @@ class TanhGaussianActor(nn.Module):
         self.head.init_member(m, 1.0, generator)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim]."""
+        """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
+        params: list[torch.Tensor] = []
+        for layer in self.hidden:
+            params += [layer.weight, layer.bias]
+        plan = Plan((Run(0, self.members, False, False, False),), len(self.hidden), False, self.members)
+        out = MLPStack.apply(plan, [[None]] * len(self.hidden), obs, *params, self.head.weight, self.head.bias)
+        mean, log_std = out.chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def reference_forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward` layer by layer under autograd (the reference the tests hold it to)."""
         x = obs
         for layer in self.hidden:
             x = F.relu(layer(x))
@@ -225,7 +235,7 @@ class EnsembleCritic(nn.Module):
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
         """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied.
 
-        Written layer by layer for autograd: the reference that `CriticStack` is held to.
+        Written layer by layer for autograd: the reference that `MLPStack` is held to.
         """
         x = torch.cat([obs, act], dim=-1)
         masks = self.draw_masks(x.shape[1], dropout)
@@ -280,7 +290,7 @@ class EnsembleCritic(nn.Module):
         params += [*self.ln_scale, *self.ln_bias, self.out.weight, self.out.bias]
         if not weight_grads:
             params = [p.detach() for p in params]
-        return CriticStack.apply(self.plan, masks, x, *params).squeeze(-1)
+        return MLPStack.apply(self.plan, masks, x, *params).squeeze(-1)
 
     def decay_mask(self) -> dict[str, torch.Tensor]:
         """Per-member weight-decay coefficients for each decayed parameter ([M, 1, 1]).

@@ -40,12 +40,27 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
 
 
-def test_flops_reports_a_utilization_for_both_updates(capsys: pytest.CaptureFixture[str]) -> None:
+def test_flops_reports_a_utilization_and_the_matmul_floor_for_both_updates(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "flops", *TINY)
     assert code == 0, out
-    utils = re.findall(r"\| (\d+)% \|", out)
-    assert len(utils) == 2, out
+    rows = [line for line in out.splitlines() if line.startswith(("| critic update", "| full update"))]
+    assert len(rows) == 2 and all(len(re.findall(r"\| (\d+)% ", r)) == 2 for r in rows), out
     assert re.search(r"matmul rate .*: \d+\.\d GFLOP/s", out)
+
+
+@pytest.mark.parametrize("agents", [["none"], ["ln+wd0.01", "droq0.01", "fn"]])
+@pytest.mark.parametrize("actor", [False, True])
+def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: list[str], actor: bool) -> None:
+    from avtd_dist.bench.flops import matmul_flops, record_matmuls
+    from avtd_dist.bench.workloads import AVTDWorkload
+
+    work = AVTDWorkload(agents, 5, 2, [16, 12], 8)
+    work.step(True)()
+    calls = record_matmuls(work.step(actor))
+    # The analytic count has the critic's last-layer input gradient (an outer product with one
+    # output), which the update computes as a broadcast multiply: once per critic backward pass.
+    outer = 2.0 * (2 * len(agents)) * 8 * 12 * (2 if actor else 1)
+    assert calls and matmul_flops(calls) + outer == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents))
 
 
 def test_analytic_flops_count_every_matmul_of_the_update() -> None:

@@ -120,3 +120,40 @@ def test_reparameterized_gradient_flows_to_mean_and_log_std() -> None:
     (action.sum() + log_prob.sum()).backward()
     assert mean.grad is not None and torch.all(mean.grad != 0)
     assert log_std.grad is not None and torch.all(log_std.grad != 0)
+
+
+@pytest.mark.parametrize("which", ["both", "logp", "action"])
+def test_tanh_gaussian_node_matches_the_formula_under_autograd(which: str) -> None:
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(3, 7, 4, generator=g, requires_grad=True)
+    log_std = (0.5 * torch.randn(3, 7, 4, generator=g)).requires_grad_(True)
+    noise = torch.randn(3, 7, 4, generator=g)
+    wa, wl = torch.randn(3, 7, 4, generator=g), torch.randn(3, 7, generator=g)
+
+    def loss(a: torch.Tensor, lp: torch.Tensor) -> torch.Tensor:
+        return (0 if which == "logp" else (a * wa).sum()) + (0 if which == "action" else (lp * wl).sum())
+
+    a, lp = losses.tanh_gaussian_sample(mean, log_std, noise)
+    a_ref, lp_ref = losses.tanh_gaussian_sample_reference(mean, log_std, noise)
+    assert torch.allclose(a, a_ref, atol=1e-7) and torch.allclose(lp, lp_ref, atol=1e-5)
+    grads = torch.autograd.grad(loss(a, lp), [mean, log_std])
+    grads_ref = torch.autograd.grad(loss(a_ref, lp_ref), [mean, log_std])
+    for x, y in zip(grads, grads_ref, strict=True):
+        assert torch.allclose(x, y, atol=1e-5, rtol=1e-5), (x - y).abs().max()
+
+
+def test_tanh_gaussian_node_gradcheck() -> None:
+    g = torch.Generator().manual_seed(1)
+    args = (torch.randn(2, 5, 3, generator=g, dtype=torch.float64, requires_grad=True),
+            (0.3 * torch.randn(2, 5, 3, generator=g, dtype=torch.float64)).requires_grad_(True),
+            torch.randn(2, 5, 3, generator=g, dtype=torch.float64))
+    assert torch.autograd.gradcheck(losses.tanh_gaussian_sample, args)
+
+
+def test_temperature_gradient_is_the_temperature_loss_itself() -> None:
+    # The agent steps log α with J(α) per agent (dJ/d log α = α·(H − H̄) = J): check against autograd.
+    log_alpha = torch.tensor([0.3, -1.2], requires_grad=True)
+    log_prob = torch.tensor([[0.5, -1.0, 2.0], [0.1, 0.2, -0.3]])
+    loss, info = losses.temperature_loss(log_alpha, log_prob, target_entropy=-1.5)
+    (grad,) = torch.autograd.grad(loss, log_alpha)
+    assert torch.allclose(grad, info["alpha/loss"], atol=1e-7)

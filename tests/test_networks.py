@@ -174,3 +174,21 @@ def test_actor_log_std_is_clipped_and_member_forward_agrees() -> None:
 def test_spectral_norm_needs_two_hidden_layers() -> None:
     with pytest.raises(ValueError):
         EnsembleCritic([parse_agent_spec("sn")], 3, 2, (8,))
+
+
+def test_actor_node_matches_the_layer_by_layer_actor_with_gradients() -> None:
+    actor = TanhGaussianActor(3, 4, 2, (16, 16))
+    g = torch.Generator().manual_seed(0)
+    for m in range(3):
+        actor.init_member(m, g)
+    obs = torch.randn(3, 9, 4, generator=g) * 3.0  # Large enough that some log σ clip.
+    w = torch.randn(3, 9, 4, generator=g)
+    params = list(actor.parameters())
+    mean, log_std = actor(obs)
+    mean_ref, log_std_ref = actor.reference_forward(obs)
+    assert torch.allclose(mean, mean_ref, atol=1e-6) and torch.allclose(log_std, log_std_ref, atol=1e-6)
+    grads = torch.autograd.grad((torch.cat([mean, log_std], -1) * w).sum(), params)
+    grads_ref = torch.autograd.grad((torch.cat([mean_ref, log_std_ref], -1) * w).sum(), params)
+    for (name, _), x, y in zip(actor.named_parameters(), grads, grads_ref, strict=True):
+        assert torch.allclose(x, y, atol=1e-5, rtol=1e-4), name
+        assert torch.count_nonzero(x) > 0, name

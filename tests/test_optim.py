@@ -149,3 +149,34 @@ def test_wd_critic_differs_from_plain_by_exactly_the_decay_after_one_update(make
             assert torch.allclose(diff, lr * wd * before[n][:2], atol=1e-7), n
         else:
             assert torch.allclose(diff, torch.zeros_like(diff), atol=1e-7), n
+
+
+def test_fused_kernel_and_explicit_formula_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    import avtd_dist.optim as optim
+
+    if not optim.FUSED:
+        pytest.skip("this torch has no fused Adam kernel")
+    shapes = [(2, 3, 4), (2, 1, 4), (2,)]
+    results = []
+    for fused in (True, False):
+        monkeypatch.setattr(optim, "FUSED", fused)
+        params = [torch.nn.Parameter(torch.randn(s, generator=torch.Generator().manual_seed(i)))
+                  for i, s in enumerate(shapes)]
+        opt = EnsembleAdam(params, 2, 1e-2, weight_decay={0: torch.tensor([0.1, 0.0]).view(2, 1, 1)})
+        for step in range(5):
+            opt.step([torch.randn(s, generator=torch.Generator().manual_seed(100 * step + i))
+                      for i, s in enumerate(shapes)])
+        results.append([p.detach().clone() for p in params] + [t.clone() for t in opt.exp_avg_sq])
+    for a, b in zip(*results, strict=True):
+        assert torch.allclose(a, b, atol=1e-7, rtol=1e-6)
+
+
+def test_parameters_are_views_of_one_flat_buffer_that_the_step_updates() -> None:
+    params = [torch.nn.Parameter(torch.ones(2, 3)), torch.nn.Parameter(torch.zeros(2, 1))]
+    opt = EnsembleAdam(params, 2, 0.1)
+    assert opt.flat.numel() == 8 and all(p.untyped_storage().data_ptr() == opt.flat.untyped_storage().data_ptr()
+                                         for p in params)
+    with pytest.raises(ValueError, match="3 gradients for 2 parameters"):
+        opt.step([torch.ones(2, 3), torch.ones(2, 1), torch.ones(1)])
+    opt.step([torch.ones(2, 3), torch.ones(2, 1)])
+    assert torch.allclose(params[0], torch.full((2, 3), 0.9)) and torch.allclose(params[1], torch.full((2, 1), -0.1))

@@ -2,18 +2,63 @@
 
 Only the matrix products are counted (2 FLOPs per multiply-add), the work an ideal implementation
 cannot avoid; elementwise work (ReLU, LayerNorm, Adam) is the overhead the utilization exposes.
+The bench also records every matrix product one update really runs (shapes, from the dispatcher),
+checks their FLOPs against the analytic count, and times those products alone, interleaved with
+the updates: the matmul floor, and so how much of the update's time is not matmul work.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 
 MM_PER_ITER = 10
+MATMUL_OPS = ("bmm", "baddbmm", "mm", "addmm")
+
+
+def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...], tuple[int, ...]]]:
+    """The matrix products one call of `fn` dispatches (forward and backward): (op, A's shape, B's shape)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls: list[tuple[str, tuple[int, ...], tuple[int, ...]]] = []
+
+    class Recorder(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
+            name = func.overloadpacket.__name__
+            if name in MATMUL_OPS:
+                a, b = (args[0], args[1]) if name in ("bmm", "mm") else (args[1], args[2])
+                calls.append((name, tuple(a.shape), tuple(b.shape)))
+            return func(*args, **(kwargs or {}))
+
+    with Recorder():
+        fn()
+    return calls
+
+
+def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> float:
+    total = 0.0
+    for _, a, b in calls:
+        batch = a[0] if len(a) == 3 else 1
+        total += 2.0 * batch * a[-2] * a[-1] * b[-1]
+    return total
+
+
+def matmul_replay(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> Callable[[], None]:
+    """The same products on contiguous random operands of the same shapes, outputs preallocated."""
+    operands = []
+    for _, a, b in calls:
+        x, y = torch.randn(a), torch.randn(b)
+        operands.append((x, y, torch.empty(*a[:-1], b[-1])))
+
+    def run() -> None:
+        for x, y, out in operands:
+            (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
+
+    return run
 
 
 def _macs(dims: Sequence[int]) -> int:
@@ -57,18 +102,26 @@ def main(argv: list[str]) -> int:
         for _ in range(MM_PER_ITER):
             torch.mm(a, b, out=out)
 
-    times = interleaved({"critic": work.step(False), "full": work.step(True), "mm": mm}, args.reps, args.iters)
+    recorded = {name: record_matmuls(work.step(actor)) for name, actor in (("critic", False), ("full", True))}
+    cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
+    cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
+    times = interleaved(cases, args.reps, args.iters)
     rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
     rows = []
     for name, actor in (("critic", False), ("full", True)):
         flops = update_flops(args.obs_dim, args.act_dim, args.hidden, args.batch, actor, agents=k)
         achieved = flops / times[name]
+        floor = times[f"{name} matmuls"]
         rows.append([f"{name} update ({k} agent{'s' if k > 1 else ''})", f"{flops / 1e6:.0f}",
-                     f"{times[name] * 1e3:.2f}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
+                     f"{matmul_flops(recorded[name]) / 1e6:.0f}", f"{times[name] * 1e3:.2f}", f"{floor * 1e3:.2f}",
+                     f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
           f"{machine()}")
     print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} fp32, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
-    print(table(["case", "MFLOP", "ms", "GFLOP/s", "utilization"], rows))
+    print(table(["case", "MFLOP", "MFLOP run", "ms", "matmuls alone ms", "matmul share", "GFLOP/s",
+                 "utilization"], rows))
+    print("MFLOP run: the products the update dispatched (recorded); matmuls alone: those products replayed "
+          "on their own, the floor the update's other work adds to")
     return 0
 
 

@@ -1,6 +1,7 @@
-"""The critic ensemble's forward pass with a hand-written backward, as one autograd node.
+"""The ensemble MLPs' forward pass with a hand-written backward, as one autograd node.
 
-Autograd over the critic's layer-by-layer code records a node per operation and, where members of
+Used for the critics (with their regularizers) and the actor (plain ReLU layers). Autograd over
+the critic's layer-by-layer code records a node per operation and, where members of
 a fused group use different regularizers, splits every activation into runs and joins them again
 with a copy. Here a layer computes x·W + b for all members with one batched matmul and then works
 in place on contiguous member slices: the dropout mask, LayerNorm and its per-member affine, ReLU;
@@ -56,8 +57,8 @@ def _ln_rows(like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return like.new_zeros(shape), like.new_ones(shape)
 
 
-class CriticStack(torch.autograd.Function):
-    """Q [M, B, 1] of every critic member from x = [s, a] [M, B, d].
+class MLPStack(torch.autograd.Function):
+    """The outputs [M, B, out] of every member from x [M, B, d] (for a critic, Q from x = [s, a]).
 
     Inputs after (plan, masks, x): W_i and b_i of each hidden layer, then (if plan.has_ln) the LN
     scale and bias of each hidden layer, then the output layer's weight and bias. `masks[i][r]` is
@@ -129,8 +130,11 @@ class CriticStack(torch.autograd.Function):
 
         grad_w_out = torch.bmm(feature.transpose(1, 2), grad_q) if need_wo else None
         grad_b_out = grad_q.sum(1, keepdim=True) if need_bo else None
-        # d/d(feature): an outer product, as a broadcast multiply.
-        grad = grad_q * w_out.transpose(1, 2)
+        # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
+        if w_out.shape[-1] == 1:
+            grad = grad_q * w_out.transpose(1, 2)
+        else:
+            grad = torch.bmm(grad_q, w_out.transpose(1, 2))
         for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), ctx.norms):
             if norm is not None:
                 # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.

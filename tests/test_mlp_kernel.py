@@ -1,4 +1,4 @@
-"""CriticStack (the critic's hand-written backward) computes what autograd computes over the layer-by-layer code."""
+"""MLPStack (the hand-written backward) computes what autograd computes over the layer-by-layer code."""
 
 from __future__ import annotations
 
