@@ -38,6 +38,25 @@ def _config(learners: int, args: argparse.Namespace, run_dir: Path):  # noqa: AN
             tolerance=args.utd * args.steps, weight_sync_every=50, chunk_size=64, learner_checkpoint_every=10**9))
 
 
+Sample = tuple[float, list[dict[str, Any]]]  # (time, every learner's stats)
+
+
+def steady_window(samples: list[Sample], skip_s: float = STEADY_SKIP_S) -> tuple[Sample, Sample]:
+    """The first and last sample of the window in which every learner is updating.
+
+    It starts `skip_s` after the first sample with updates on every learner (start-up: the first
+    replay fetch, the first allocations) and ends at the last sample before any learner reached
+    its final count (the last sample's; UTD × training transitions, held-out steps add none), so
+    neither a learner's idle tail after its last update nor the run's shutdown enters it.
+    """
+    final = [x["updates"] for x in samples[-1][1]] if samples else []
+    busy = [(t, s) for t, s in samples if all(0 < x["updates"] < f for x, f in zip(s, final, strict=True))]
+    if len(busy) < 2:
+        raise RuntimeError("the run was too short to measure; raise --steps")
+    start = next((i for i, (t, _) in enumerate(busy) if t >= busy[0][0] + skip_s), 0)
+    return busy[min(start, len(busy) - 2)], busy[-1]
+
+
 def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     """One service run; learner stats sampled every 0.5 s; rates over the steady window."""
     import ray
@@ -56,13 +75,12 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
         samples.append((time.perf_counter(), stats))
         time.sleep(0.5)
     runner.join()
+    try:  # The final counts, after the run (the learners answer until killed).
+        samples.append((time.perf_counter(), ray.get([h.stats.remote() for h in service.learners], timeout=30)))
+    except Exception:  # noqa: BLE001 - a learner already gone: the last sample taken holds the final counts.
+        pass
     service.kill()
-    busy = [(t, s) for t, s in samples if all(x["updates"] > 0 for x in s)
-            and not all(x["updates"] >= config.utd * (config.steps - config.warmup) for x in s)]
-    if len(busy) < 2:
-        raise RuntimeError("the run was too short to measure; raise --steps")
-    start = next((i for i, (t, _) in enumerate(busy) if t >= busy[0][0] + STEADY_SKIP_S), 0)
-    (t0, a), (t1, b) = busy[min(start, len(busy) - 2)], busy[-1]
+    (t0, a), (t1, b) = steady_window(samples)
     dt = t1 - t0
     updates = sum(y["updates"] - x["updates"] for x, y in zip(a, b, strict=True))
     # Each learner's fraction on its own clock (`wall_s` is read under the same lock as `update_s`),
@@ -74,9 +92,11 @@ def measure_run(learners: int, args: argparse.Namespace, root: Path) -> dict[str
     # sync point of torch's intra-op threads, whose own CPU time is not counted), in an update or
     # between updates.
     off_cpu = [1.0 - (y["thread_cpu_s"] - x["thread_cpu_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
+    # Time in replay polls (the RPC and the wait for its answer), part of the non-math remainder.
+    replay = [(y["wait_s"] - x["wait_s"]) / w for x, y, w in zip(a, b, walls, strict=True)]
     return {"learners": learners, "updates_per_s": updates / dt, "window_s": dt,
             "math_fraction": float(np.mean(math_frac)), "off_cpu_fraction": float(np.mean(off_cpu)),
-            "threads": b[0]["threads"]}
+            "replay_fraction": float(np.mean(replay)), "threads": b[0]["threads"]}
 
 
 def measure_memory(k: int, transitions: int) -> dict[str, Any]:
@@ -161,11 +181,12 @@ def main(argv: list[str]) -> int:
 
 def print_rows(runs: list[dict[str, Any]]) -> None:
     """Every run, then the medians over the repetitions (1 and 2 learners ran alternately)."""
-    print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} {'window':>8} "
-          f"{'off CPU':>8}")
+    print(f"{'learner actors':>15} {'updates/s (all)':>16} {'per learner':>12} {'update math':>12} "
+          f"{'replay polls':>13} {'window':>8} {'off CPU':>8}")
     for r in runs:
         print(f"{r['learners']:>15} {r['updates_per_s']:>16.1f} {r['updates_per_s'] / r['learners']:>12.1f} "
-              f"{100 * r['math_fraction']:>11.1f}% {r['window_s']:>7.1f}s {100 * r['off_cpu_fraction']:>7.1f}%")
+              f"{100 * r['math_fraction']:>11.1f}% {100 * r['replay_fraction']:>12.1f}% {r['window_s']:>7.1f}s "
+              f"{100 * r['off_cpu_fraction']:>7.1f}%")
     med = {k: {f: float(np.median([r[f] for r in runs if r["learners"] == k])) for f in ("updates_per_s",
                                                                                         "math_fraction")}
            for k in (1, 2)}
