@@ -146,8 +146,9 @@ class SACGroup:
         # DroQ: dropout stays on in the target computation.
         target = self._target(batch, dropout, self.generators)
         q = self._q(self.critic, batch.obs, batch.action, dropout)
-        loss, info = losses.critic_loss(q, target)
-        self.critic_opt.step(torch.autograd.grad(loss, self.critic_params))
+        # The loss's gradient in closed form (losses.critic_loss is the loss it differentiates).
+        grad_q, info = losses.critic_loss_grad(q, target)
+        self.critic_opt.step(torch.autograd.grad(q, self.critic_params, grad_q))
         losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
         if self.critic.sn_mode != "none":
             self.target_critic.sn_u.copy_(self.critic.sn_u)
@@ -163,9 +164,9 @@ class SACGroup:
         # DroQ keeps dropout on in the critic pass of the actor loss too.
         q = self._q(self.critic, obs, act, dropout, weight_grads=False)
         alpha = self.log_alpha.detach().exp().unsqueeze(-1)
-        loss, info = losses.actor_loss(q, logp, alpha)
-        # No critic weight gradients needed.
-        self.actor_opt.step(torch.autograd.grad(loss, self.actor_params))
+        # losses.actor_loss's gradients in closed form; no critic weight gradients are needed.
+        grad_q, grad_logp, info = losses.actor_loss_grads(q, logp, alpha)
+        self.actor_opt.step(torch.autograd.grad([q, logp], self.actor_params, [grad_q, grad_logp]))
         with torch.no_grad():
             _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
         # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.

@@ -104,6 +104,35 @@ def actor_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
     return per_agent.sum(), {"actor/loss": per_agent.detach(), "actor/entropy": -log_prob.mean(dim=-1).detach()}
 
 
+def critic_loss_grad(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """dJ_Q/dQ in closed form, 2·(Q − y)/B, with `critic_loss`'s info (no autograd graph for the loss).
+
+    The update back-propagates this through the critics directly; the tests hold it to autograd
+    over `critic_loss`.
+    """
+    with torch.no_grad():
+        diff = q - target.unsqueeze(-2)
+        sq = diff.pow(2)
+        info = {"critic/loss": sq.mean(dim=-1).sum(dim=-1), "critic/td_error": sq.mean(dim=(-1, -2)),
+                "critic/q": q.mean(dim=(-1, -2))}
+        return diff.mul_(2.0 / q.shape[-1]), info
+
+
+def actor_loss_grads(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
+                     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """dJ_π/dQ and dJ_π/d log π in closed form, with `actor_loss`'s info.
+
+    J_π = mean_b(α·log π − min_j Q_j): −1/B on the smaller critic, 0 on the other; α/B on log π.
+    """
+    with torch.no_grad():
+        low = q.min(dim=-2, keepdim=True)
+        b = q.shape[-1]
+        grad_q = torch.zeros_like(q).scatter_(-2, low.indices, -1.0 / b)
+        per_agent = (alpha * log_prob - low.values.squeeze(-2)).mean(dim=-1)
+        info = {"actor/loss": per_agent, "actor/entropy": -log_prob.mean(dim=-1)}
+        return grad_q, (alpha / b).expand_as(log_prob), info
+
+
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float,
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """J(α) = E[α·(−log π(a|s) − H̄)] with α = exp(log α) (jaxrl's temperature loss)."""

@@ -157,3 +157,29 @@ def test_temperature_gradient_is_the_temperature_loss_itself() -> None:
     loss, info = losses.temperature_loss(log_alpha, log_prob, target_entropy=-1.5)
     (grad,) = torch.autograd.grad(loss, log_alpha)
     assert torch.allclose(grad, info["alpha/loss"], atol=1e-7)
+
+
+def test_closed_form_critic_loss_gradient_is_autograds() -> None:
+    g = torch.Generator().manual_seed(3)
+    q = torch.randn(3, 2, 16, generator=g, requires_grad=True)
+    target = torch.randn(3, 16, generator=g)
+    loss, info = losses.critic_loss(q, target)
+    (expected,) = torch.autograd.grad(loss, q)
+    grad, info2 = losses.critic_loss_grad(q, target)
+    assert torch.allclose(grad, expected, atol=1e-7)
+    for key, value in info.items():
+        assert torch.allclose(info2[key], value), key
+
+
+def test_closed_form_actor_loss_gradients_are_autograds() -> None:
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(3, 2, 16, generator=g, requires_grad=True)
+    log_prob = torch.randn(3, 16, generator=g, requires_grad=True)
+    alpha = torch.rand(3, 1, generator=g)
+    loss, info = losses.actor_loss(q, log_prob, alpha)
+    expected = torch.autograd.grad(loss, [q, log_prob])
+    grad_q, grad_logp, info2 = losses.actor_loss_grads(q, log_prob, alpha)
+    assert torch.allclose(grad_q, expected[0], atol=1e-7) and torch.allclose(grad_logp, expected[1], atol=1e-7)
+    assert torch.count_nonzero(grad_q) == 3 * 16  # Only the smaller critic of each pair gets a gradient.
+    for key, value in info.items():
+        assert torch.allclose(info2[key], value), key
