@@ -68,3 +68,10 @@ def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ConfigError) as e:
         ExperimentConfig(**kwargs)
     assert e.value.field == field
+
+
+def test_a_dropout_rate_must_keep_one_unit_in_2_to_the_16() -> None:
+    # The masks compare 16-bit draws with round(keep·2¹⁶); a rate that rounds keep to 0 is refused.
+    assert parse_agent_spec("do0.9999").dropout == 0.9999
+    with pytest.raises(SpecError, match="at most 0.99998"):
+        parse_agent_spec("do0.999999")
