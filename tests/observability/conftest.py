@@ -43,8 +43,11 @@ def live_run(tmp_path_factory: pytest.TempPathFactory, prometheus: Prometheus | 
     metrics_port = prometheus.target_port if prometheus is not None else free_port()
     run_dir = tmp_path_factory.mktemp("live") / "run"
     # Episodes are 200 steps: T, H, T (heldout_every 1), so validation TD exists from step 300 on.
+    # UTD 4 keeps the endpoint up for several of Prometheus' 1 s scrapes: a run that ends within one
+    # interval is never scraped, and then close() has no scraper to wait for.
     argv = ["train", "--env", "Pendulum-v1", "--agents", *AGENTS, "--steps", str(STEPS), "--warmup", "100",
-            "--eval-every", "100", "--eval-episodes", "1", "--mc-trajectories", "1", "--avtd.heldout-every", "1",
+            "--utd", "4", "--eval-every", "100", "--eval-episodes", "1", "--mc-trajectories", "1",
+            "--avtd.heldout-every", "1",
             "--avtd.validate-every", "50", "--sac.hidden-dims", "32", "32", "--sac.batch-size", "64",
             "--torch-threads", "1", "--checkpoint-every", "0", "--no-progress", "--run-dir", str(run_dir),
             "--service.metrics-port", str(metrics_port)]
