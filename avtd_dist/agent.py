@@ -66,6 +66,7 @@ class SACGroup:
         self.alpha_opt = EnsembleAdam([self.log_alpha], self.k, config.temperature_lr)
         # The target critic in the online critic's flat layout: the Polyak step is one pass.
         self.target_flat = flatten_(self.target_params)
+        assert [p.shape for p in self.target_params] == [p.shape for p in self.critic_params]
         self.critic_updates = 0
         self.actor_updates = 0
         self.resets = [0] * self.k

@@ -10,6 +10,13 @@ import torch.nn.functional as F
 LOG_2 = math.log(2.0)
 
 
+def _tanh_gaussian(u: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """tanh(u) and log π from the pre-activation u = μ + σ·ε (eq. 21's stable correction)."""
+    gauss = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    correction = 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
+    return torch.tanh(u), (gauss - correction).sum(-1)
+
+
 class _TanhGaussian(torch.autograd.Function):
     """`tanh_gaussian_sample` with its derivatives written out (one autograd node, not fifteen).
 
@@ -21,12 +28,9 @@ class _TanhGaussian(torch.autograd.Function):
     @staticmethod
     def forward(ctx, mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):  # noqa: ANN001, ANN205
         std = log_std.exp()
-        u = torch.addcmul(mean, std, noise)
-        gauss = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-        correction = 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
-        a = torch.tanh(u)
+        a, log_prob = _tanh_gaussian(torch.addcmul(mean, std, noise), log_std, noise)
         ctx.save_for_backward(a, std, noise)
-        return a, (gauss - correction).sum(-1)
+        return a, log_prob
 
     @staticmethod
     def backward(ctx, grad_a: torch.Tensor | None, grad_logp: torch.Tensor | None):  # noqa: ANN001, ANN205
@@ -54,10 +58,7 @@ def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch
 def tanh_gaussian_sample_reference(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
                                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """The same formula op by op under autograd (the reference the tests hold the node to)."""
-    u = mean + log_std.exp() * noise
-    gauss = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-    correction = 2.0 * (LOG_2 - u - F.softplus(-2.0 * u))
-    return torch.tanh(u), (gauss - correction).sum(-1)
+    return _tanh_gaussian(mean + log_std.exp() * noise, log_std, noise)
 
 
 def critic_target(reward: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor,
@@ -88,9 +89,13 @@ def critic_loss(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, di
     """
     sq = (q - target.unsqueeze(-2)).pow(2)
     per_agent = sq.mean(dim=-1).sum(dim=-1)
-    info = {"critic/loss": per_agent.detach(), "critic/td_error": sq.mean(dim=(-1, -2)).detach(),
-            "critic/q": q.mean(dim=(-1, -2)).detach()}
-    return per_agent.sum(), info
+    return per_agent.sum(), _critic_info(q, sq)
+
+
+def _critic_info(q: torch.Tensor, sq: torch.Tensor) -> dict[str, torch.Tensor]:
+    with torch.no_grad():
+        return {"critic/loss": sq.mean(dim=-1).sum(dim=-1), "critic/td_error": sq.mean(dim=(-1, -2)),
+                "critic/q": q.mean(dim=(-1, -2))}
 
 
 def actor_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
@@ -101,7 +106,11 @@ def actor_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
         q: [..., J, B] critics at the sampled actions; log_prob: [..., B]; alpha: [..., 1].
     """
     per_agent = (alpha * log_prob - q.min(dim=-2).values).mean(dim=-1)
-    return per_agent.sum(), {"actor/loss": per_agent.detach(), "actor/entropy": -log_prob.mean(dim=-1).detach()}
+    return per_agent.sum(), _actor_info(per_agent, log_prob)
+
+
+def _actor_info(per_agent: torch.Tensor, log_prob: torch.Tensor) -> dict[str, torch.Tensor]:
+    return {"actor/loss": per_agent.detach(), "actor/entropy": -log_prob.detach().mean(dim=-1)}
 
 
 def critic_loss_grad(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -112,9 +121,7 @@ def critic_loss_grad(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tenso
     """
     with torch.no_grad():
         diff = q - target.unsqueeze(-2)
-        sq = diff.pow(2)
-        info = {"critic/loss": sq.mean(dim=-1).sum(dim=-1), "critic/td_error": sq.mean(dim=(-1, -2)),
-                "critic/q": q.mean(dim=(-1, -2))}
+        info = _critic_info(q, diff.pow(2))
         return diff.mul_(2.0 / q.shape[-1]), info
 
 
@@ -129,8 +136,7 @@ def actor_loss_grads(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tenso
         b = q.shape[-1]
         grad_q = torch.zeros_like(q).scatter_(-2, low.indices, -1.0 / b)
         per_agent = (alpha * log_prob - low.values.squeeze(-2)).mean(dim=-1)
-        info = {"actor/loss": per_agent, "actor/entropy": -log_prob.mean(dim=-1)}
-        return grad_q, (alpha / b).expand_as(log_prob), info
+        return grad_q, (alpha / b).expand_as(log_prob), _actor_info(per_agent, log_prob)
 
 
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float,

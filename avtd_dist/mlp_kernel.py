@@ -138,7 +138,7 @@ class MLPStack(torch.autograd.Function):
         for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), ctx.norms):
             if norm is not None:
                 # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
-                dot = (part * gpart).sum(-1, keepdim=True).mul_(norm > FN_EPS)
+                dot = (part * gpart).sum(-1, keepdim=True).mul_(norm >= FN_EPS)
                 gpart.sub_(part * dot).div_(norm.clamp_min(FN_EPS))
         grads_w: list[torch.Tensor | None] = [None] * layers
         grads_b: list[torch.Tensor | None] = [None] * layers

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from avtd_dist.mlp_kernel import MLPStack, Plan, Run
+from avtd_dist.mlp_kernel import FN_EPS, LN_EPS, MLPStack, Plan, Run
 from avtd_dist.specs import RegularizerSpec
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
@@ -51,6 +51,15 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight if weight is None else weight)
 
 
+def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinear],
+                 ln: Sequence[torch.Tensor], out: EnsembleLinear) -> list[torch.Tensor]:
+    """MLPStack's parameter order: W_i, b_i per hidden layer, the LN scales and biases, the last layer."""
+    params: list[torch.Tensor] = []
+    for weight, layer in zip(weights, hidden):
+        params += [weight, layer.bias]
+    return [*params, *ln, out.weight, out.bias]
+
+
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
@@ -62,6 +71,7 @@ class TanhGaussianActor(nn.Module):
         # Mean and log-std come from one head of 2·|A| outputs.
         self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)
         self.act_dim = act_dim
+        self.plan = Plan((Run(0, members, False, False, False),), len(self.hidden), False, members)
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -71,11 +81,8 @@ class TanhGaussianActor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
-        params: list[torch.Tensor] = []
-        for layer in self.hidden:
-            params += [layer.weight, layer.bias]
-        plan = Plan((Run(0, self.members, False, False, False),), len(self.hidden), False, self.members)
-        out = MLPStack.apply(plan, [[None]] * len(self.hidden), obs, *params, self.head.weight, self.head.bias)
+        params = stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
+        out = MLPStack.apply(self.plan, [[None]] * len(self.hidden), obs, *params)
         mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
@@ -119,19 +126,15 @@ class EnsembleCritic(nn.Module):
             mode = "all" if all(values) else "none" if not any(values) else "some"
             return mode, torch.tensor(values, dtype=torch.float32).view(m, 1, 1)
 
-        self.ln_mode, ln = flags([float(s.layer_norm) for s in self.specs])
+        self.ln_mode, _ = flags([float(s.layer_norm) for s in self.specs])
         # LayerNorm's learned scale and bias exist only where some member uses LN.
         ln_dims = hidden if self.ln_mode != "none" else []
         self.ln_scale = nn.ParameterList(nn.Parameter(torch.ones(m, 1, d)) for d in ln_dims)
         self.ln_bias = nn.ParameterList(nn.Parameter(torch.zeros(m, 1, d)) for d in ln_dims)
-        self.fn_mode, fn = flags([float(s.feature_norm) for s in self.specs])
+        self.fn_mode, _ = flags([float(s.feature_norm) for s in self.specs])
         self.do_mode, _ = flags([s.dropout for s in self.specs])
         self.sn_mode, sn = flags([float(s.spectral_norm) for s in self.specs])
-        self.register_buffer("ln_mask", ln.bool(), persistent=False)
-        self.register_buffer("fn_mask", fn.bool(), persistent=False)
         self.register_buffer("sn_mask", sn.bool().view(m), persistent=False)
-        self.register_buffer("keep_prob", 1.0 - torch.tensor([s.dropout for s in self.specs]).view(m, 1, 1),
-                             persistent=False)
         # Spectral norm: running left/right singular vectors of the penultimate matrix [in, out].
         self.sn_layer = len(hidden) - 1 if len(hidden) >= 2 else None
         if self.sn_mode != "none" and self.sn_layer is None:
@@ -212,11 +215,13 @@ class EnsembleCritic(nn.Module):
                 masks = []
                 for first in range(run.start, run.stop, per):
                     kept = round((1.0 - self.specs[first].dropout) * 65536)
+                    if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
+                        raise ValueError(f"dropout {self.specs[first].dropout} is below the masks' resolution")
                     n = per * batch * width
                     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
                     words.random_(-(2**63), None, generator=generators[first // per])  # All 64 bits.
                     bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
-                    masks.append((bits < kept - 32768).to(torch.float32).mul_(65536 / kept))
+                    masks.append((bits < kept - 32768).to(layer.weight.dtype).mul_(65536 / kept))
                 row.append(masks[0] if len(masks) == 1 else torch.cat(masks))
             out.append(row)
         return out
@@ -254,13 +259,13 @@ class EnsembleCritic(nn.Module):
                 if masks[i][r] is not None:
                     part = part * masks[i][r]
                 if run.layer_norm:
-                    part = torch.addcmul(biases[r], F.layer_norm(part, part.shape[-1:]), scales[r])
+                    part = torch.addcmul(biases[r], F.layer_norm(part, part.shape[-1:], eps=LN_EPS), scales[r])
                 parts.append(F.relu(part))
             x = parts[0] if len(parts) == 1 else torch.cat(parts)
         if self.fn_mode != "none":
             # Q = wᵀ f / ‖f‖₂ (paper, Appendix "Feature Normalization"); eps guards a dead feature.
             def fn(f: torch.Tensor) -> torch.Tensor:
-                return f / f.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+                return f / f.norm(dim=-1, keepdim=True).clamp_min(FN_EPS)
 
             if self.fn_mode == "all":
                 x = fn(x)
@@ -284,10 +289,7 @@ class EnsembleCritic(nn.Module):
         """
         x = torch.cat([obs, act], dim=-1)
         masks = self.draw_masks(x.shape[1], dropout)
-        params: list[torch.Tensor] = []
-        for layer, weight in zip(self.hidden, self._weights()):
-            params += [weight, layer.bias]
-        params += [*self.ln_scale, *self.ln_bias, self.out.weight, self.out.bias]
+        params = stack_params(self._weights(), self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
         if not weight_grads:
             params = [p.detach() for p in params]
         return MLPStack.apply(self.plan, masks, x, *params).squeeze(-1)

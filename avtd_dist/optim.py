@@ -25,17 +25,16 @@ FUSED = hasattr(torch, "_fused_adam_")
 def flatten_(params: Sequence[torch.Tensor]) -> torch.Tensor:
     """Moves the parameters' values into one new contiguous buffer and makes each a view of it.
 
-    The Parameter objects stay the same (modules, state dicts and optimizers keep working); only
-    their storage changes. Returns the buffer, whose in-place updates update every parameter.
+    The Parameter objects stay the same (modules, in-place `load_state_dict` and optimizers keep
+    working); only their storage changes. Returns the buffer, whose in-place updates update every
+    parameter. Whatever gives a parameter new storage (deepcopy, pickling, `.to(device)`,
+    `load_state_dict(assign=True)`) cuts it off from the buffer: EnsembleAdam.step checks for that.
     """
     if not params:
         return torch.empty(0)
     flat = torch.cat([p.detach().reshape(-1) for p in params])
-    offset = 0
-    for p in params:
-        n = p.numel()
-        p.data = flat[offset : offset + n].view_as(p)
-        offset += n
+    for p, view in zip(params, views(flat, params)):
+        p.data = view
     return flat
 
 
@@ -73,9 +72,13 @@ class EnsembleAdam:
         self._exp_avg_sq = torch.zeros_like(self.flat)
         self._grad = torch.empty_like(self.flat)
         self._step = torch.zeros((), dtype=torch.float32, device=self.flat.device)  # The fused kernel's count.
+        self._last = self.flat[self.flat.numel() - self.params[-1].numel():]  # Where the last parameter lives.
         self.exp_avg = views(self._exp_avg, self.params)
         self.exp_avg_sq = views(self._exp_avg_sq, self.params)
         self.steps = torch.zeros(members, dtype=torch.float64)
+        # Each flat element's member, for bias corrections per member after a reset.
+        self._member = torch.cat([torch.arange(members, device=self.flat.device).repeat_interleave(p[0].numel())
+                                  for p in self.params]) if self.params else torch.empty(0, dtype=torch.long)
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
 
@@ -92,6 +95,11 @@ class EnsembleAdam:
             grads = [p.grad for p in self.params]  # type: ignore[misc]
         elif len(grads) != len(self.params):
             raise ValueError(f"EnsembleAdam.step: {len(grads)} gradients for {len(self.params)} parameters")
+        first, last = self.params[0], self.params[-1]
+        if first.data_ptr() != self.flat.data_ptr() or last.data_ptr() != self._last.data_ptr():
+            raise RuntimeError("EnsembleAdam.step: a parameter no longer lives in the optimizer's flat buffer "
+                               "(deepcopy, pickling, .to() or load_state_dict(assign=True) gave it new storage); "
+                               "build the optimizer again")
         g = self._grad
         if len(grads) == 1:
             g.copy_(grads[0].reshape(-1))
@@ -102,30 +110,29 @@ class EnsembleAdam:
         for i, mult in self.decay.items():
             self.params[i].mul_(mult)
         first = self.steps[0]
-        if bool((self.steps == first).all()):
-            if FUSED:
-                # Moments and the bias-corrected step in one pass; the decay was applied above.
-                self._step.fill_(float(first))
-                torch._fused_adam_([self.flat], [g], [self._exp_avg], [self._exp_avg_sq], [], [self._step],
-                                   lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps,
-                                   amsgrad=False, maximize=False)
-                return
-            self._exp_avg.lerp_(g, 1 - b1)
-            self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+        same = bool((self.steps == first).all())
+        if same and FUSED:
+            # Moments and the bias-corrected step in one pass; the decay was applied above.
+            self._step.fill_(float(first))
+            torch._fused_adam_([self.flat], [g], [self._exp_avg], [self._exp_avg_sq], [], [self._step],
+                               lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps,
+                               amsgrad=False, maximize=False)
+            return
+        self._exp_avg.lerp_(g, 1 - b1)
+        self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
+        if same:
             t = float(first)
             bc1, bc2 = 1 - b1**t, 1 - b2**t
             denom = self._exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
             self.flat.addcdiv_(self._exp_avg, denom, value=-self.lr / bc1)
             return
-        self._exp_avg.lerp_(g, 1 - b1)
-        self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
-        # Members at different steps (after a per-member reset): bias corrections per member.
-        bc1 = 1 - b1**self.steps
-        bc2 = 1 - b2**self.steps
-        for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq):
-            shape = (self.members,) + (1,) * (p.dim() - 1)
-            denom = (v.sqrt() / bc2.sqrt().to(p.dtype).view(shape)).add_(self.eps)
-            p.sub_((self.lr / bc1).to(p.dtype).view(shape) * m / denom)
+        # Members at different steps (after a per-member reset): bias corrections per member, each
+        # element taking its member's (torch's arithmetic for that member's step).
+        dtype, device = self.flat.dtype, self.flat.device
+        bc2_sqrt = (1 - b2**self.steps).sqrt().to(device, dtype)[self._member]
+        step_size = (self.lr / (1 - b1**self.steps)).to(device, dtype)[self._member]
+        denom = (self._exp_avg_sq.sqrt() / bc2_sqrt).add_(self.eps)
+        self.flat.sub_(step_size * self._exp_avg / denom)
 
     def reset_member(self, m: int) -> None:
         """Forgets member m's moments and step, as a freshly built optimizer would."""

@@ -9,8 +9,9 @@ import re
 DEFAULT_WD = 0.01
 DEFAULT_DO = 0.03
 DEFAULT_DROQ = 0.01
-# Dropout masks keep a unit when a 16-bit draw falls below round(keep·2¹⁶): keep ≥ 2⁻¹⁶ (networks.py).
-MAX_DROPOUT = 1.0 - 2.0**-16
+# Dropout masks keep a unit when a 16-bit draw falls below round(keep·2¹⁶) (networks.py): a rate
+# must be 0 or within [2⁻¹⁶, 1 − 2⁻¹⁶], the masks' resolution.
+MIN_DROPOUT, MAX_DROPOUT = 2.0**-16, 1.0 - 2.0**-16
 
 #: The paper's AVTD set (Section 5).
 PAPER_AGENTS: tuple[str, ...] = ("ln+wd0.01", "ln", "wd0.01", "droq0.03", "droq0.01")
@@ -103,9 +104,9 @@ def parse_agent_spec(spec: str) -> RegularizerSpec:
                 raise SpecError(f"spec token {token!r}: reset period must be a positive integer")
             fields["reset"] = int(steps)
     dropout = float(fields.get("do", fields.get("droq", 0.0)))  # type: ignore[arg-type]
-    if not 0.0 <= dropout <= MAX_DROPOUT:
-        raise SpecError(f"dropout rate in {spec!r} must be in [0, 1) and keep at least one unit in 2^16 "
-                        f"(at most {MAX_DROPOUT}); got {dropout}")
+    if dropout != 0.0 and not MIN_DROPOUT <= dropout <= MAX_DROPOUT:
+        raise SpecError(f"dropout rate in {spec!r} must be 0 or between 2^-16 and 1 - 2^-16 (the masks' "
+                        f"resolution: {MIN_DROPOUT:.3g} to {MAX_DROPOUT}); got {dropout}")
     wd = float(fields.get("wd", 0.0))  # type: ignore[arg-type]
     if wd < 0:
         raise SpecError(f"weight decay in {spec!r} must be ≥ 0; got {wd}")

@@ -181,5 +181,10 @@ def test_closed_form_actor_loss_gradients_are_autograds() -> None:
     grad_q, grad_logp, info2 = losses.actor_loss_grads(q, log_prob, alpha)
     assert torch.allclose(grad_q, expected[0], atol=1e-7) and torch.allclose(grad_logp, expected[1], atol=1e-7)
     assert torch.count_nonzero(grad_q) == 3 * 16  # Only the smaller critic of each pair gets a gradient.
+    # A tie goes to the critic autograd's min picks.
+    tied = torch.zeros(1, 2, 4, requires_grad=True)
+    loss, _ = losses.actor_loss(tied, torch.zeros(1, 4), torch.ones(1, 1))
+    (expected,) = torch.autograd.grad(loss, tied)
+    assert torch.equal(losses.actor_loss_grads(tied, torch.zeros(1, 4), torch.ones(1, 1))[0], expected)
     for key, value in info.items():
         assert torch.allclose(info2[key], value), key

@@ -21,8 +21,9 @@ CASES = {
 }
 
 
-def critic(names: list[str], hidden: tuple[int, ...] = (16, 16), dtype: torch.dtype = torch.float32) -> EnsembleCritic:
-    c = EnsembleCritic([parse_agent_spec(n) for n in names], OBS, ACT, hidden)
+def critic(names: list[str], hidden: tuple[int, ...] = (16, 16), dtype: torch.dtype = torch.float32,
+           per_spec: int = 2) -> EnsembleCritic:
+    c = EnsembleCritic([parse_agent_spec(n) for n in names], OBS, ACT, hidden, per_spec)
     g = torch.Generator().manual_seed(0)
     for m in range(c.members):
         c.init_member(m, g)
@@ -43,10 +44,17 @@ def gens(c: EnsembleCritic, seed: int) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(seed + i) for i in range(c.members // c.members_per_spec)]
 
 
+# (hidden sizes, members per spec): the default, layers of different widths with one member per
+# spec, and a single hidden layer (no SN there: it needs two).
+SHAPES = {"16-16 x2": ((16, 16), 2), "16-8-12 x1": ((16, 8, 12), 1)}
+
+
+@pytest.mark.parametrize("shape", list(SHAPES))
 @pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("dropout", [False, True])
-def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, dropout: bool) -> None:
-    c = critic(CASES[case])
+def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, dropout: bool, shape: str) -> None:
+    hidden, per_spec = SHAPES[shape]
+    c = critic(CASES[case], hidden=hidden, per_spec=per_spec)
     obs, act = inputs(c)
     c.power_iteration()
     params = list(c.parameters())
@@ -81,9 +89,23 @@ def test_input_gradient_alone_when_the_weights_are_detached() -> None:
         assert p.grad is None
 
 
+def test_a_single_hidden_layer_with_ln_fn_and_dropout_matches_the_reference() -> None:
+    c = critic(["droq0.3+fn", "ln", "do0.2"], hidden=(16,))
+    obs, act = inputs(c)
+    params = list(c.parameters())
+    q = c(obs, act, gens(c, 5))
+    q_ref = c.reference_forward(obs, act, gens(c, 5))
+    grads = torch.autograd.grad(q.sum(), [act, *params])
+    grads_ref = torch.autograd.grad(q_ref.sum(), [act, *params])
+    assert torch.allclose(q, q_ref, atol=1e-6)
+    for g, r in zip(grads, grads_ref, strict=True):
+        assert torch.allclose(g, r, atol=1e-5, rtol=1e-4)
+
+
 @pytest.mark.parametrize("case", ["mixed", "all ln"])
-def test_gradcheck_in_double_precision(case: str) -> None:
-    """Finite differences against the hand-written backward itself (no dropout: masks are fixed anyway)."""
+@pytest.mark.parametrize("dropout", [False, True])
+def test_gradcheck_in_double_precision(case: str, dropout: bool) -> None:
+    """Finite differences against the hand-written backward itself; each call draws the same masks."""
     c = critic(CASES[case], hidden=(6, 5), dtype=torch.float64)
     obs, act = inputs(c, torch.float64)
     c.power_iteration()
@@ -92,7 +114,7 @@ def test_gradcheck_in_double_precision(case: str) -> None:
 
     def q_of(a: torch.Tensor, *ps: torch.Tensor) -> torch.Tensor:
         state = dict(zip(names, ps, strict=True))
-        return torch.func.functional_call(c, state, (obs, a))
+        return torch.func.functional_call(c, state, (obs, a, gens(c, 11) if dropout else None))
 
     assert torch.autograd.gradcheck(q_of, (act.detach().clone().requires_grad_(True), *params), eps=1e-6,
                                     atol=1e-5, rtol=1e-4)

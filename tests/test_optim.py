@@ -171,6 +171,16 @@ def test_fused_kernel_and_explicit_formula_agree(monkeypatch: pytest.MonkeyPatch
         assert torch.allclose(a, b, atol=1e-7, rtol=1e-6)
 
 
+def test_a_parameter_given_new_storage_is_refused_not_silently_frozen() -> None:
+    import copy
+
+    params = [torch.nn.Parameter(torch.ones(2, 3)), torch.nn.Parameter(torch.zeros(2, 1))]
+    opt, moved = copy.deepcopy((EnsembleAdam(params, 2, 0.1), params))
+    moved[1].data = moved[1].data.clone()  # As .to(device) or load_state_dict(assign=True) would.
+    with pytest.raises(RuntimeError, match="no longer lives in the optimizer's flat buffer"):
+        opt.step([torch.ones(2, 3), torch.ones(2, 1)])
+
+
 def test_parameters_are_views_of_one_flat_buffer_that_the_step_updates() -> None:
     params = [torch.nn.Parameter(torch.ones(2, 3)), torch.nn.Parameter(torch.zeros(2, 1))]
     opt = EnsembleAdam(params, 2, 0.1)

@@ -70,8 +70,10 @@ def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:
     assert e.value.field == field
 
 
-def test_a_dropout_rate_must_keep_one_unit_in_2_to_the_16() -> None:
-    # The masks compare 16-bit draws with round(keep·2¹⁶); a rate that rounds keep to 0 is refused.
+@pytest.mark.parametrize("spec", ["do0.999999", "do0.000001", "droq1e-7"])
+def test_a_dropout_rate_within_the_masks_resolution_or_zero(spec: str) -> None:
+    # The masks compare 16-bit draws with round(keep·2¹⁶): a rate that rounds keep to 0 or to 1 is refused.
     assert parse_agent_spec("do0.9999").dropout == 0.9999
-    with pytest.raises(SpecError, match="at most 0.99998"):
-        parse_agent_spec("do0.999999")
+    assert parse_agent_spec("do0.0001").dropout == 0.0001
+    with pytest.raises(SpecError, match="between 2\\^-16 and 1 - 2\\^-16"):
+        parse_agent_spec(spec)
