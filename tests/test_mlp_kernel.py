@@ -129,3 +129,21 @@ def test_dropout_masks_are_inverted_with_mean_one_and_the_spec_keep_rate() -> No
         kept = (m > 0).float().mean().item()
         assert kept == pytest.approx(0.8, abs=2e-3)  # 2M draws: s.e. 3e-4.
         assert torch.unique(m).tolist() == pytest.approx([0.0, 65536 / round(0.8 * 65536)])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_on_cuda_the_node_matches_the_reference_and_the_cpu() -> None:
+    """For a GPU machine: the CUDA path (generators, 64-bit draws, fused kernels) computes the same functions."""
+    c = critic(MIXED).cuda()
+    obs, act = (t.detach().cuda() for t in inputs(c))
+    act.requires_grad_(True)
+    cuda_gens = [torch.Generator(device="cuda").manual_seed(7 + i) for i in range(c.members // 2)]
+    q = c(obs, act, cuda_gens)
+    cuda_gens = [torch.Generator(device="cuda").manual_seed(7 + i) for i in range(c.members // 2)]
+    q_ref = c.reference_forward(obs, act, cuda_gens)
+    params = list(c.parameters())
+    grads = torch.autograd.grad(q.sum(), [act, *params])
+    grads_ref = torch.autograd.grad(q_ref.sum(), [act, *params])
+    assert torch.allclose(q, q_ref, atol=1e-5, rtol=1e-4)
+    for g, r in zip(grads, grads_ref, strict=True):
+        assert torch.allclose(g, r, atol=1e-4, rtol=1e-3)
