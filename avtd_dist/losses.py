@@ -33,16 +33,11 @@ class _TanhGaussian(torch.autograd.Function):
         return a, log_prob
 
     @staticmethod
-    def backward(ctx, grad_a: torch.Tensor | None, grad_logp: torch.Tensor | None):  # noqa: ANN001, ANN205
-        a, std, noise = ctx.saved_tensors
-        grad_u = torch.zeros_like(a) if grad_a is None else grad_a * (1.0 - a * a)
-        if grad_logp is not None:
-            gl = grad_logp.unsqueeze(-1)
-            grad_u = grad_u + 2.0 * gl * a
-        grad_log_std = grad_u * std * noise
-        if grad_logp is not None:
-            grad_log_std = grad_log_std - gl
-        return grad_u, grad_log_std, None
+    def backward(ctx, grad_a: torch.Tensor, grad_logp: torch.Tensor):  # noqa: ANN001, ANN205
+        a, std, noise = ctx.saved_tensors  # Autograd passes zeros for an output that got no gradient.
+        gl = grad_logp.unsqueeze(-1)
+        grad_u = grad_a * (1.0 - a * a) + 2.0 * gl * a
+        return grad_u, grad_u * std * noise - gl, None
 
 
 def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
@@ -94,7 +89,8 @@ def critic_loss(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, di
 
 def _critic_info(q: torch.Tensor, sq: torch.Tensor) -> dict[str, torch.Tensor]:
     with torch.no_grad():
-        return {"critic/loss": sq.mean(dim=-1).sum(dim=-1), "critic/td_error": sq.mean(dim=(-1, -2)),
+        per_critic = sq.mean(dim=-1)  # The loss sums it over the critics, the TD error averages it.
+        return {"critic/loss": per_critic.sum(dim=-1), "critic/td_error": per_critic.mean(dim=-1),
                 "critic/q": q.mean(dim=(-1, -2))}
 
 

@@ -122,19 +122,18 @@ class EnsembleCritic(nn.Module):
         dims = [obs_dim + act_dim, *hidden]
         self.hidden = nn.ModuleList(EnsembleLinear(m, i, o) for i, o in zip(dims[:-1], dims[1:]))
         self.out = EnsembleLinear(m, dims[-1], 1)
-        def flags(values: list[float]) -> tuple[str, torch.Tensor]:
-            mode = "all" if all(values) else "none" if not any(values) else "some"
-            return mode, torch.tensor(values, dtype=torch.float32).view(m, 1, 1)
+        def mode(values: list[float]) -> str:
+            return "all" if all(values) else "none" if not any(values) else "some"
 
-        self.ln_mode, _ = flags([float(s.layer_norm) for s in self.specs])
+        self.ln_mode = mode([float(s.layer_norm) for s in self.specs])
         # LayerNorm's learned scale and bias exist only where some member uses LN.
         ln_dims = hidden if self.ln_mode != "none" else []
         self.ln_scale = nn.ParameterList(nn.Parameter(torch.ones(m, 1, d)) for d in ln_dims)
         self.ln_bias = nn.ParameterList(nn.Parameter(torch.zeros(m, 1, d)) for d in ln_dims)
-        self.fn_mode, _ = flags([float(s.feature_norm) for s in self.specs])
-        self.do_mode, _ = flags([s.dropout for s in self.specs])
-        self.sn_mode, sn = flags([float(s.spectral_norm) for s in self.specs])
-        self.register_buffer("sn_mask", sn.bool().view(m), persistent=False)
+        self.fn_mode = mode([float(s.feature_norm) for s in self.specs])
+        self.do_mode = mode([s.dropout for s in self.specs])
+        self.sn_mode = mode([float(s.spectral_norm) for s in self.specs])
+        self.register_buffer("sn_mask", torch.tensor([s.spectral_norm for s in self.specs]), persistent=False)
         # Spectral norm: running left/right singular vectors of the penultimate matrix [in, out].
         self.sn_layer = len(hidden) - 1 if len(hidden) >= 2 else None
         if self.sn_mode != "none" and self.sn_layer is None:

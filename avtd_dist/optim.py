@@ -76,15 +76,9 @@ class EnsembleAdam:
         self.exp_avg = views(self._exp_avg, self.params)
         self.exp_avg_sq = views(self._exp_avg_sq, self.params)
         self.steps = torch.zeros(members, dtype=torch.float64)
-        # Each flat element's member, for bias corrections per member after a reset.
-        self._member = torch.cat([torch.arange(members, device=self.flat.device).repeat_interleave(p[0].numel())
-                                  for p in self.params]) if self.params else torch.empty(0, dtype=torch.long)
+        self._member: torch.Tensor | None = None  # Each flat element's member; built at the first reset.
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
-
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor] | None = None) -> None:
@@ -129,6 +123,9 @@ class EnsembleAdam:
         # Members at different steps (after a per-member reset): bias corrections per member, each
         # element taking its member's (torch's arithmetic for that member's step).
         dtype, device = self.flat.dtype, self.flat.device
+        if self._member is None:
+            self._member = torch.cat([torch.arange(self.members, device=device).repeat_interleave(p[0].numel())
+                                      for p in self.params])
         bc2_sqrt = (1 - b2**self.steps).sqrt().to(device, dtype)[self._member]
         step_size = (self.lr / (1 - b1**self.steps)).to(device, dtype)[self._member]
         denom = (self._exp_avg_sq.sqrt() / bc2_sqrt).add_(self.eps)
