@@ -35,10 +35,11 @@ class SACGroup:
         config: SAC hyperparameters.
         seeds: one seed per agent.
         device: torch device.
+        compile: run the networks' passes (`run`, which the update calls) through torch.compile.
     """
 
     def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int, config: SACConfig,
-                 seeds: Sequence[int], device: str | torch.device = "cpu") -> None:
+                 seeds: Sequence[int], device: str | torch.device = "cpu", compile: bool = False) -> None:
         if len(specs) != len(seeds):
             raise ValueError(f"{len(specs)} specs but {len(seeds)} seeds")
         self.specs, self.config, self.device = list(specs), config, torch.device(device)
@@ -55,6 +56,9 @@ class SACGroup:
             self._init_member(m)
         self.target_critic = copy.deepcopy(self.critic)
         self.target_critic.requires_grad_(False)
+        if compile:
+            for net in (self.critic, self.target_critic, self.actor):
+                net.run = torch.compile(net.run, dynamic=False)  # type: ignore[method-assign]
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())
@@ -111,9 +115,9 @@ class SACGroup:
         return x.repeat_interleave(NUM_CRITICS, dim=0) if self.k > 1 else x.expand(NUM_CRITICS, -1, -1)
 
     def _q(self, critic: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor,
-           generators: Sequence[torch.Generator] | None, weight_grads: bool = True) -> torch.Tensor:
+           generators: Sequence[torch.Generator] | None) -> torch.Tensor:
         """Q of every critic, [K, 2, B]."""
-        q = critic(self._pairs(obs), self._pairs(act), generators, weight_grads)
+        q = critic(self._pairs(obs), self._pairs(act), generators)
         return q.view(self.k, NUM_CRITICS, -1)
 
     def _target(self, batch: Batch, dropout: Sequence[torch.Generator] | None,
@@ -143,33 +147,59 @@ class SACGroup:
         """
         batch = batch.grouped()
         dropout = self.generators if self.dropout_on else None
-        self.critic.power_iteration()
-        # DroQ: dropout stays on in the target computation.
-        target = self._target(batch, dropout, self.generators)
-        q = self._q(self.critic, batch.obs, batch.action, dropout)
-        # The loss's gradient in closed form (losses.critic_loss is the loss it differentiates).
-        grad_q, info = losses.critic_loss_grad(q, target)
-        self.critic_opt.step(torch.autograd.grad(q, self.critic_params, grad_q))
-        losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
-        if self.critic.sn_mode != "none":
-            self.target_critic.sn_u.copy_(self.critic.sn_u)
-            self.target_critic.sn_v.copy_(self.critic.sn_v)
-        self.critic_updates += 1
-        if update_actor:
-            info.update(self._update_actor(batch.obs, dropout))
+        # No autograd graph: the losses' gradients are closed-form and the networks' backward
+        # passes are chained by hand (critic_grads, actor_grads).
+        with torch.no_grad():
+            self.critic.power_iteration()
+            # DroQ: dropout stays on in the target computation.
+            target = self._target(batch, dropout, self.generators)
+            grads, info = self.critic_grads(batch, target, dropout)
+            self.critic_opt.step(grads)
+            losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
+            if self.critic.sn_mode != "none":
+                self.target_critic.sn_u.copy_(self.critic.sn_u)
+                self.target_critic.sn_v.copy_(self.critic.sn_v)
+            self.critic_updates += 1
+            if update_actor:
+                info.update(self._update_actor(batch.obs, dropout))
         return info
 
-    def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
-        mean, log_std = self.actor(obs)
-        act, logp = losses.tanh_gaussian_sample(mean, log_std, self._noise(tuple(mean.shape[1:]), self.generators))
+    @torch.no_grad()
+    def critic_grads(self, batch: Batch, target: torch.Tensor, dropout: Sequence[torch.Generator] | None,
+                     ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+        """d J_Q / d(critic parameters) against `target` ([K, B]), and the loss's info.
+
+        dJ_Q/dQ is closed-form (losses.critic_loss_grad; losses.critic_loss is the loss it
+        differentiates), then back-propagated by the critic's hand-written backward.
+        """
+        q, tape = self.critic.run(self._pairs(batch.obs), self._pairs(batch.action), dropout)
+        grad_q, info = losses.critic_loss_grad(q.view(self.k, NUM_CRITICS, -1), target)
+        return self.critic.grads(tape, grad_q.view(q.shape)), info
+
+    @torch.no_grad()
+    def actor_grads(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None,
+                    ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
+        """d J_π / d(actor parameters) (losses.actor_loss), log π of the sampled actions, and the info.
+
+        Draws the actions' noise, then (DroQ) the critics' dropout masks, from the agents' streams.
+        """
+        mean, log_std, actor_tape = self.actor.run(obs)
+        noise = self._noise(tuple(mean.shape[1:]), self.generators)
+        act, logp, sample_tape = losses.tanh_gaussian_forward(mean, log_std, noise)
         # DroQ keeps dropout on in the critic pass of the actor loss too.
-        q = self._q(self.critic, obs, act, dropout, weight_grads=False)
-        alpha = self.log_alpha.detach().exp().unsqueeze(-1)
-        # losses.actor_loss's gradients in closed form; no critic weight gradients are needed.
-        grad_q, grad_logp, info = losses.actor_loss_grads(q, logp, alpha)
-        self.actor_opt.step(torch.autograd.grad([q, logp], self.actor_params, [grad_q, grad_logp]))
-        with torch.no_grad():
-            _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
+        q, critic_tape = self.critic.run(self._pairs(obs), self._pairs(act), dropout)
+        alpha = self.log_alpha.exp().unsqueeze(-1)
+        grad_q, grad_logp, info = losses.actor_loss_grads(q.view(self.k, NUM_CRITICS, -1), logp, alpha)
+        # Each agent's action feeds both of its critics: their gradients add up.
+        grad_act = self.critic.action_grad(critic_tape, grad_q.view(q.shape))
+        grad_act = grad_act.view(self.k, NUM_CRITICS, *grad_act.shape[1:]).sum(1)
+        grad_mean, grad_log_std = losses.tanh_gaussian_backward(sample_tape, grad_act, grad_logp)
+        return self.actor.grads(actor_tape, grad_mean, grad_log_std), logp, info
+
+    def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
+        grads, logp, info = self.actor_grads(obs, dropout)
+        self.actor_opt.step(grads)
+        _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
         # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.
         self.alpha_opt.step([t_info["alpha/loss"]])
         self.actor_updates += 1

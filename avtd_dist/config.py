@@ -162,6 +162,8 @@ class ExperimentConfig:
     """Run directory; None makes runs/<env>-<seed>-<time>."""
     device: str = "cpu"
     """torch device of the learners (cpu, cuda)."""
+    compile: Literal["auto", "on", "off"] = "auto"
+    """torch.compile the learners' networks: auto: on CUDA only (on CPUs the compiled update measured slower than eager)."""
     torch_threads: int | None = None
     """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
     progress: bool = True
@@ -191,11 +193,17 @@ class ExperimentConfig:
         _require(self.backend in ("serial", "ray"), "backend", f"must be serial or ray; got {self.backend!r}")
         _require(self.device == "cpu" or self.device.startswith("cuda"), "device",
                  f"must be cpu or cuda[:N]; got {self.device!r}")
+        _require(self.compile in ("auto", "on", "off"), "compile", f"must be auto, on or off; got {self.compile!r}")
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):
             _require(sel[len("fixed:"):] in agents, "avtd.selection",
                      f"fixed:<agent> must name one of the agents {', '.join(agents)}; got {sel!r}")
+
+    @property
+    def compiles(self) -> bool:
+        """Whether the learners torch.compile their networks."""
+        return self.compile == "on" or (self.compile == "auto" and self.device.startswith("cuda"))
 
     @property
     def epsilon(self) -> float:

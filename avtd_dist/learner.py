@@ -45,7 +45,7 @@ class Learner:
         self.names = [config.agents[i] for i in self.indices]
         specs = [parse_agent_spec(n) for n in self.names]
         seeds = [agent_seed(config.seed, i) for i in self.indices]
-        self.group = SACGroup(specs, obs_dim, act_dim, config.sac, seeds, config.device)
+        self.group = SACGroup(specs, obs_dim, act_dim, config.sac, seeds, config.device, compile=config.compiles)
         self.rngs = [np.random.default_rng([s, 1]) for s in seeds]
         self.diag_rng = np.random.default_rng([config.seed, 2, *self.indices])
         self.reset_every = [s.reset_every for s in specs]

@@ -17,27 +17,41 @@ def _tanh_gaussian(u: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor) 
     return torch.tanh(u), (gauss - correction).sum(-1)
 
 
-class _TanhGaussian(torch.autograd.Function):
-    """`tanh_gaussian_sample` with its derivatives written out (one autograd node, not fifteen).
+def tanh_gaussian_forward(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
+                          ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
+    """`tanh_gaussian_sample` without autograd, and what `tanh_gaussian_backward` needs."""
+    std = log_std.exp()
+    a, log_prob = _tanh_gaussian(torch.addcmul(mean, std, noise), log_std, noise)
+    return a, log_prob, (a, std, noise)
+
+
+def tanh_gaussian_backward(saved: tuple[torch.Tensor, ...], grad_a: torch.Tensor, grad_logp: torch.Tensor,
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """d/dμ and d/d log σ of a `tanh_gaussian_forward` from dL/da and dL/d log π, written out.
 
     With u = μ + σ·ε, a = tanh(u) and log π = Σ [−ε²/2 − log σ − log(2π)/2 − 2(log 2 − u − softplus(−2u))]:
     ∂a/∂u = 1 − a², ∂ log π/∂u = 2a (the correction's derivative is −2 tanh u), ∂u/∂μ = 1,
     ∂u/∂ log σ = σ·ε, and ∂ log π/∂ log σ has the extra −1 of the Gaussian's normalizer.
     """
+    a, std, noise = saved
+    gl = grad_logp.unsqueeze(-1)
+    grad_u = grad_a * (1.0 - a * a) + 2.0 * gl * a
+    return grad_u, grad_u * std * noise - gl
+
+
+class _TanhGaussian(torch.autograd.Function):
+    """`tanh_gaussian_forward` and `tanh_gaussian_backward` as one autograd node (not fifteen)."""
 
     @staticmethod
     def forward(ctx, mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):  # noqa: ANN001, ANN205
-        std = log_std.exp()
-        a, log_prob = _tanh_gaussian(torch.addcmul(mean, std, noise), log_std, noise)
-        ctx.save_for_backward(a, std, noise)
+        a, log_prob, saved = tanh_gaussian_forward(mean, log_std, noise)
+        ctx.save_for_backward(*saved)
         return a, log_prob
 
     @staticmethod
     def backward(ctx, grad_a: torch.Tensor, grad_logp: torch.Tensor):  # noqa: ANN001, ANN205
-        a, std, noise = ctx.saved_tensors  # Autograd passes zeros for an output that got no gradient.
-        gl = grad_logp.unsqueeze(-1)
-        grad_u = grad_a * (1.0 - a * a) + 2.0 * gl * a
-        return grad_u, grad_u * std * noise - gl, None
+        # Autograd passes zeros for an output that got no gradient.
+        return (*tanh_gaussian_backward(ctx.saved_tensors, grad_a, grad_logp), None)
 
 
 def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor,
@@ -47,6 +61,8 @@ def tanh_gaussian_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch
     The change of variables subtracts Σ log(1 − tanh(u)²), computed stably as
     2·(log 2 − u − softplus(−2u)) (SAC paper, Appendix C, eq. 21).
     """
+    if not torch.is_grad_enabled():
+        return tanh_gaussian_forward(mean, log_std, noise)[:2]
     return _TanhGaussian.apply(mean, log_std, noise)
 
 
@@ -66,7 +82,7 @@ def critic_target(reward: torch.Tensor, terminated: torch.Tensor, next_q: torch.
         next_log_prob: [..., B], or None for the deterministic backup (no entropy term).
         alpha: temperature, broadcastable to [..., B].
     """
-    v = next_q.min(dim=-2).values
+    v = next_q.amin(dim=-2)
     if next_log_prob is not None:
         v = v - alpha * next_log_prob
     return reward + gamma * (1.0 - terminated) * v

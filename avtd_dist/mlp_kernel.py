@@ -1,4 +1,4 @@
-"""The ensemble MLPs' forward pass with a hand-written backward, as one autograd node.
+"""The ensemble MLPs' forward pass and its hand-written backward.
 
 Used for the critics (with their regularizers) and the actor (plain ReLU layers). Autograd over
 the critic's layer-by-layer code records a node per operation and, where members of
@@ -7,6 +7,10 @@ with a copy. Here a layer computes x·W + b for all members with one batched mat
 in place on contiguous member slices: the dropout mask, LayerNorm and its per-member affine, ReLU;
 the backward pass is written out in the same slices. The arithmetic is the layer-by-layer code's
 (`EnsembleCritic.features` is the reference the tests hold it to).
+
+`forward` returns a `Tape` and `backward` takes it: the SAC update chains them by hand (its
+losses' gradients are closed-form), with no autograd graph at all. `MLPStack` wraps the pair as
+one autograd node for everything else that differentiates through the networks.
 
 LayerNorm's backward uses torch's fused kernel on the saved normalized activation n̂ with mean 0
 and inverse deviation 1, which gives d/dn̂, then scales by the saved 1/σ: the same gradient as on
@@ -57,128 +61,174 @@ def _ln_rows(like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return like.new_zeros(shape), like.new_ones(shape)
 
 
-class MLPStack(torch.autograd.Function):
-    """The outputs [M, B, out] of every member from x [M, B, d] (for a critic, Q from x = [s, a]).
+@dataclass
+class Tape:
+    """What the backward pass of one `forward` needs: the layer inputs, the feature, the weights."""
 
-    Inputs after (plan, masks, x): W_i and b_i of each hidden layer, then (if plan.has_ln) the LN
-    scale and bias of each hidden layer, then the output layer's weight and bias. `masks[i][r]` is
-    run r's inverted-dropout mask at layer i, or None. Gradients are computed only for inputs that
-    require them (the actor step passes detached critic weights and gets d/dx alone).
+    plan: Plan
+    masks: Sequence[Sequence[torch.Tensor | None]]
+    inputs: list[torch.Tensor]  # x, then each hidden layer's output but the last.
+    feature: torch.Tensor  # The last hidden layer's output (FN applied).
+    weights: Sequence[torch.Tensor]
+    scales: Sequence[torch.Tensor]
+    w_out: torch.Tensor
+    normed: list[list[torch.Tensor | None]]
+    rstds: list[list[torch.Tensor | None]]
+    norms: list[torch.Tensor | None]
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (*self.inputs, self.feature, *self.weights, *self.scales, self.w_out)
+
+    def with_tensors(self, saved: Sequence[torch.Tensor]) -> Tape:
+        """The same tape holding `saved` (as `tensors()` orders them), e.g. autograd's checked copies."""
+        layers = self.plan.layers
+        n_scales = len(self.scales)
+        return Tape(self.plan, self.masks, list(saved[:layers]), saved[layers], saved[layers + 1 : 2 * layers + 1],
+                    saved[2 * layers + 1 : 2 * layers + 1 + n_scales], saved[-1], self.normed, self.rstds,
+                    self.norms)
+
+
+def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch.Tensor,
+            params: Sequence[torch.Tensor]) -> tuple[torch.Tensor, Tape]:
+    """The outputs [M, B, out] of every member from x [M, B, d], and the tape for `backward`.
+
+    `params`: W_i and b_i of each hidden layer, then (if plan.has_ln) the LN scale and bias of each
+    hidden layer, then the output layer's weight and bias. `masks[i][r]` is run r's
+    inverted-dropout mask at layer i, or None. No autograd graph is recorded.
+    """
+    layers = plan.layers
+    weights, biases = params[0 : 2 * layers : 2], params[1 : 2 * layers : 2]
+    scales = params[2 * layers : 3 * layers] if plan.has_ln else ()
+    shifts = params[3 * layers : 4 * layers] if plan.has_ln else ()
+    w_out, b_out = params[-2], params[-1]
+    inputs, normed, rstds = [], [], []
+    h_in = x
+    for i in range(layers):
+        h = torch.baddbmm(biases[i], h_in, weights[i])
+        scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+        shift_parts = plan.cut(shifts[i]) if plan.has_ln else None
+        layer_n: list[torch.Tensor | None] = []
+        layer_r: list[torch.Tensor | None] = []
+        for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
+            mask = masks[i][r]
+            if mask is not None:
+                part.mul_(mask)
+            if run.layer_norm:
+                n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], None, None, LN_EPS)
+                torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
+                layer_n.append(n)
+                layer_r.append(rstd)
+            else:
+                layer_n.append(None)
+                layer_r.append(None)
+        h.relu_()
+        inputs.append(h_in)
+        normed.append(layer_n)
+        rstds.append(layer_r)
+        h_in = h
+    norms: list[torch.Tensor | None] = []
+    for run, part in zip(plan.runs, plan.cut(h_in)):
+        if run.feature_norm:
+            # f = y / max(‖y‖, ε), in place; f > 0 exactly where y > 0, so f serves ReLU's backward.
+            norm = part.norm(dim=-1, keepdim=True)
+            part.div_(norm.clamp_min(FN_EPS))
+            norms.append(norm)
+        else:
+            norms.append(None)
+    out = torch.baddbmm(b_out, h_in, w_out)
+    return out, Tape(plan, masks, inputs, h_in, weights, scales, w_out, normed, rstds, norms)
+
+
+def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: slice | None = None,
+             ) -> tuple[torch.Tensor | None, list[torch.Tensor] | None]:
+    """d/dx and d/d(params) (in `forward`'s order) from dL/d(output) [M, B, out].
+
+    Args:
+        params: compute the parameters' gradients (else None).
+        x_cols: compute d/dx for these input columns (else None): the actor step needs the
+            critic's gradient with respect to the action alone.
+    """
+    plan = tape.plan
+    layers = plan.layers
+    inputs, feature, weights, scales, w_out = tape.inputs, tape.feature, tape.weights, tape.scales, tape.w_out
+    grad_w_out = torch.bmm(feature.transpose(1, 2), grad_out) if params else None
+    grad_b_out = grad_out.sum(1, keepdim=True) if params else None
+    # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
+    if w_out.shape[-1] == 1:
+        grad = grad_out * w_out.transpose(1, 2)
+    else:
+        grad = torch.bmm(grad_out, w_out.transpose(1, 2))
+    for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), tape.norms):
+        if norm is not None:
+            # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
+            dot = (part * gpart).sum(-1, keepdim=True).mul_(norm >= FN_EPS)
+            gpart.sub_(part * dot).div_(norm.clamp_min(FN_EPS))
+    grads_w: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_b: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_scale: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_shift: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grad_x = None
+    outputs = [*inputs[1:], feature]
+    for i in reversed(range(layers)):
+        dz = torch.ops.aten.threshold_backward(grad, outputs[i], 0)
+        if plan.has_ln and params:
+            grads_scale[i] = torch.zeros_like(scales[i])
+            grads_shift[i] = torch.zeros_like(scales[i])
+        scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+        for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
+            if run.layer_norm:
+                n, rstd = tape.normed[i][r], tape.rstds[i][r]
+                if params:
+                    sl = slice(run.start, run.stop)
+                    torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
+                    torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
+                zero, one = _ln_rows(n)  # type: ignore[arg-type]
+                dn = dpart * scale_parts[r]  # type: ignore[index]
+                dh = torch.ops.aten.native_layer_norm_backward(
+                    dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]  # type: ignore[union-attr]
+                dpart.copy_(dh.mul_(rstd))
+            mask = tape.masks[i][r]
+            if mask is not None:
+                dpart.mul_(mask)
+        if params:
+            grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz)
+            grads_b[i] = dz.sum(1, keepdim=True)
+        if i > 0:
+            grad = torch.bmm(dz, weights[i].transpose(1, 2))
+        elif x_cols is not None:
+            grad_x = torch.bmm(dz, weights[0][:, x_cols].transpose(1, 2))
+    if not params:
+        return grad_x, None
+    param_grads: list[torch.Tensor] = []
+    for w, b in zip(grads_w, grads_b):
+        param_grads += [w, b]
+    if plan.has_ln:
+        param_grads += [*grads_scale, *grads_shift]
+    param_grads += [grad_w_out, grad_b_out]  # type: ignore[list-item]
+    return grad_x, param_grads
+
+
+class MLPStack(torch.autograd.Function):
+    """`forward` and `backward` as one autograd node: MLPStack.apply(plan, masks, x, *params).
+
+    Gradients are computed only for inputs that require them (the actor step passes detached
+    critic weights and gets d/dx alone).
     """
 
     @staticmethod
     def forward(ctx, plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch.Tensor,  # noqa: ANN001
                 *params: torch.Tensor) -> torch.Tensor:
-        layers = plan.layers
-        weights, biases = params[0 : 2 * layers : 2], params[1 : 2 * layers : 2]
-        scales = params[2 * layers : 3 * layers] if plan.has_ln else ()
-        shifts = params[3 * layers : 4 * layers] if plan.has_ln else ()
-        w_out, b_out = params[-2], params[-1]
-        inputs, normed, rstds = [], [], []
-        h_in = x
-        for i in range(layers):
-            h = torch.baddbmm(biases[i], h_in, weights[i])
-            scale_parts = plan.cut(scales[i]) if plan.has_ln else None
-            shift_parts = plan.cut(shifts[i]) if plan.has_ln else None
-            layer_n, layer_r = [], []
-            for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
-                mask = masks[i][r]
-                if mask is not None:
-                    part.mul_(mask)
-                if run.layer_norm:
-                    n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], None, None, LN_EPS)
-                    torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
-                    layer_n.append(n)
-                    layer_r.append(rstd)
-                else:
-                    layer_n.append(None)
-                    layer_r.append(None)
-            h.relu_()
-            inputs.append(h_in)
-            normed.append(layer_n)
-            rstds.append(layer_r)
-            h_in = h
-        norms: list[torch.Tensor | None] = []
-        for run, part in zip(plan.runs, plan.cut(h_in)):
-            if run.feature_norm:
-                # f = y / max(‖y‖, ε), in place; f > 0 exactly where y > 0, so f serves ReLU's backward.
-                norm = part.norm(dim=-1, keepdim=True)
-                part.div_(norm.clamp_min(FN_EPS))
-                norms.append(norm)
-            else:
-                norms.append(None)
-        q = torch.baddbmm(b_out, h_in, w_out)
-        ctx.plan, ctx.masks, ctx.normed, ctx.rstds, ctx.norms = plan, masks, normed, rstds, norms
-        ctx.save_for_backward(*inputs, h_in, *weights, *scales, w_out)
-        return q
+        out, tape = forward(plan, masks, x, params)
+        ctx.tape = tape
+        ctx.save_for_backward(*tape.tensors())  # Autograd checks that none changed before backward.
+        return out
 
     @staticmethod
-    def backward(ctx, grad_q: torch.Tensor):  # noqa: ANN001, ANN205
-        plan: Plan = ctx.plan
-        layers = plan.layers
-        saved = ctx.saved_tensors
-        inputs, feature = saved[:layers], saved[layers]
-        weights = saved[layers + 1 : 2 * layers + 1]
-        scales = saved[2 * layers + 1 : 3 * layers + 1] if plan.has_ln else ()
-        w_out = saved[-1]
+    def backward(ctx, grad_out: torch.Tensor):  # noqa: ANN001, ANN205
+        tape = ctx.tape.with_tensors(ctx.saved_tensors)
         needs = ctx.needs_input_grad[2:]  # x, then params in order.
-        need_x = needs[0]
-        need_w = needs[1 : 2 * layers + 1 : 2]
-        need_b = needs[2 : 2 * layers + 1 : 2]
-        need_ln = any(needs[2 * layers + 1 : 4 * layers + 1]) if plan.has_ln else False
-        need_wo, need_bo = needs[-2], needs[-1]
-
-        grad_w_out = torch.bmm(feature.transpose(1, 2), grad_q) if need_wo else None
-        grad_b_out = grad_q.sum(1, keepdim=True) if need_bo else None
-        # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
-        if w_out.shape[-1] == 1:
-            grad = grad_q * w_out.transpose(1, 2)
-        else:
-            grad = torch.bmm(grad_q, w_out.transpose(1, 2))
-        for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), ctx.norms):
-            if norm is not None:
-                # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
-                dot = (part * gpart).sum(-1, keepdim=True).mul_(norm >= FN_EPS)
-                gpart.sub_(part * dot).div_(norm.clamp_min(FN_EPS))
-        grads_w: list[torch.Tensor | None] = [None] * layers
-        grads_b: list[torch.Tensor | None] = [None] * layers
-        grads_scale: list[torch.Tensor | None] = [None] * layers
-        grads_shift: list[torch.Tensor | None] = [None] * layers
-        grad_x = None
-        outputs = [*inputs[1:], feature]
-        for i in reversed(range(layers)):
-            dz = torch.ops.aten.threshold_backward(grad, outputs[i], 0)
-            if plan.has_ln and need_ln:
-                grads_scale[i] = torch.zeros_like(scales[i])
-                grads_shift[i] = torch.zeros_like(scales[i])
-            scale_parts = plan.cut(scales[i]) if plan.has_ln else None
-            for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
-                if run.layer_norm:
-                    n, rstd = ctx.normed[i][r], ctx.rstds[i][r]
-                    if need_ln:
-                        sl = slice(run.start, run.stop)
-                        torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])  # type: ignore[index]
-                        torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])  # type: ignore[index]
-                    zero, one = _ln_rows(n)
-                    dn = dpart * scale_parts[r]  # type: ignore[index]
-                    dh = torch.ops.aten.native_layer_norm_backward(
-                        dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]
-                    dpart.copy_(dh.mul_(rstd))
-                mask = ctx.masks[i][r]
-                if mask is not None:
-                    dpart.mul_(mask)
-            if need_w[i]:
-                grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz)
-            if need_b[i]:
-                grads_b[i] = dz.sum(1, keepdim=True)
-            if i > 0:
-                grad = torch.bmm(dz, weights[i].transpose(1, 2))
-            elif need_x:
-                grad_x = torch.bmm(dz, weights[0].transpose(1, 2))
-        param_grads: list[torch.Tensor | None] = []
-        for w, b in zip(grads_w, grads_b):
-            param_grads += [w, b]
-        if plan.has_ln:
-            param_grads += [*grads_scale, *grads_shift]
-        param_grads += [grad_w_out, grad_b_out]
-        return (None, None, grad_x, *param_grads)
+        grad_x, grads = backward(tape, grad_out, params=any(needs[1:]),
+                                 x_cols=slice(None) if needs[0] else None)
+        if grads is None:
+            return (None, None, grad_x, *[None] * (len(needs) - 1))
+        return (None, None, grad_x, *[g if need else None for g, need in zip(grads, needs[1:])])

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from avtd_dist import mlp_kernel
 from avtd_dist.mlp_kernel import FN_EPS, LN_EPS, MLPStack, Plan, Run
 from avtd_dist.specs import RegularizerSpec
 
@@ -60,6 +62,17 @@ def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinea
     return [*params, *ln, out.weight, out.bias]
 
 
+class ActorTape(NamedTuple):
+    kernel: mlp_kernel.Tape
+    log_std: torch.Tensor  # Before the clip.
+
+
+class CriticTape(NamedTuple):
+    kernel: mlp_kernel.Tape
+    sigma: torch.Tensor | None  # The SN layer's divisors [M] (1 for members without SN), or None.
+    obs_dim: int
+
+
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
@@ -79,12 +92,35 @@ class TanhGaussianActor(nn.Module):
         # jaxrl initializes the policy head with gain 1 (final_fc_init_scale).
         self.head.init_member(m, 1.0, generator)
 
+    def _params(self) -> list[torch.Tensor]:
+        return stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
-        params = stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
-        out = MLPStack.apply(self.plan, [[None]] * len(self.hidden), obs, *params)
+        if not torch.is_grad_enabled():
+            mean, log_std, _ = self.run(obs)
+            return mean, log_std
+        out = MLPStack.apply(self.plan, self._no_masks(), obs, *self._params())
         mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _no_masks(self) -> list[list[None]]:
+        return [[None]] * len(self.hidden)
+
+    @torch.no_grad()
+    def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, ActorTape]:
+        """`forward` without autograd, and the tape that `grads` differentiates it with."""
+        out, tape = mlp_kernel.forward(self.plan, self._no_masks(), obs, self._params())
+        mean, raw = out.chunk(2, dim=-1)
+        return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), ActorTape(tape, raw)
+
+    @torch.no_grad()
+    def grads(self, tape: ActorTape, grad_mean: torch.Tensor, grad_log_std: torch.Tensor) -> list[torch.Tensor]:
+        """d/d(parameters), in `parameters()` order, from dL/dμ and dL/d log σ of a `run`."""
+        # The clip passes the gradient where min ≤ log σ ≤ max (torch.clamp's backward).
+        inside = (tape.log_std >= LOG_STD_MIN) & (tape.log_std <= LOG_STD_MAX)
+        _, grads = mlp_kernel.backward(tape.kernel, torch.cat([grad_mean, grad_log_std * inside], dim=-1))
+        return grads  # type: ignore[return-value]  # stack_params' order is the registration order.
 
     def reference_forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`forward` layer by layer under autograd (the reference the tests hold it to)."""
@@ -143,6 +179,9 @@ class EnsembleCritic(nn.Module):
         self.register_buffer("sn_u", torch.zeros(m, sn_in))
         self.register_buffer("sn_v", torch.zeros(m, sn_out))
         self.plan = self._plan()
+        # Where each of `parameters()` sits in MLPStack's parameter order.
+        stacked = {id(p): i for i, p in enumerate(self._params([layer.weight for layer in self.hidden]))}
+        self._order = [stacked[id(p)] for p in self.parameters()]
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -225,15 +264,19 @@ class EnsembleCritic(nn.Module):
             out.append(row)
         return out
 
-    def _weights(self) -> list[torch.Tensor]:
-        """The hidden weight matrices as used: the SN layer's divided by σ for SN members."""
+    def _weights(self) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """The hidden weight matrices as used (the SN layer's divided by σ for SN members), and σ."""
         weights = [layer.weight for layer in self.hidden]
-        if self.sn_layer is not None and self.sn_mode != "none":
-            sigma = self.sigma()
-            if self.sn_mode == "some":
-                sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
-            weights[self.sn_layer] = weights[self.sn_layer] / sigma.view(-1, 1, 1)
-        return weights
+        if self.sn_layer is None or self.sn_mode == "none":
+            return weights, None
+        sigma = self.sigma()
+        if self.sn_mode == "some":
+            sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
+        weights[self.sn_layer] = weights[self.sn_layer] / sigma.view(-1, 1, 1)
+        return weights, sigma
+
+    def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        return stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
@@ -245,7 +288,7 @@ class EnsembleCritic(nn.Module):
         masks = self.draw_masks(x.shape[1], dropout)
         runs = self.plan.runs
         sizes = [r.stop - r.start for r in runs]
-        for i, (layer, weight) in enumerate(zip(self.hidden, self._weights())):
+        for i, (layer, weight) in enumerate(zip(self.hidden, self._weights()[0])):
             h = layer(x, weight)
             # split (not slicing) so that autograd joins the runs' gradients with one cat.
             hs = h.split(sizes) if len(runs) > 1 else (h,)
@@ -286,12 +329,46 @@ class EnsembleCritic(nn.Module):
             weight_grads: False detaches the critic's parameters, so a backward pass computes the
                 gradient with respect to the inputs only (the actor step's d Q / d a).
         """
+        if not torch.is_grad_enabled():
+            return self.run(obs, act, dropout)[0]
         x = torch.cat([obs, act], dim=-1)
         masks = self.draw_masks(x.shape[1], dropout)
-        params = stack_params(self._weights(), self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+        params = self._params(self._weights()[0])
         if not weight_grads:
             params = [p.detach() for p in params]
         return MLPStack.apply(self.plan, masks, x, *params).squeeze(-1)
+
+    @torch.no_grad()
+    def run(self, obs: torch.Tensor, act: torch.Tensor, dropout: Sequence[torch.Generator] | None = None,
+            ) -> tuple[torch.Tensor, CriticTape]:
+        """`forward` without autograd, and the tape that `grads` and `action_grad` differentiate it with."""
+        x = torch.cat([obs, act], dim=-1)
+        masks = self.draw_masks(x.shape[1], dropout)
+        weights, sigma = self._weights()
+        q, tape = mlp_kernel.forward(self.plan, masks, x, self._params(weights))
+        return q.squeeze(-1), CriticTape(tape, sigma, obs.shape[-1])
+
+    @torch.no_grad()
+    def grads(self, tape: CriticTape, grad_q: torch.Tensor) -> list[torch.Tensor]:
+        """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`."""
+        _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1))
+        assert grads is not None
+        if tape.sigma is not None:
+            # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
+            i, w = 2 * self.sn_layer, self.hidden[self.sn_layer].weight  # type: ignore[index, operator]
+            s = tape.sigma.view(-1, 1, 1)
+            d_sigma = (grads[i] * w).sum((1, 2)).div_(tape.sigma.square()).neg_()
+            if self.sn_mode == "some":
+                d_sigma.mul_(self.sn_mask)
+            grads[i] = (grads[i] / s).add_(d_sigma.view(-1, 1, 1) * self.sn_u.unsqueeze(-1) * self.sn_v.unsqueeze(1))
+        return [grads[i] for i in self._order]
+
+    @torch.no_grad()
+    def action_grad(self, tape: CriticTape, grad_q: torch.Tensor) -> torch.Tensor:
+        """dL/d(action) [M, B, act_dim] from dL/dQ [M, B] of a `run` (no weight gradients)."""
+        grad, _ = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), params=False,
+                                      x_cols=slice(tape.obs_dim, None))
+        return grad  # type: ignore[return-value]
 
     def decay_mask(self) -> dict[str, torch.Tensor]:
         """Per-member weight-decay coefficients for each decayed parameter ([M, 1, 1]).

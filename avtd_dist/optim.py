@@ -76,6 +76,7 @@ class EnsembleAdam:
         self.exp_avg = views(self._exp_avg, self.params)
         self.exp_avg_sq = views(self._exp_avg_sq, self.params)
         self.steps = torch.zeros(members, dtype=torch.float64)
+        self._common: int | None = 0  # Every member's step count while they are equal, else None.
         self._member: torch.Tensor | None = None  # Each flat element's member; built at the first reset.
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
@@ -101,13 +102,14 @@ class EnsembleAdam:
             torch.cat([x.reshape(-1) for x in grads], out=g)
         b1, b2 = self.betas
         self.steps += 1
+        if self._common is not None:
+            self._common += 1
         for i, mult in self.decay.items():
             self.params[i].mul_(mult)
-        first = self.steps[0]
-        same = bool((self.steps == first).all())
+        same = self._common is not None
         if same and FUSED:
             # Moments and the bias-corrected step in one pass; the decay was applied above.
-            self._step.fill_(float(first))
+            self._step.fill_(self._common)
             torch._fused_adam_([self.flat], [g], [self._exp_avg], [self._exp_avg_sq], [], [self._step],
                                lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps,
                                amsgrad=False, maximize=False)
@@ -115,7 +117,7 @@ class EnsembleAdam:
         self._exp_avg.lerp_(g, 1 - b1)
         self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
         if same:
-            t = float(first)
+            t = float(self._common)  # type: ignore[arg-type]
             bc1, bc2 = 1 - b1**t, 1 - b2**t
             denom = self._exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
             self.flat.addcdiv_(self._exp_avg, denom, value=-self.lr / bc1)
@@ -137,6 +139,11 @@ class EnsembleAdam:
             a[m].zero_()
             b[m].zero_()
         self.steps[m] = 0
+        self._sync_common()
+
+    def _sync_common(self) -> None:
+        first = self.steps[0]
+        self._common = int(first) if bool((self.steps == first).all()) else None
 
     def state_dict(self) -> dict[str, object]:
         return {"exp_avg": [t.clone() for t in self.exp_avg], "exp_avg_sq": [t.clone() for t in self.exp_avg_sq],
@@ -148,3 +155,4 @@ class EnsembleAdam:
         for dst, src in zip(self.exp_avg_sq, state["exp_avg_sq"]):  # type: ignore[call-overload]
             dst.copy_(src)
         self.steps.copy_(state["steps"])  # type: ignore[arg-type]
+        self._sync_common()

@@ -10,9 +10,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from avtd_dist import losses
 from avtd_dist.agent import SACGroup
 from avtd_dist.config import ExperimentConfig, SACConfig, ServiceConfig
 from avtd_dist.learner import Learner
+from avtd_dist.networks import EnsembleCritic
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
@@ -155,15 +157,20 @@ def test_validation_td_of_the_learner_equals_a_direct_computation_on_the_heldout
 
 
 # ----------------------------------------------------------------- dropout wiring (DroQ)
-def _record_dropout(module: torch.nn.Module, log: list[bool]) -> None:
-    """Logs, for every forward call, whether its output differs from the same call with dropout off."""
-    def hook(mod, args, kwargs, out):  # noqa: ANN001, ANN202
-        obs, act = args[0], args[1]
-        with torch.no_grad():
-            plain = type(mod).forward(mod, obs, act, None)
-        log.append(not torch.allclose(out, plain))
+def _record_dropout(critic: EnsembleCritic, log: list[bool]) -> None:
+    """Logs, for every pass of the critic, whether its output differs from the same pass with dropout off.
 
-    module.register_forward_hook(hook, with_kwargs=True)
+    Every pass goes through `run` (the update calls it directly, `forward` without autograd too).
+    """
+    run = critic.run
+
+    def logged(obs, act, dropout=None):  # noqa: ANN001, ANN202
+        q, tape = run(obs, act, dropout)
+        plain, _ = run(obs, act, None)
+        log.append(not torch.allclose(q, plain))
+        return q, tape
+
+    critic.run = logged  # type: ignore[method-assign]
 
 
 @pytest.mark.parametrize(("spec", "active"), [("droq0.2", True), ("do0.2", True), ("ln", False)])
@@ -328,3 +335,82 @@ def test_learner_keeps_the_actor_update_period(fill_buffer) -> None:  # noqa: AN
 def test_group_needs_one_seed_per_agent() -> None:
     with pytest.raises(ValueError):
         SACGroup([parse_agent_spec("ln")], OBS_DIM, ACT_DIM, SACConfig(), [1, 2])
+
+
+# ----------------------------------------------------------------- the hand-chained gradients = autograd
+MIXED = ["ln+wd0.01", "droq0.2", "sn", "fn+ln", "do0.1", "none"]
+
+
+def _trained_mixed(make_batch, specs: list[str]) -> SACGroup:  # noqa: ANN001
+    group = group_of(specs, seeds=[3 + i for i in range(len(specs))])
+    _train(group, make_batch, n=3)  # Away from init: non-trivial LN affine, SN vectors, biases.
+    return group
+
+
+@pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
+def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], make_batch) -> None:  # noqa: ANN001
+    group = _trained_mixed(make_batch, specs)
+    batch = Batch.stack([make_batch(8, seed=70 + m) for m in range(group.k)]).grouped()
+    dropout = group.generators if group.dropout_on else None
+    group.critic.power_iteration()
+    target = group._target(batch, dropout, group.generators)
+    states = [g.get_state() for g in group.generators]
+    grads, info = group.critic_grads(batch, target, dropout)
+    for g, s in zip(group.generators, states, strict=True):
+        g.set_state(s)  # The reference draws the same dropout masks.
+    q = group.critic.reference_forward(group._pairs(batch.obs), group._pairs(batch.action), dropout)
+    loss, ref_info = losses.critic_loss(q.view(group.k, 2, -1), target)
+    ref = torch.autograd.grad(loss, group.critic_params)
+    names = [n for n, _ in group.critic.named_parameters()]
+    for name, g, r in zip(names, grads, ref, strict=True):
+        assert g.shape == r.shape, name
+        assert torch.allclose(g, r, atol=1e-6, rtol=1e-4), f"d/d{name} differs by {(g - r).abs().max()}"
+        assert torch.count_nonzero(r) > 0, name  # Not vacuous.
+    for k, v in ref_info.items():
+        assert torch.allclose(info[k], v, atol=1e-6), k
+
+
+@pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
+def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], make_batch) -> None:  # noqa: ANN001
+    group = _trained_mixed(make_batch, specs)
+    with torch.no_grad():  # A log σ head that clips some units at both bounds exercises the clip's backward.
+        group.actor.head.bias[:, :, ACT_DIM:] = torch.tensor([3.0, -12.0])
+        group.actor.head.bias[0, 0, ACT_DIM] = 1.9
+    obs = torch.stack([make_batch(8, seed=90 + m).obs for m in range(group.k)])
+    dropout = group.generators if group.dropout_on else None
+    states = [g.get_state() for g in group.generators]
+    grads, logp, info = group.actor_grads(obs, dropout)
+    for g, s in zip(group.generators, states, strict=True):
+        g.set_state(s)  # Same action noise, then the same critic dropout masks.
+    mean, log_std = group.actor.reference_forward(obs)
+    noise = group._noise(tuple(mean.shape[1:]), group.generators)
+    act, ref_logp = losses.tanh_gaussian_sample_reference(mean, log_std, noise)
+    q = group.critic.reference_forward(group._pairs(obs), group._pairs(act), dropout)
+    alpha = group.log_alpha.detach().exp().unsqueeze(-1)
+    loss, ref_info = losses.actor_loss(q.view(group.k, 2, -1), ref_logp, alpha)
+    ref = torch.autograd.grad(loss, group.actor_params)
+    assert torch.allclose(logp, ref_logp.detach(), atol=1e-5)
+    names = [n for n, _ in group.actor.named_parameters()]
+    for name, g, r in zip(names, grads, ref, strict=True):
+        assert torch.allclose(g, r, atol=1e-6, rtol=1e-4), f"d/d{name} differs by {(g - r).abs().max()}"
+        assert torch.count_nonzero(r) > 0, name
+    for k, v in ref_info.items():
+        assert torch.allclose(info[k], v, atol=1e-5), k
+
+
+@pytest.mark.slow
+def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch) -> None:  # noqa: ANN001
+    """torch.compile (what a learner on CUDA uses) keeps the arithmetic, dropout draws and SN included."""
+    specs, seeds = [parse_agent_spec(s) for s in ("droq0.2", "sn+ln")], [5, 6]
+    cfg = SACConfig(hidden_dims=(16, 16), batch_size=8)
+    eager = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds)
+    compiled = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, compile=True)
+    assert "run" in vars(compiled.critic) and "run" not in vars(eager.critic)  # The compiled pass is in place.
+    for i in range(3):
+        batch = Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)])
+        eager.update(batch, update_actor=True)
+        compiled.update(batch, update_actor=True)
+    for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
+                      strict=True):
+        assert torch.allclose(pe, pc, atol=1e-5)
+    assert not torch.equal(eager.critic_params[0], group_of(["droq0.2", "sn+ln"], seeds).critic_params[0])

@@ -68,7 +68,8 @@ def test_analytic_flops_count_every_matmul_of_the_update() -> None:
     c = 3 * 4 + 4 * 1  # Critic forward: (obs+act)→4→1.
     a = 2 * 4 + 4 * 2  # Actor forward: obs→4→2·|A|.
     critic_step = a + c + (c + c + (c - 3 * 4))  # Target pass, online forward, backward.
-    actor_step = a + 2 * c + a + (a - 2 * 4)  # Actor fwd, critic fwd+input grads, actor backward.
+    # Actor fwd, critic fwd + input grads (to the action alone at the first layer), actor backward.
+    actor_step = a + 2 * c - 2 * 4 + a + (a - 2 * 4)
     assert update_flops(2, 1, [4], 1, False, critics=1) == 2 * critic_step
     assert update_flops(2, 1, [4], 1, True, critics=1) == 2 * (critic_step + actor_step)
     assert update_flops(2, 1, [4], 3, True, agents=5, critics=1) == 15 * update_flops(2, 1, [4], 1, True, critics=1)

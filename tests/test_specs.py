@@ -63,11 +63,17 @@ def test_config_names_the_agents_field_for_a_bad_spec() -> None:
 
 @pytest.mark.parametrize(("kwargs", "field"), [
     (dict(utd=0), "utd"), (dict(agents=("ln", "ln")), "agents"), (dict(steps=0), "steps"),
+    (dict(compile="yes"), "compile"),
 ])
 def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ConfigError) as e:
         ExperimentConfig(**kwargs)
     assert e.value.field == field
+
+
+def test_networks_are_compiled_on_cuda_by_default_and_when_asked() -> None:
+    assert not ExperimentConfig().compiles and ExperimentConfig(device="cuda").compiles
+    assert ExperimentConfig(compile="on").compiles and not ExperimentConfig(device="cuda:1", compile="off").compiles
 
 
 @pytest.mark.parametrize("spec", ["do0.999999", "do0.000001", "droq1e-7"])

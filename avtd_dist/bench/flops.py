@@ -72,7 +72,8 @@ def update_flops(obs_dim: int, act_dim: int, hidden: Sequence[int], batch: int, 
     Critic step: the actor at s′ and the target critics at (s′, a′) forward; the critics forward,
     then backward for the weight gradients and the input gradients of every layer but the first.
     Actor step: the actor forward, the critics forward and backward to the action (input
-    gradients of every layer, no weight gradients), then the actor's backward.
+    gradients of every layer, the first layer's for the action columns alone; no weight
+    gradients), then the actor's backward.
     """
     critic = [obs_dim + act_dim, *hidden, 1]
     actor = [obs_dim, *hidden, 2 * act_dim]
@@ -80,7 +81,7 @@ def update_flops(obs_dim: int, act_dim: int, hidden: Sequence[int], batch: int, 
     c_first, a_first = critic[0] * critic[1], actor[0] * actor[1]
     macs = a + critics * c + critics * (c + c + (c - c_first))
     if update_actor:
-        macs += a + critics * (c + c) + a + (a - a_first)
+        macs += a + critics * (c + c - obs_dim * hidden[0]) + a + (a - a_first)
     return 2.0 * macs * batch * agents
 
 

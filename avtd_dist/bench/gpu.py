@@ -1,9 +1,10 @@
 """`avtd-dist bench gpu`: ms per fused K = 5 update on CUDA, and a paper-gym run's projected wall time.
 
-The fused group runs eagerly on the GPU, and optionally with its critic forward compiled by
-torch.compile (`--compile`; a compile failure falls back to eager and says so). The projection of
-a full paper-gym run (300k env steps, 5k warm-up, UTD 20, actor every 20 critic updates) adds the
-measured cost of one env step with the acting policy. Without CUDA it says so and exits 0.
+The fused group runs eagerly on the GPU, and optionally with its networks' passes compiled by
+torch.compile (`--compile`, what a learner on CUDA does by default; a compile failure falls back to
+eager and says so). The projection of a full paper-gym run (300k env steps, 5k warm-up, UTD 20,
+actor every 20 critic updates) adds the measured cost of one env step with the acting policy.
+Without CUDA it says so and exits 0.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def main(argv: list[str]) -> int:
     p = base_parser("gpu", __doc__.splitlines()[0])
     p.add_argument("--agents", nargs="+", default=list(PAPER_AGENTS))
     p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--compile", action="store_true", help="also time the group with torch.compile'd critics")
+    p.add_argument("--compile", action="store_true", help="also time the group with its networks compiled by torch.compile")
     args = p.parse_args(argv)
     check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
     if not torch.cuda.is_available():
@@ -66,11 +67,10 @@ def main(argv: list[str]) -> int:
     work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch, device="cuda")
     modes = {"eager": work}
     if args.compile:
-        compiled = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch, device="cuda")
+        compiled = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch, device="cuda",
+                                compile=True)  # As a learner on CUDA runs (ExperimentConfig.compile auto).
         try:
             t0 = time.perf_counter()
-            for net in (compiled.group.critic, compiled.group.target_critic):
-                net.forward = torch.compile(net.forward, dynamic=False)
             compiled.step(True)()
             torch.cuda.synchronize()
             print(f"torch.compile: first update (compilation) took {time.perf_counter() - t0:.1f} s")

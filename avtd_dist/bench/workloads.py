@@ -39,10 +39,11 @@ class AVTDWorkload:
     """A group of agents (one SACGroup) and one sampling stream per agent, as a Learner holds them."""
 
     def __init__(self, agents: Sequence[str], obs_dim: int, act_dim: int, hidden: Sequence[int], batch: int,
-                 seeds: Sequence[int] | None = None, device: str = "cpu") -> None:
+                 seeds: Sequence[int] | None = None, device: str = "cpu", compile: bool = False) -> None:
         config = SACConfig(hidden_dims=tuple(hidden), batch_size=batch)
         seeds = list(seeds) if seeds is not None else list(range(len(agents)))
-        self.group = SACGroup([parse_agent_spec(a) for a in agents], obs_dim, act_dim, config, seeds, device)
+        self.group = SACGroup([parse_agent_spec(a) for a in agents], obs_dim, act_dim, config, seeds, device,
+                              compile=compile)
         self.buffer = random_buffer(obs_dim, act_dim)
         self.rngs = [np.random.default_rng([s, 1]) for s in seeds]
         self.batch, self.device = batch, device
