@@ -58,7 +58,7 @@ class SACGroup:
         self.target_critic.requires_grad_(False)
         if compile:
             for net in (self.critic, self.target_critic, self.actor):
-                net.run = torch.compile(net.run, dynamic=False)  # type: ignore[method-assign]
+                net.run = torch.compile(net.run, dynamic=False)  # type: ignore[method-assign, assignment]
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())

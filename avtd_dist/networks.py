@@ -10,6 +10,7 @@ regularizers run as one computation (paper, Appendix "Implementation Details").
 from __future__ import annotations
 
 import math
+import typing
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -355,12 +356,14 @@ class EnsembleCritic(nn.Module):
         assert grads is not None
         if tape.sigma is not None:
             # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
-            i, w = 2 * self.sn_layer, self.hidden[self.sn_layer].weight  # type: ignore[index, operator]
-            s = tape.sigma.view(-1, 1, 1)
+            i = 2 * self.sn_layer  # type: ignore[operator]
+            w: torch.Tensor = self.hidden[self.sn_layer].weight  # type: ignore[index, assignment]
+            u, v, mask = typing.cast("tuple[torch.Tensor, ...]", (self.sn_u, self.sn_v, self.sn_mask))
             d_sigma = (grads[i] * w).sum((1, 2)).div_(tape.sigma.square()).neg_()
             if self.sn_mode == "some":
-                d_sigma.mul_(self.sn_mask)
-            grads[i] = (grads[i] / s).add_(d_sigma.view(-1, 1, 1) * self.sn_u.unsqueeze(-1) * self.sn_v.unsqueeze(1))
+                d_sigma.mul_(mask)
+            outer = d_sigma.view(-1, 1, 1) * u.unsqueeze(-1) * v.unsqueeze(1)
+            grads[i] = (grads[i] / tape.sigma.view(-1, 1, 1)).add_(outer)
         return [grads[i] for i in self._order]
 
     @torch.no_grad()

@@ -56,7 +56,7 @@ def main(argv: list[str]) -> int:
     p = base_parser("gpu", __doc__.splitlines()[0])
     p.add_argument("--agents", nargs="+", default=list(PAPER_AGENTS))
     p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--compile", action="store_true", help="also time the group with its networks compiled by torch.compile")
+    p.add_argument("--compile", action="store_true", help="also time the group with torch.compile")
     args = p.parse_args(argv)
     check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
     if not torch.cuda.is_available():
