@@ -251,7 +251,8 @@ class EnsembleCritic(nn.Module):
                 if not run.dropout:
                     row.append(None)
                     continue
-                masks = []
+                masks = torch.empty(run.stop - run.start, batch, width, dtype=layer.weight.dtype,
+                                    device=layer.weight.device)
                 for first in range(run.start, run.stop, per):
                     kept = round((1.0 - self.specs[first].dropout) * 65536)
                     if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
@@ -260,8 +261,13 @@ class EnsembleCritic(nn.Module):
                     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
                     words.random_(-(2**63), None, generator=generators[first // per])  # All 64 bits.
                     bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
-                    masks.append((bits < kept - 32768).to(layer.weight.dtype).mul_(65536 / kept))
-                row.append(masks[0] if len(masks) == 1 else torch.cat(masks))
+                    # Kept (bits < kept − 2¹⁵) exactly where (kept − 2¹⁵ − ½) − bits ≥ ½, which the clamp
+                    # makes ½ (dropped: 0); all exact in float. Three vectorized passes: a comparison
+                    # and a bool-to-float conversion cost more than twice that on the CPU.
+                    mask = masks[first - run.start : first - run.start + per]
+                    torch.sub(torch.tensor(kept - 32768.5), bits, out=mask)
+                    mask.clamp_(0.0, 0.5).mul_(2 * 65536 / kept)
+                row.append(masks)
             out.append(row)
         return out
 

@@ -147,3 +147,22 @@ def test_on_cuda_the_node_matches_the_reference_and_the_cpu() -> None:
     assert torch.allclose(q, q_ref, atol=1e-5, rtol=1e-4)
     for g, r in zip(grads, grads_ref, strict=True):
         assert torch.allclose(g, r, atol=1e-4, rtol=1e-3)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_each_mask_is_its_16_bit_draws_compared_with_the_keep_threshold(dtype: torch.dtype) -> None:
+    # Two agents in one run with different rates: each agent's units come from its own stream.
+    c = critic(["do0.3", "do0.01"], hidden=(16, 24), dtype=dtype)
+    masks = c.draw_masks(B, gens(c, 9))
+    streams = gens(c, 9)
+    for layer, width in zip(masks, (16, 24), strict=True):
+        (m,) = layer
+        assert m is not None and m.dtype == dtype and m.shape == (4, B, width)
+        for agent, rate in enumerate((0.3, 0.01)):
+            kept = round((1 - rate) * 65536)
+            words = torch.empty((2 * B * width + 3) // 4, dtype=torch.int64).random_(-(2**63), None,
+                                                                                    generator=streams[agent])
+            bits = words.view(torch.int16)[: 2 * B * width].view(2, B, width)
+            expected = (bits < kept - 32768).to(dtype) * (65536 / kept)
+            assert torch.equal(m[2 * agent : 2 * agent + 2], expected)
+            assert not torch.signbit(m).any()  # Dropped units are +0.
