@@ -9,8 +9,9 @@ agents with the same seeds compute the same numbers.
 from __future__ import annotations
 
 import copy
+import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,32 @@ from avtd_dist.specs import RegularizerSpec
 from avtd_dist.types import Batch
 
 NUM_CRITICS = 2  # Twin critics (clipped double Q).
+log = logging.getLogger(__name__)
+
+
+def compiled_or_eager(fn: Callable[..., Any], backend: str | Callable[..., Any] = "inductor") -> Callable[..., Any]:
+    """`fn` through torch.compile; if compiling fails (no compiler, an unsupported device), `fn` itself.
+
+    The compiler runs at the first call: a failure there is logged once with its reason and that
+    call and every later one run eagerly. Errors that are not the compiler's propagate.
+    """
+    compiled = torch.compile(fn, dynamic=False, backend=backend)
+    current = [compiled]
+
+    def run(*args: Any, **kwargs: Any) -> Any:
+        if current[0] is fn:
+            return fn(*args, **kwargs)
+        try:
+            return current[0](*args, **kwargs)
+        except torch._dynamo.exc.TorchDynamoException as e:  # BackendCompilerFailed and the like.
+            cause = getattr(e, "inner_exception", None) or e.__cause__ or e
+            reason = next((line for line in str(cause).splitlines() if line.strip()), "")
+            log.warning("torch.compile failed for %s (%s: %s); running it eagerly",
+                        getattr(fn, "__qualname__", fn), type(cause).__name__, reason)
+            current[0] = fn
+            return fn(*args, **kwargs)
+
+    return run
 
 
 class SACGroup:
@@ -58,7 +85,7 @@ class SACGroup:
         self.target_critic.requires_grad_(False)
         if compile:
             for net in (self.critic, self.target_critic, self.actor):
-                net.run = torch.compile(net.run, dynamic=False)  # type: ignore[method-assign, assignment]
+                net.run = compiled_or_eager(net.run)  # type: ignore[method-assign]
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())

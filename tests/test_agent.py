@@ -414,3 +414,30 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch) -> 
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)
     assert not torch.equal(eager.critic_params[0], group_of(["droq0.2", "sn+ln"], seeds).critic_params[0])
+
+
+def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogCaptureFixture) -> None:
+    from avtd_dist.agent import compiled_or_eager
+
+    calls = []
+
+    def broken_backend(gm, example_inputs):  # noqa: ANN001, ANN202
+        calls.append(1)
+        raise RuntimeError("no compiler for this device")
+
+    def f(x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x) * 2
+
+    run = compiled_or_eager(f, backend=broken_backend)
+    x = torch.tensor([-1.0, 3.0])
+    with caplog.at_level("WARNING", logger="avtd_dist.agent"):
+        assert torch.equal(run(x), torch.tensor([0.0, 6.0]))
+        assert torch.equal(run(x), torch.tensor([0.0, 6.0]))
+    assert calls == [1]  # Compiled once, then eager.
+    assert len(caplog.records) == 1 and "no compiler for this device" in caplog.text
+
+    def bad(x: torch.Tensor) -> torch.Tensor:
+        raise ValueError("not the compiler's error")
+
+    with pytest.raises(Exception, match="not the compiler's error"):
+        compiled_or_eager(bad, backend="eager")(x)
