@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from avtd_dist import losses
+from avtd_dist import losses, mlp_kernel
 from avtd_dist.config import SACConfig
 from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
 from avtd_dist.optim import EnsembleAdam, flatten_
@@ -29,26 +29,29 @@ log = logging.getLogger(__name__)
 
 
 def compiled_or_eager(fn: Callable[..., Any], backend: str | Callable[..., Any] = "inductor") -> Callable[..., Any]:
-    """`fn` through torch.compile; if compiling fails (no compiler, an unsupported device), `fn` itself.
+    """`fn` through torch.compile; where compiling fails (no compiler, an unsupported device), `fn` itself.
 
-    The compiler runs at the first call: a failure there is logged once with its reason and that
-    call and every later one run eagerly. Errors that are not the compiler's propagate.
+    `fn` must be pure (no randomness, no input changed), so that a call whose compilation failed
+    part-way can run again eagerly. If the eager call succeeds where the compiled one failed, the
+    failure is logged once with its cause and every later call runs eagerly; if it fails too, its
+    error propagates and nothing changes.
     """
-    compiled = torch.compile(fn, dynamic=False, backend=backend)
+    compiled = torch.compile(fn, backend=backend)
     current = [compiled]
 
     def run(*args: Any, **kwargs: Any) -> Any:
         if current[0] is fn:
             return fn(*args, **kwargs)
         try:
-            return current[0](*args, **kwargs)
+            return compiled(*args, **kwargs)
         except torch._dynamo.exc.TorchDynamoException as e:  # BackendCompilerFailed and the like.
+            out = fn(*args, **kwargs)  # An error of the computation itself is raised here.
             cause = getattr(e, "inner_exception", None) or e.__cause__ or e
             reason = next((line for line in str(cause).splitlines() if line.strip()), "")
             log.warning("torch.compile failed for %s (%s: %s); running it eagerly",
                         getattr(fn, "__qualname__", fn), type(cause).__name__, reason)
             current[0] = fn
-            return fn(*args, **kwargs)
+            return out
 
     return run
 
@@ -62,7 +65,7 @@ class SACGroup:
         config: SAC hyperparameters.
         seeds: one seed per agent.
         device: torch device.
-        compile: run the networks' passes (`run`, which the update calls) through torch.compile.
+        compile: run the networks' forward computation (`kernel_forward`) through torch.compile.
     """
 
     def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int, config: SACConfig,
@@ -85,7 +88,7 @@ class SACGroup:
         self.target_critic.requires_grad_(False)
         if compile:
             for net in (self.critic, self.target_critic, self.actor):
-                net.run = compiled_or_eager(net.run)  # type: ignore[method-assign]
+                net.kernel_forward = compiled_or_eager(mlp_kernel.forward)  # type: ignore[method-assign]
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())

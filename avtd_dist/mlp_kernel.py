@@ -79,13 +79,15 @@ class Tape:
     def tensors(self) -> tuple[torch.Tensor, ...]:
         return (*self.inputs, self.feature, *self.weights, *self.scales, self.w_out)
 
-    def with_tensors(self, saved: Sequence[torch.Tensor]) -> Tape:
-        """The same tape holding `saved` (as `tensors()` orders them), e.g. autograd's checked copies."""
-        layers = self.plan.layers
-        n_scales = len(self.scales)
-        return Tape(self.plan, self.masks, list(saved[:layers]), saved[layers], saved[layers + 1 : 2 * layers + 1],
-                    saved[2 * layers + 1 : 2 * layers + 1 + n_scales], saved[-1], self.normed, self.rstds,
-                    self.norms)
+    @staticmethod
+    def from_saved(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], saved: Sequence[torch.Tensor],
+                   normed: list[list[torch.Tensor | None]], rstds: list[list[torch.Tensor | None]],
+                   norms: list[torch.Tensor | None]) -> Tape:
+        """A tape from `tensors()`' order (autograd's checked copies) and the rest."""
+        layers = plan.layers
+        n_scales = layers if plan.has_ln else 0
+        return Tape(plan, masks, list(saved[:layers]), saved[layers], saved[layers + 1 : 2 * layers + 1],
+                    saved[2 * layers + 1 : 2 * layers + 1 + n_scales], saved[-1], normed, rstds, norms)
 
 
 def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch.Tensor,
@@ -219,13 +221,15 @@ class MLPStack(torch.autograd.Function):
     def forward(ctx, plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch.Tensor,  # noqa: ANN001
                 *params: torch.Tensor) -> torch.Tensor:
         out, tape = forward(plan, masks, x, params)
-        ctx.tape = tape
-        ctx.save_for_backward(*tape.tensors())  # Autograd checks that none changed before backward.
+        # Autograd checks that none of these changed before backward, and frees them after it.
+        ctx.save_for_backward(*tape.tensors())
+        ctx.rest = (plan, masks, tape.normed, tape.rstds, tape.norms)
         return out
 
     @staticmethod
     def backward(ctx, grad_out: torch.Tensor):  # noqa: ANN001, ANN205
-        tape = ctx.tape.with_tensors(ctx.saved_tensors)
+        plan, masks, normed, rstds, norms = ctx.rest
+        tape = Tape.from_saved(plan, masks, ctx.saved_tensors, normed, rstds, norms)
         needs = ctx.needs_input_grad[2:]  # x, then params in order.
         grad_x, grads = backward(tape, grad_out, params=any(needs[1:]),
                                  x_cols=slice(None) if needs[0] else None)

@@ -38,6 +38,17 @@ def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -
         weight.copy_((gain * q).to(weight.dtype))
 
 
+def keep_mask(bits: torch.Tensor, kept: int, out: torch.Tensor) -> torch.Tensor:
+    """The inverted-dropout mask of int16 draws: 2¹⁶/kept where bits < kept − 2¹⁵, else 0, into `out`.
+
+    Kept exactly where (kept − 2¹⁵ − ½) − bits ≥ ½, which the clamp makes ½ (dropped: +0); all
+    exact in float. Three vectorized passes: a comparison and a bool-to-float conversion cost more
+    than twice that on the CPU.
+    """
+    torch.sub(torch.tensor(kept - 32768.5), bits, out=out)
+    return out.clamp_(0.0, 0.5).mul_(2 * 65536 / kept)
+
+
 class EnsembleLinear(nn.Module):
     """M independent affine maps: x [M, B, in] → [M, B, out] by one `baddbmm`."""
 
@@ -77,6 +88,10 @@ class CriticTape(NamedTuple):
 class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
+    # The forward computation `run` calls: pure (no randomness, no input changed), so an instance
+    # may replace it by a compiled version (SACGroup(compile=True)).
+    kernel_forward = staticmethod(mlp_kernel.forward)
+
     def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
         super().__init__()
         dims = [obs_dim, *hidden]
@@ -111,7 +126,7 @@ class TanhGaussianActor(nn.Module):
     @torch.no_grad()
     def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, ActorTape]:
         """`forward` without autograd, and the tape that `grads` differentiates it with."""
-        out, tape = mlp_kernel.forward(self.plan, self._no_masks(), obs, self._params())
+        out, tape = self.kernel_forward(self.plan, self._no_masks(), obs, self._params())
         mean, raw = out.chunk(2, dim=-1)
         return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), ActorTape(tape, raw)
 
@@ -146,6 +161,8 @@ class EnsembleCritic(nn.Module):
     Layer order per hidden layer: Linear → Dropout → LayerNorm → ReLU (DroQ's order); SN on the
     penultimate hidden→hidden matrix; FN divides the last feature by its L2 norm.
     """
+
+    kernel_forward = staticmethod(mlp_kernel.forward)  # As TanhGaussianActor's: masks are drawn before.
 
     def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int,
                  hidden: Sequence[int], members_per_spec: int = 2) -> None:
@@ -261,12 +278,7 @@ class EnsembleCritic(nn.Module):
                     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
                     words.random_(-(2**63), None, generator=generators[first // per])  # All 64 bits.
                     bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
-                    # Kept (bits < kept − 2¹⁵) exactly where (kept − 2¹⁵ − ½) − bits ≥ ½, which the clamp
-                    # makes ½ (dropped: 0); all exact in float. Three vectorized passes: a comparison
-                    # and a bool-to-float conversion cost more than twice that on the CPU.
-                    mask = masks[first - run.start : first - run.start + per]
-                    torch.sub(torch.tensor(kept - 32768.5), bits, out=mask)
-                    mask.clamp_(0.0, 0.5).mul_(2 * 65536 / kept)
+                    keep_mask(bits, kept, out=masks[first - run.start : first - run.start + per])
                 row.append(masks)
             out.append(row)
         return out
@@ -352,7 +364,7 @@ class EnsembleCritic(nn.Module):
         x = torch.cat([obs, act], dim=-1)
         masks = self.draw_masks(x.shape[1], dropout)
         weights, sigma = self._weights()
-        q, tape = mlp_kernel.forward(self.plan, masks, x, self._params(weights))
+        q, tape = self.kernel_forward(self.plan, masks, x, self._params(weights))
         return q.squeeze(-1), CriticTape(tape, sigma, obs.shape[-1])
 
     @torch.no_grad()

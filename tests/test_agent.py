@@ -399,17 +399,21 @@ def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str
 
 
 @pytest.mark.slow
-def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch) -> None:  # noqa: ANN001
+def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch, caplog) -> None:  # noqa: ANN001
     """torch.compile (what a learner on CUDA uses) keeps the arithmetic, dropout draws and SN included."""
     specs, seeds = [parse_agent_spec(s) for s in ("droq0.2", "sn+ln")], [5, 6]
     cfg = SACConfig(hidden_dims=(16, 16), batch_size=8)
     eager = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds)
     compiled = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, compile=True)
-    assert "run" in vars(compiled.critic) and "run" not in vars(eager.critic)  # The compiled pass is in place.
-    for i in range(3):
-        batch = Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)])
-        eager.update(batch, update_actor=True)
-        compiled.update(batch, update_actor=True)
+    for net in (compiled.critic, compiled.target_critic, compiled.actor):
+        assert "kernel_forward" in vars(net)  # The compiled computation is in place.
+    assert "kernel_forward" not in vars(eager.critic)
+    with caplog.at_level("WARNING", logger="avtd_dist.agent"):
+        for i in range(3):
+            batch = Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)])
+            eager.update(batch, update_actor=True)
+            compiled.update(batch, update_actor=True)
+    assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]  # Compiled, not fallen back.
     for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)
@@ -441,3 +445,17 @@ def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogC
 
     with pytest.raises(Exception, match="not the compiler's error"):
         compiled_or_eager(bad, backend="eager")(x)
+
+    # An error of the computation itself (it fails eagerly too) propagates and leaves compiling on.
+    traced = []
+
+    def counting_backend(gm, example_inputs):  # noqa: ANN001, ANN202
+        traced.append(1)
+        return gm.forward
+
+    mm = compiled_or_eager(torch.mm, backend=counting_backend)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="avtd_dist.agent"), pytest.raises(RuntimeError):
+        mm(torch.ones(2, 3), torch.ones(2, 3))
+    assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]
+    assert torch.equal(mm(torch.ones(2, 3), torch.ones(3, 1)), torch.full((2, 1), 3.0)) and traced

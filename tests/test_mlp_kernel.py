@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from avtd_dist.networks import EnsembleCritic
+from avtd_dist.networks import EnsembleCritic, keep_mask
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, B = 5, 2, 12
@@ -166,3 +166,13 @@ def test_each_mask_is_its_16_bit_draws_compared_with_the_keep_threshold(dtype: t
             expected = (bits < kept - 32768).to(dtype) * (65536 / kept)
             assert torch.equal(m[2 * agent : 2 * agent + 2], expected)
             assert not torch.signbit(m).any()  # Dropped units are +0.
+
+
+@pytest.mark.parametrize("rate", [0.3, 0.01, 2**-16, 1 - 2**-16])
+def test_the_mask_of_every_16_bit_value_keeps_exactly_those_below_the_threshold(rate: float) -> None:
+    kept = round((1 - rate) * 65536)
+    bits = torch.arange(-32768, 32768, dtype=torch.int32).to(torch.int16)  # Every value once.
+    for dtype in (torch.float32, torch.float64):
+        mask = keep_mask(bits, kept, out=torch.empty(65536, dtype=dtype))
+        assert torch.equal(mask, (bits < kept - 32768).to(dtype) * (65536 / kept))
+        assert int((mask > 0).sum()) == kept and not torch.signbit(mask).any()
