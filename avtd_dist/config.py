@@ -163,7 +163,7 @@ class ExperimentConfig:
     device: str = "cpu"
     """torch device of the learners (cpu, cuda)."""
     compile: Literal["auto", "on", "off"] = "auto"
-    """torch.compile the learners' networks; auto: on CUDA only (on CPUs it measured slower than eager)."""
+    """torch.compile the learners' networks; auto: on CUDA only (on a CPU it measured no faster)."""
     torch_threads: int | None = None
     """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
     progress: bool = True
