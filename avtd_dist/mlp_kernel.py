@@ -19,6 +19,7 @@ the pre-normalization input, without keeping that input.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -53,6 +54,20 @@ class Plan:
         if len(self.runs) == 1:
             return [t]
         return [t[r.start : r.stop] for r in self.runs]
+
+
+@functools.cache
+def _identity_affine_of(width: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.ones(width, dtype=dtype, device=device), torch.zeros(width, dtype=dtype, device=device)
+
+
+def _identity_affine(like: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """A LayerNorm scale of ones and bias of zeros for `like`'s rows: given them, torch's CPU kernel
+    normalizes in about half the time it takes without (the same n̂; the per-member affine follows).
+    Under torch.compile, None: the compiler writes its own kernel."""
+    if torch.compiler.is_compiling():
+        return None, None
+    return _identity_affine_of(like.shape[-1], like.dtype, like.device)
 
 
 def _ln_rows(like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,7 +131,8 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
             if mask is not None:
                 part.mul_(mask)
             if run.layer_norm:
-                n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], None, None, LN_EPS)
+                one, zero = _identity_affine(part)
+                n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], one, zero, LN_EPS)
                 torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
                 layer_n.append(n)
                 layer_r.append(rstd)
