@@ -8,6 +8,7 @@ run resumes with `avtd-dist resume RUN_DIR` to its exact step budget.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -16,6 +17,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -151,8 +153,6 @@ class Service:
         if previous:  # A resumed run: snapshots its checkpoints kept of logged evaluations can go.
             for learner in self.learners:
                 learner.release.remote(self.last_record["env_steps"])
-        handler_set = threading.current_thread() is threading.main_thread()
-        old = signal.signal(signal.SIGINT, self._on_sigint) if handler_set else None
         bar = None
         if cfg.progress:
             from tqdm import tqdm
@@ -170,15 +170,31 @@ class Service:
                     break
                 time.sleep(0.2)
         finally:
-            if handler_set:
-                signal.signal(signal.SIGINT, old)
             if bar is not None:
                 bar.close()
         self.stop()
         return self.last_record
 
     def _on_sigint(self, signum: int, frame: object) -> None:
+        if self.stop_requested:  # A second Ctrl-C: no more waiting for the checkpoints.
+            raise KeyboardInterrupt
         self.stop_requested = True
+
+    @contextlib.contextmanager
+    def sigint_stops(self) -> Iterator[None]:
+        """Within: a first SIGINT asks for a graceful stop (the checkpoints), a second one interrupts.
+
+        It covers the actors' start and the final stop too, so a Ctrl-C at any moment of a run
+        leaves a resumable run directory behind (only the main thread can set signal handlers).
+        """
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        old = signal.signal(signal.SIGINT, self._on_sigint)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, old)
 
     def stop(self) -> None:
         """Stops collection, then training; every learner writes a final checkpoint."""
@@ -257,11 +273,12 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
         previous = service.log.read()
         board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None)
         service.log.sinks.append(board)
-        service.start()
-        try:
-            record = service.run()
-        finally:
-            board.close()
+        with service.sigint_stops():
+            service.start()
+            try:
+                record = service.run()
+            finally:
+                board.close()
         if service.stop_requested:
             print(f"stopped; every learner wrote its checkpoint. Continue with: avtd-dist resume {run_dir}",
                   file=sys.stderr)

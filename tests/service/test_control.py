@@ -67,3 +67,23 @@ def test_fractional_plan_on_a_two_core_laptop_and_impossible_requests(make_confi
         plan(make_config(service=ServiceConfig(learner_cpus=4.0)), [{"CPU": 3.0}] * 4)
     gpu = plan(make_config(device="cuda", service=ServiceConfig(learner_gpus=1.0)), [{"CPU": 8.0, "GPU": 2.0}])
     assert gpu.learner_gpus == 1.0 and gpu.torch_threads == 3
+
+
+def test_a_first_sigint_asks_for_a_graceful_stop_and_a_second_interrupts(make_config, tmp_path) -> None:  # noqa: ANN001
+    """The driver's handler, with real signals: run_service holds it from the actors' start to the final stop."""
+    import os
+    import signal
+    import time
+
+    from avtd_dist.service.driver import Service
+
+    service = Service(make_config(), tmp_path)  # No actor starts: only the handler is exercised.
+    before = signal.getsignal(signal.SIGINT)
+    with service.sigint_stops():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # The handler runs between bytecodes of the main thread.
+        assert service.stop_requested
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
+    assert signal.getsignal(signal.SIGINT) is before
