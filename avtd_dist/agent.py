@@ -28,32 +28,32 @@ NUM_CRITICS = 2  # Twin critics (clipped double Q).
 log = logging.getLogger(__name__)
 
 
-def compiled_or_eager(fn: Callable[..., Any], backend: str | Callable[..., Any] = "inductor") -> Callable[..., Any]:
+class CompiledOrEager:
     """`fn` through torch.compile; where compiling fails (no compiler, an unsupported device), `fn` itself.
 
     `fn` must be pure (no randomness, no input changed), so that a call whose compilation failed
     part-way can run again eagerly. If the eager call succeeds where the compiled one failed, the
-    failure is logged once with its cause and every later call runs eagerly; if it fails too, its
-    error propagates and nothing changes.
+    failure is logged once with its cause and every later call runs eagerly (`eager` turns True);
+    if it fails too, its error propagates and nothing changes.
     """
-    compiled = torch.compile(fn, backend=backend)
-    current = [compiled]
 
-    def run(*args: Any, **kwargs: Any) -> Any:
-        if current[0] is fn:
-            return fn(*args, **kwargs)
+    def __init__(self, fn: Callable[..., Any], backend: str | Callable[..., Any] = "inductor") -> None:
+        self.fn, self.compiled, self.eager = fn, torch.compile(fn, backend=backend), False
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self.eager:
+            return self.fn(*args, **kwargs)
         try:
-            return compiled(*args, **kwargs)
+            return self.compiled(*args, **kwargs)
         except torch._dynamo.exc.TorchDynamoException as e:  # BackendCompilerFailed and the like.
-            out = fn(*args, **kwargs)  # An error of the computation itself is raised here.
+            out = self.fn(*args, **kwargs)  # An error of the computation itself is raised here.
             cause = getattr(e, "inner_exception", None) or e.__cause__ or e
             reason = next((line for line in str(cause).splitlines() if line.strip()), "")
             log.warning("torch.compile failed for %s (%s: %s); running it eagerly",
-                        getattr(fn, "__qualname__", fn), type(cause).__name__, reason)
-            current[0] = fn
+                        getattr(self.fn, "__qualname__", self.fn), type(cause).__name__, reason)
+            self.eager = True
             return out
 
-    return run
 
 
 class SACGroup:
@@ -88,7 +88,7 @@ class SACGroup:
         self.target_critic.requires_grad_(False)
         if compile:
             for net in (self.critic, self.target_critic, self.actor):
-                net.kernel_forward = compiled_or_eager(mlp_kernel.forward)  # type: ignore[method-assign]
+                net.kernel_forward = CompiledOrEager(mlp_kernel.forward)  # type: ignore[method-assign]
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())
@@ -105,6 +105,11 @@ class SACGroup:
         self.actor_updates = 0
         self.resets = [0] * self.k
         self.dropout_on = any(s.dropout > 0 for s in specs)
+
+    def runs_compiled(self) -> bool:
+        """Whether every network's forward computation runs compiled (compile=True, none fell back)."""
+        kernels = [vars(net).get("kernel_forward") for net in (self.critic, self.target_critic, self.actor)]
+        return all(isinstance(k, CompiledOrEager) and not k.eager for k in kernels)
 
     # ----------------------------------------------------------------- initialization and resets
     def _init_member(self, m: int) -> None:

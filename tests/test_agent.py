@@ -414,6 +414,7 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch, cap
             eager.update(batch, update_actor=True)
             compiled.update(batch, update_actor=True)
     assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]  # Compiled, not fallen back.
+    assert compiled.runs_compiled() and not eager.runs_compiled()
     for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)
@@ -421,7 +422,7 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch, cap
 
 
 def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogCaptureFixture) -> None:
-    from avtd_dist.agent import compiled_or_eager
+    from avtd_dist.agent import CompiledOrEager
 
     calls = []
 
@@ -432,19 +433,19 @@ def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogC
     def f(x: torch.Tensor) -> torch.Tensor:
         return torch.relu(x) * 2
 
-    run = compiled_or_eager(f, backend=broken_backend)
+    run = CompiledOrEager(f, backend=broken_backend)
     x = torch.tensor([-1.0, 3.0])
     with caplog.at_level("WARNING", logger="avtd_dist.agent"):
         assert torch.equal(run(x), torch.tensor([0.0, 6.0]))
         assert torch.equal(run(x), torch.tensor([0.0, 6.0]))
-    assert calls == [1]  # Compiled once, then eager.
+    assert calls == [1] and run.eager  # Compiled once, then eager.
     assert len(caplog.records) == 1 and "no compiler for this device" in caplog.text
 
     def bad(x: torch.Tensor) -> torch.Tensor:
         raise ValueError("not the compiler's error")
 
     with pytest.raises(Exception, match="not the compiler's error"):
-        compiled_or_eager(bad, backend="eager")(x)
+        CompiledOrEager(bad, backend="eager")(x)
 
     # An error of the computation itself (it fails eagerly too) propagates and leaves compiling on.
     traced = []
@@ -453,9 +454,10 @@ def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogC
         traced.append(1)
         return gm.forward
 
-    mm = compiled_or_eager(torch.mm, backend=counting_backend)
+    mm = CompiledOrEager(torch.mm, backend=counting_backend)
     caplog.clear()
     with caplog.at_level("WARNING", logger="avtd_dist.agent"), pytest.raises(RuntimeError):
         mm(torch.ones(2, 3), torch.ones(2, 3))
     assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]
     assert torch.equal(mm(torch.ones(2, 3), torch.ones(3, 1)), torch.full((2, 1), 3.0)) and traced
+    assert not mm.eager

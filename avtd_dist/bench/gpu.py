@@ -73,8 +73,11 @@ def main(argv: list[str]) -> int:
             t0 = time.perf_counter()
             compiled.step(True)()
             torch.cuda.synchronize()
-            print(f"torch.compile: first update (compilation) took {time.perf_counter() - t0:.1f} s")
-            modes["compiled"] = compiled
+            if compiled.group.runs_compiled():
+                print(f"torch.compile: first update (compilation) took {time.perf_counter() - t0:.1f} s")
+                modes["compiled"] = compiled
+            else:  # The group logged why and runs eagerly: timing it would time eager code.
+                print("torch.compile failed (see the warning above); eager only")
         except Exception as e:  # noqa: BLE001 - any compiler failure means: report and stay eager
             print(f"torch.compile failed ({type(e).__name__}: {e}); eager only")
     step_s = env_step_time(args.env, work.group)
