@@ -188,7 +188,8 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     grad_x = None
     outputs = [*inputs[1:], feature]
     for i in reversed(range(layers)):
-        dz = torch.ops.aten.threshold_backward(grad, outputs[i], 0)
+        # In place: `grad` is this pass's own (a fresh product), and writing into it spares a cold buffer.
+        dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
         if plan.has_ln and params:
             grads_scale[i] = torch.zeros_like(scales[i])
             grads_shift[i] = torch.zeros_like(scales[i])
@@ -201,10 +202,10 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
                     torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
                     torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
                 zero, one = _ln_rows(n)  # type: ignore[arg-type]
-                dn = dpart * scale_parts[r]  # type: ignore[index]
+                dn = dpart.mul_(scale_parts[r])  # type: ignore[index]
                 dh = torch.ops.aten.native_layer_norm_backward(
                     dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]  # type: ignore[union-attr]
-                dpart.copy_(dh.mul_(rstd))
+                torch.mul(dh, rstd, out=dpart)
             mask = tape.masks[i][r]
             if mask is not None:
                 dpart.mul_(mask)
