@@ -45,17 +45,20 @@ def parse_train_args(argv: Sequence[str]) -> tuple[ExperimentConfig, bool]:
     known, rest = pre.parse_known_args(list(argv))
     base = preset(known.preset)
     config = tyro.cli(ExperimentConfig, default=base, args=rest, prog="avtd-dist train",
-                      description="Train AVTD. Fields override the preset (--preset demo|paper-gym|paper-dmc).")
+                      description="Train AVTD. Fields override the preset (--preset demo|paper-gym|paper-dmc); "
+                      "--dry-run prints the resolved config and exits.")
     return config, known.dry_run
 
 
 def validate(config: ExperimentConfig) -> None:
-    """Checks what the dataclasses cannot without the environment registry, before any heavy work."""
-    from avtd_dist.envs import UnknownEnvError, check_env_id
+    """Checks what the dataclasses cannot without the environment, before anything starts: the id is
+    registered and the environment builds with a bounded continuous action space."""
+    from avtd_dist.envs import UnknownEnvError, check_env_id, make_env
 
     try:
         check_env_id(config.env)
-    except UnknownEnvError as e:
+        make_env(config.env).close()
+    except (UnknownEnvError, ValueError) as e:
         raise ConfigError("env", str(e)) from None
 
 
@@ -145,7 +148,7 @@ def cmd_eval(argv: Sequence[str]) -> int:
         config = dataclasses.replace(config, eval_episodes=args.episodes)
     config = dataclasses.replace(config, eval_all_agents=True, progress=False)
     runner = SerialRunner(config, Path(args.run_dir))
-    if not runner.load_checkpoint():
+    if not runner.load_checkpoint(resume=False):
         raise ConfigError("run_dir", f"{args.run_dir} has no checkpoint to evaluate")
     runner.log.path = Path(args.run_dir) / "eval.jsonl"
     record = runner.evaluate()

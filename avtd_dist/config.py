@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -52,7 +53,10 @@ class SACConfig:
         _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",
                  f"needs positive sizes; got {self.hidden_dims}")
         for name in ("actor_lr", "critic_lr", "temperature_lr", "init_temperature"):
-            _require(getattr(self, name) > 0, f"sac.{name}", f"must be > 0; got {getattr(self, name)}")
+            value = getattr(self, name)
+            _require(value > 0 and math.isfinite(value), f"sac.{name}", f"must be finite and > 0; got {value}")
+        _require(self.target_entropy is None or math.isfinite(self.target_entropy), "sac.target_entropy",
+                 f"must be a finite number or None; got {self.target_entropy}")
         _require(0 < self.gamma <= 1, "sac.gamma", f"must be in (0, 1]; got {self.gamma}")
         _require(0 < self.tau <= 1, "sac.tau", f"must be in (0, 1]; got {self.tau}")
         _require(self.batch_size > 0, "sac.batch_size", f"must be > 0; got {self.batch_size}")
@@ -107,9 +111,10 @@ class ServiceConfig:
     chunk_size: int = 256
     """Transitions per chunk handed from env worker to replay."""
     learner_checkpoint_every: int = 5000
-    """Learner updates between learner checkpoints (restarts resume from them)."""
+    """Learner updates between learner checkpoints (restarts resume from them); 0: none (a restarted
+    learner redoes its updates from the start)."""
     max_restarts: int = 3
-    """Ray restarts of each actor before the run fails."""
+    """Ray restarts of each actor before the run fails (-1: no limit)."""
     address: str | None = None
     """Ray address to join (None: start a local instance, or join RAY_ADDRESS if set)."""
     metrics_port: int | None = None
@@ -118,8 +123,14 @@ class ServiceConfig:
     """Interface of the Prometheus endpoint (0.0.0.0 inside a pod, so the cluster's Prometheus can scrape)."""
 
     def __post_init__(self) -> None:
-        _require(self.learner_cpus is None or self.learner_cpus > 0, "service.learner_cpus", "must be > 0")
-        _require(self.learner_gpus >= 0, "service.learner_gpus", "must be ≥ 0")
+        _require(self.learner_cpus is None or (self.learner_cpus > 0 and math.isfinite(self.learner_cpus)),
+                 "service.learner_cpus", f"must be finite and > 0, or None; got {self.learner_cpus}")
+        _require(self.learner_gpus >= 0 and math.isfinite(self.learner_gpus), "service.learner_gpus",
+                 f"must be finite and ≥ 0; got {self.learner_gpus}")
+        _require(self.learner_checkpoint_every >= 0, "service.learner_checkpoint_every",
+                 f"must be ≥ 0 (0: no learner checkpoints); got {self.learner_checkpoint_every}")
+        _require(self.max_restarts >= -1, "service.max_restarts",
+                 f"must be ≥ 0, or -1 for no limit; got {self.max_restarts}")
         _require(self.agents_per_learner >= 1, "service.agents_per_learner", "must be ≥ 1")
         _require(self.weight_sync_every >= 1, "service.weight_sync_every", "must be ≥ 1")
         _require(self.tolerance >= 0, "service.tolerance", "must be ≥ 0")
@@ -195,6 +206,10 @@ class ExperimentConfig:
                  f"must be cpu or cuda[:N]; got {self.device!r}")
         _require(self.compile in ("auto", "on", "off"), "compile", f"must be auto, on or off; got {self.compile!r}")
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
+        if len(self.sac.hidden_dims) < 2:
+            sn = [a for a in agents if parse_agent_spec(a).spectral_norm]
+            _require(not sn, "sac.hidden_dims", f"agents {', '.join(sn)} use spectral norm, which normalizes the "
+                     f"hidden→hidden matrix and needs two hidden layers; got {self.sac.hidden_dims}")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):
             _require(sel[len("fixed:"):] in agents, "avtd.selection",

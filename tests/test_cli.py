@@ -42,6 +42,12 @@ def heavy_imports(*args: str, cwd: Path | None = None) -> list[str]:
     (["train", "--utd", "0"], "utd", ["positive"]),
     (["train", "--avtd.epsilon", "1.5"], "avtd.epsilon", ["[0, 1]"]),
     (["train", "--avtd.selection", "best"], "avtd.selection", ["valid_td", "fixed:<agent>"]),
+    (["train", "--env", "CartPole-v1"], "env", ["CartPole-v1", "Box"]),
+    (["train", "--agents", "sn", "--sac.hidden-dims", "256"], "sac.hidden_dims", ["sn", "two hidden layers"]),
+    (["train", "--sac.target-entropy", "nan"], "sac.target_entropy", ["finite"]),
+    (["train", "--sac.init-temperature", "inf"], "sac.init_temperature", ["finite"]),
+    (["train", "--service.max-restarts", "-5"], "service.max_restarts", ["-1", "-5"]),
+    (["train", "--service.learner-checkpoint-every", "-1"], "service.learner_checkpoint_every", ["≥ 0"]),
     (["resume", "{tmp}"], "run_dir", ["not a run directory"]),
     (["eval", "{tmp}"], "run_dir", ["not a run directory"]),
 ])
@@ -85,10 +91,22 @@ def test_train_then_resume_a_finished_run(tmp_path: Path) -> None:
     assert rc == 0, err
     assert json.loads(out.strip().splitlines()[-1])["env_steps"] == 300
     assert json.loads((run_dir / "config.json").read_text())["steps"] == 300
-    assert [json.loads(line)["env_steps"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()] == [300]
+    metrics = run_dir / "metrics.jsonl"
+    assert [json.loads(line)["env_steps"] for line in metrics.read_text().splitlines()] == [300]
+    # `eval` reads the checkpoint and leaves metrics.jsonl alone, records past the checkpoint included
+    # (as a run still training has them); its record goes to eval.jsonl.
+    with metrics.open("a") as f:
+        f.write(json.dumps({"env_steps": 400}) + "\n")
+    rc, out, err, _ = avtd("eval", str(run_dir), "--episodes", "1", cwd=tmp_path)
+    assert rc == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["env_steps"] == 300
+    assert [json.loads(line)["env_steps"] for line in metrics.read_text().splitlines()] == [300, 400]
+    assert [json.loads(line)["env_steps"] for line in (run_dir / "eval.jsonl").read_text().splitlines()] == [300]
     rc, out, err, _ = avtd("resume", str(run_dir), "--no-progress", cwd=tmp_path)
     assert rc == 0, err
     assert json.loads(out.strip().splitlines()[-1])["env_steps"] == 300
+    # A resume goes on from the checkpoint: what was logged after it is dropped (to be redone).
+    assert [json.loads(line)["env_steps"] for line in metrics.read_text().splitlines()] == [300]
     # A second `train` into the same directory is refused by name.
     rc, _, err, _ = avtd("train", "--run-dir", str(run_dir), "--steps", "300", cwd=tmp_path)
     assert rc == 2 and error_lines(err)[-1].startswith("avtd-dist: error: run_dir:")

@@ -207,8 +207,12 @@ class SerialRunner:
         tmp.replace(path)  # Atomic: a crash mid-write leaves the previous checkpoint.
         return path
 
-    def load_checkpoint(self) -> bool:
-        """Restores the last checkpoint, if any. A run stopped mid-episode begins a fresh episode."""
+    def load_checkpoint(self, resume: bool = True) -> bool:
+        """Restores the last checkpoint, if any. A run stopped mid-episode begins a fresh episode.
+
+        resume: the run goes on from here, so metrics.jsonl loses the records after the checkpoint
+        (the run redoes them); False (`avtd-dist eval`) leaves the log as it is.
+        """
         path = self.run_dir / rundir.CHECKPOINTS / CHECKPOINT_FILE
         if not path.exists():
             return False
@@ -226,7 +230,8 @@ class SerialRunner:
         self.act_generator.set_state(state["act_generator"])
         self.next_checkpoint = state["next_checkpoint"]
         self.last_eval = state["last_eval"]
-        self.log.truncate_after(self.env_steps)
+        if resume:
+            self.log.truncate_after(self.env_steps)
         self.resumed_steps = self.env_steps
         self.resumed_updates = sum(lr.updates for lr in self.learners)
         return True
