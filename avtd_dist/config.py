@@ -99,7 +99,8 @@ class ServiceConfig:
     """The Ray service (DESIGN.md §4); the serial backend ignores it."""
 
     learner_cpus: float | None = None
-    """CPUs per learner actor; None shares the machine's CPUs evenly (fractional on a laptop)."""
+    """CPUs per learner actor; None: the largest equal share with which every learner fits on the
+    cluster's nodes (on one machine its CPUs split evenly, fractional on a laptop)."""
     learner_gpus: float = 0.0
     """GPUs per learner actor."""
     agents_per_learner: int = 1

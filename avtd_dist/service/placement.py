@@ -27,8 +27,43 @@ class Plan:
     small: dict[str, float]
 
 
+def _fits(nodes: list[dict[str, float]], n: int, cpus: float, gpus: float) -> bool:
+    """Whether n learners of `cpus` CPUs and `gpus` GPUs, then the small actors, fit on `nodes`.
+
+    Learners are alike, so any greedy placement packs floor(free / request) of them on each node;
+    each goes to the node with the most free CPUs that holds it, and each small actor after them.
+    """
+    free = [[nd.get("CPU", 0.0), nd.get("GPU", 0.0)] for nd in nodes]
+    tol = 1e-9
+    for _ in range(n):
+        fit = [f for f in free if f[0] >= cpus - tol and f[1] >= gpus - tol]
+        if not fit:
+            return False
+        best = max(fit, key=lambda f: f[0])
+        best[0] -= cpus
+        best[1] -= gpus
+    for c in sorted(SMALL_CPUS.values(), reverse=True):
+        best = max(free, key=lambda f: f[0])
+        if best[0] < c - tol:
+            return False
+        best[0] -= c
+    return True
+
+
+def _floor(x: float) -> float:
+    return math.floor(x * 100 + 1e-6) / 100  # Hundredths of a CPU, rounded down.
+
+
+def _node_cpus(nodes: list[dict[str, float]]) -> str:
+    return ", ".join(f"{nd.get('CPU', 0.0):g}" for nd in nodes)
+
+
 def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
     """The resource plan for `config` on a cluster whose alive nodes have `nodes` resources.
+
+    With `service.learner_cpus` None, every learner gets the largest equal share with which all of
+    them and the small actors fit on the nodes (on one machine: its CPUs less the small actors',
+    split evenly); a share no node could hold would leave a learner pending forever.
 
     Raises:
         ConfigError: the cluster cannot hold the request, ever.
@@ -37,19 +72,28 @@ def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
     total_cpus = sum(nd.get("CPU", 0.0) for nd in nodes)
     total_gpus = sum(nd.get("GPU", 0.0) for nd in nodes)
     small = sum(SMALL_CPUS.values())
-    if config.device.startswith("cuda") and sv.learner_gpus == 0:
+    gpus = sv.learner_gpus
+    if config.device.startswith("cuda") and gpus == 0:
         raise ConfigError("service.learner_gpus", f"device {config.device} needs learner_gpus > 0 on the Ray backend")
-    if sv.learner_gpus * n > total_gpus + 1e-9:
-        raise ConfigError("service.learner_gpus", f"{n} learners × {sv.learner_gpus} GPUs need {sv.learner_gpus * n:g} "
+    if gpus * n > total_gpus + 1e-9:
+        raise ConfigError("service.learner_gpus", f"{n} learners × {gpus:g} GPUs need {gpus * n:g} "
                           f"GPUs; the cluster has {total_gpus:g}")
-    if sv.learner_gpus >= 1 and not any(nd.get("GPU", 0.0) >= sv.learner_gpus for nd in nodes):
-        raise ConfigError("service.learner_gpus", f"no node has {sv.learner_gpus:g} GPUs")
+    if gpus >= 1 and not any(nd.get("GPU", 0.0) >= gpus for nd in nodes):
+        raise ConfigError("service.learner_gpus", f"no node has {gpus:g} GPUs")
     if sv.learner_cpus is None:
-        share = (total_cpus - small) / n
-        if share <= 0:
+        if total_cpus - small <= 0:
             raise ConfigError("service.learner_cpus", f"the cluster has {total_cpus:g} CPUs; the service needs "
                               f"more than {small:g}")
-        cpus = math.floor(share * 100) / 100
+        even = _floor((total_cpus - small) / n)
+        # The shares at which some node holds exactly k learners (with or without the small actors).
+        shares = {_floor((nd.get("CPU", 0.0) - extra) / k) for nd in nodes for k in range(1, n + 1)
+                  for extra in (0.0, small)}
+        candidates = sorted((x for x in shares | {even} if 0 < x <= even), reverse=True)
+        cpus = next((x for x in candidates if _fits(nodes, n, x, gpus)), 0.0)
+        if cpus <= 0:
+            raise ConfigError("service.learner_cpus", f"{n} learners{f' of {gpus:g} GPUs' if gpus else ''} and "
+                              f"the other actors ({small:g} CPUs) do not fit on nodes of {_node_cpus(nodes)} "
+                              f"CPUs{f' and {total_gpus:g} GPUs' if gpus else ''}")
     else:
         cpus = sv.learner_cpus
         if cpus * n + small > total_cpus + 1e-9:
@@ -57,4 +101,8 @@ def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
                               f"actors need {cpus * n + small:g} CPUs; the cluster has {total_cpus:g}")
         if not any(nd.get("CPU", 0.0) >= cpus for nd in nodes):
             raise ConfigError("service.learner_cpus", f"no node has {cpus:g} CPUs for one learner")
-    return Plan(n, cpus, sv.learner_gpus, max(1, int(cpus)), dict(SMALL_CPUS))
+        if not _fits(nodes, n, cpus, gpus):
+            raise ConfigError("service.learner_cpus", f"{n} learners × {cpus:g} CPUs{f' and {gpus:g} GPUs' if gpus else ''}"
+                              f" and the other actors ({small:g} CPUs) do not fit on nodes of "
+                              f"{_node_cpus(nodes)} CPUs")
+    return Plan(n, cpus, gpus, max(1, int(cpus)), dict(SMALL_CPUS))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -67,6 +68,44 @@ def test_fractional_plan_on_a_two_core_laptop_and_impossible_requests(make_confi
         plan(make_config(service=ServiceConfig(learner_cpus=4.0)), [{"CPU": 3.0}] * 4)
     gpu = plan(make_config(device="cuda", service=ServiceConfig(learner_gpus=1.0)), [{"CPU": 8.0, "GPU": 2.0}])
     assert gpu.learner_gpus == 1.0 and gpu.torch_threads == 3
+
+
+def _packs(p, nodes) -> bool:
+    """Whether p's learners and small actors can be placed on nodes (first fit, largest free first)."""
+    free = sorted((nd["CPU"] for nd in nodes), reverse=True)
+    for need in [p.learner_cpus] * p.learners + sorted(p.small.values(), reverse=True):
+        j = max(range(len(free)), key=lambda i: free[i])
+        if free[j] < need - 1e-9:
+            return False
+        free[j] -= need
+    return True
+
+
+@pytest.mark.parametrize("nodes,per_learner,n,cpus", [
+    ([{"CPU": 8.0}] * 4, 5, 1, 8.0),     # One fused learner: a whole node, not the cluster's 31.4 CPUs.
+    ([{"CPU": 16.0}] * 2, 1, 5, 5.33),   # Five learners: three on one node, two on the other.
+    ([{"CPU": 2.0}], 1, 5, 0.28),        # A laptop: the CPUs less the small actors', split evenly.
+    ([{"CPU": 64.0}], 1, 5, 12.68),
+])
+def test_an_automatic_learner_share_fits_on_the_nodes(make_config, nodes, per_learner, n, cpus):
+    config = make_config(agents=("ln+wd0.01", "ln", "wd0.01", "droq0.03", "droq0.01"),
+                         service=ServiceConfig(agents_per_learner=per_learner))
+    p = plan(config, nodes)
+    assert (p.learners, p.learner_cpus) == (n, cpus) and _packs(p, nodes)
+    assert not _packs(dataclasses.replace(p, learner_cpus=round(cpus + 0.01, 2)), nodes)  # The largest share.
+
+
+def test_an_explicit_learner_share_that_cannot_be_packed_is_refused(make_config):
+    five = make_config(agents=("ln+wd0.01", "ln", "wd0.01", "droq0.03", "droq0.01"),
+                       service=ServiceConfig(learner_cpus=6.0))
+    # 30 of 32 CPUs, but a 16-CPU node holds two 6-CPU learners: the fifth would wait forever.
+    with pytest.raises(ConfigError, match=r"service.learner_cpus: 5 learners × 6 CPUs .* nodes of 16, 16 CPUs"):
+        plan(five, [{"CPU": 16.0}] * 2)
+    assert plan(five, [{"CPU": 18.0}, {"CPU": 13.0}]).learner_cpus == 6.0
+    gpus = make_config(agents=("ln", "wd0.01", "sn"), device="cuda", service=ServiceConfig(learner_gpus=1.0))
+    # Three 1-GPU learners on nodes of 2 and 1 GPUs: the CPU share is set by the 2-GPU node.
+    p = plan(gpus, [{"CPU": 8.0, "GPU": 2.0}, {"CPU": 8.0, "GPU": 1.0}])
+    assert p.learner_cpus == 4.0
 
 
 def test_a_first_sigint_asks_for_a_graceful_stop_and_a_second_interrupts(make_config, tmp_path) -> None:  # noqa: ANN001
