@@ -148,7 +148,8 @@ def cmd_eval(argv: Sequence[str]) -> int:
         config = dataclasses.replace(config, eval_episodes=args.episodes)
     config = dataclasses.replace(config, eval_all_agents=True, progress=False)
     runner = SerialRunner(config, Path(args.run_dir))
-    if not runner.load_checkpoint(resume=False):
+    loaded = runner.load_service_checkpoint() if config.backend == "ray" else runner.load_checkpoint(resume=False)
+    if not loaded:
         raise ConfigError("run_dir", f"{args.run_dir} has no checkpoint to evaluate")
     runner.log.path = Path(args.run_dir) / "eval.jsonl"
     record = runner.evaluate()

@@ -207,6 +207,43 @@ class SerialRunner:
         tmp.replace(path)  # Atomic: a crash mid-write leaves the previous checkpoint.
         return path
 
+    def load_service_checkpoint(self) -> bool:
+        """A Ray run's state, for `avtd-dist eval`: every learner's checkpoint and the replay's segments.
+
+        The agents are as their learners last checkpointed them (`env_steps`: the earliest of those
+        steps); the buffers are the replay as persisted, and the greedy agent is the one with the
+        lowest selection score on it now. False if a learner checkpoint or the replay is missing.
+        """
+        from avtd_dist.service.blocks import default_block_size
+        from avtd_dist.service.driver import REPLAY_DIR
+        from avtd_dist.service.replay_store import ReplayStore
+
+        ckpt = self.run_dir / rundir.CHECKPOINTS
+        paths = [ckpt / f"learner-{j}.pt" for j in range(len(self.learners))]
+        if not all(p.exists() for p in paths) or not (ckpt / REPLAY_DIR).is_dir():
+            return False
+        steps = []
+        for lr, path in zip(self.learners, paths):
+            state = torch.load(path, weights_only=False)
+            if state["names"] != lr.names:
+                raise ValueError(f"{path} holds agents {state['names']}, the run's config puts {lr.names} there")
+            lr.load_state_dict(state["learner"])
+            steps.append(int(state["steps_done"]))
+        store = ReplayStore(self.obs_dim, self.act_dim, self.config.steps, ckpt / REPLAY_DIR,
+                            default_block_size(self.obs_dim, self.act_dim))
+        worker = store.worker_state()
+        self.train, self.heldout = store.train, store.heldout  # type: ignore[assignment]
+        self.env_steps = min(steps)
+        self.episodes = dict(worker["episodes"])
+        self.collector.nan_rejections = worker["nan_rejections"]
+        counts = np.zeros(len(self.config.agents), np.int64)
+        counts[: len(worker["counts"])] = worker["counts"]
+        self.selector.counts = counts
+        metric = self.config.avtd.selection
+        self.selector.update_scores(np.concatenate([lr.score(metric, self.train, self.heldout)
+                                                    for lr in self.learners]))
+        return True
+
     def load_checkpoint(self, resume: bool = True) -> bool:
         """Restores the last checkpoint, if any. A run stopped mid-episode begins a fresh episode.
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 
 import pytest
 
-from avtd_dist import rundir
+from avtd_dist import cli, rundir
 from avtd_dist.config import ConfigError, ServiceConfig
 from avtd_dist.runners.serial import SerialRunner
 from avtd_dist.service.driver import Service, run_service
@@ -18,7 +19,7 @@ KEYS = ("env_steps", "greedy_agent", "train_episodes", "heldout_episodes", "trai
 
 
 @pytest.mark.slow
-def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config):
+def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config, capsys):
     config = make_config(steps=400, eval_every=200)
     serial_dir = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "serial")))
     SerialRunner(config, serial_dir).run()
@@ -41,6 +42,16 @@ def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make
     assert sorted(p.name for p in (ray_dir / "checkpoints").glob("learner-*.pt")) == ["learner-0.pt", "learner-1.pt"]
     assert any((ray_dir / "checkpoints" / "replay").glob("seg-*.npz"))
     assert any(ray_dir.glob("events.out.tfevents.*"))  # TensorBoard, as the serial backend writes it.
+    # `avtd-dist eval` of the Ray run: its learners' checkpoints and the persisted replay, at step 400.
+    logged = (ray_dir / "metrics.jsonl").read_text()
+    assert cli.main(["eval", str(ray_dir), "--episodes", "1"]) == 0
+    shown = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    last = ours[-1]
+    assert (shown["env_steps"], shown["greedy_agent"]) == (400, last["greedy_agent"])
+    assert shown["returns"][last["greedy_agent"]] == pytest.approx(last["eval_return"], rel=1e-5)
+    evaluated = json.loads((ray_dir / "eval.jsonl").read_text())
+    assert {k: evaluated[k] for k in KEYS} == {k: last[k] for k in KEYS}
+    assert (ray_dir / "metrics.jsonl").read_text() == logged
 
 
 def test_a_request_the_cluster_cannot_place_fails_fast(ray_local, tmp_path, make_config):
