@@ -77,10 +77,11 @@ def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dic
     # TensorBoard events in the run directory; a resume hides the events it redoes.
     board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None)
     runner.log.sinks.append(board)
-    exporter = telemetry.attach(runner.log, config)  # Prometheus, when service.metrics_port is set.
-    if exporter is not None:
-        print(f"metrics: http://{config.service.metrics_host}:{exporter.port}/metrics", file=sys.stderr)
+    exporter = None
     try:
+        exporter = telemetry.attach(runner.log, config)  # Prometheus, when service.metrics_port is set.
+        if exporter is not None:
+            print(f"metrics: http://{config.service.metrics_host}:{exporter.port}/metrics", file=sys.stderr)
         return runner.run()
     finally:
         board.close()

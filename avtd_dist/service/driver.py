@@ -129,6 +129,8 @@ class Service:
         # Fail here, not later, if an actor cannot start at all (bad environment on a worker node…).
         for h in self.handles:
             call(lambda h=h: h.pid.remote(), "starting the service's actors", deadline_s=300)
+        if sv.metrics_port is not None:  # The selector serves it; with port 0 this says which port it got.
+            print(f"metrics: {call(lambda: self.selector.metrics_url.remote(), 'selector')}", file=sys.stderr)
 
     def pids(self) -> dict[str, int]:
         names = ["replay", *[f"learner{j}" for j in range(len(self.learners))], "env_worker", "selector", "evaluator"]

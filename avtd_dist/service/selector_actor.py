@@ -177,6 +177,15 @@ class SelectorActor:
     def metrics_port(self) -> int | None:
         return None if self.telemetry is None else self.telemetry.port
 
+    def metrics_url(self) -> str | None:
+        """The endpoint's address as a scraper reaches it (the node's address where it binds every interface)."""
+        if self.telemetry is None:
+            return None
+        host = self.config.service.metrics_host
+        if host in ("0.0.0.0", "::", ""):
+            host = ray.util.get_node_ip_address()
+        return f"http://{host}:{self.telemetry.port}/metrics"
+
     def stop(self) -> None:
         self.stopping = True
         self.thread.join(timeout=10)

@@ -16,7 +16,7 @@ from avtd_dist.service.driver import Service
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
-def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_config):
+def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_config, capsys):
     service_cfg = ServiceConfig(tolerance=0, weight_sync_every=1, learner_checkpoint_every=100, metrics_port=0)
     config = make_config(backend="ray", steps=800, eval_every=400, service=service_cfg)
     run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run")))
@@ -24,6 +24,8 @@ def test_operator_metrics_are_live_on_the_ray_backend(ray_local, tmp_path, make_
     service.start()
     try:
         port = ray.get(service.selector.metrics_port.remote())
+        # Port 0 took any free port: the driver says which.
+        assert f"metrics: http://127.0.0.1:{port}/metrics" in capsys.readouterr().err
         done: list[dict] = []
         worker = threading.Thread(target=lambda: done.append(service.run()), daemon=True)
         worker.start()
