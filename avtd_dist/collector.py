@@ -37,6 +37,9 @@ class Step:
                 "truncated": np.float32(self.truncated), "episode": np.int64(self.episode)}
 
 
+MAX_BAD_RESETS = 100  # Consecutive resets to a non-finite observation before the collector gives up.
+
+
 class Collector:
     """Steps one environment; starts episodes by the schedule and ends one on non-finite data.
 
@@ -56,7 +59,14 @@ class Collector:
         self.finished: list[tuple[Split, float, int]] = []  # (split, return, length) of ended episodes.
 
     def begin_if_needed(self) -> None:
+        """Starts the next episode if none is running; a reset to a non-finite observation is counted
+        and the next episode is tried, up to MAX_BAD_RESETS in a row (then RuntimeError)."""
+        bad = 0
         while self.obs is None:
+            if bad >= MAX_BAD_RESETS:
+                raise RuntimeError(f"{self.env.spec.id if self.env.spec else self.env}: {bad} resets in a row "
+                                   f"returned a non-finite observation")
+            bad += 1
             self.episode, self.split = self.schedule.next_episode()
             obs, _ = self.env.reset(seed=episode_seed(self.seed, self.episode))
             self.episode_return, self.episode_length = 0.0, 0

@@ -165,7 +165,8 @@ class ExperimentConfig:
     eval_all_agents: bool = False
     """Evaluate every agent's own policy too, not only the selected one (costs K× the episodes)."""
     mc_trajectories: int = 10
-    """Trajectories for the Monte-Carlo bias of each evaluated agent."""
+    """Trajectories for the Monte-Carlo bias of each evaluated agent: the first of its evaluation
+    episodes, so at most eval_episodes."""
     checkpoint_every: int = 10_000
     """Env steps between checkpoints (taken at the next episode boundary); 0 disables."""
     backend: Literal["serial", "ray"] = "serial"

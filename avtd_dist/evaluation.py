@@ -23,9 +23,11 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
             keep: int = 0) -> Rollouts:
     """Runs `episodes` episodes of `policy`; keeps the trajectories of the first `keep`."""
     out = Rollouts([], [], [], [])
+    obs_shape, act_shape = env.observation_space.shape or (), env.action_space.shape or ()
     for i in range(episodes):
         obs, _ = env.reset(seed=EVAL_SEED_OFFSET + seed * 1_000 + i)
-        total, done = 0.0, False
+        # A non-finite first observation: the episode has no valid step (return 0, nothing kept).
+        total, done = 0.0, not np.all(np.isfinite(obs))
         o, a, r = [], [], []
         while not done:
             action = np.asarray(policy(obs), np.float32)
@@ -39,9 +41,9 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
             total += float(reward)
             obs, done = next_obs, terminated or truncated
         out.returns.append(total)
-        if i < keep:
-            out.obs.append(np.asarray(o, np.float32))
-            out.actions.append(np.asarray(a, np.float32))
+        if i < keep:  # Shaped even when empty (an episode whose first step was non-finite).
+            out.obs.append(np.asarray(o, np.float32).reshape(len(o), *obs_shape))
+            out.actions.append(np.asarray(a, np.float32).reshape(len(a), *act_shape))
             out.rewards.append(np.asarray(r, np.float32))
     return out
 

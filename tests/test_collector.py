@@ -7,12 +7,14 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 from avtd_dist import rundir
 from avtd_dist.collector import Collector, episode_seed
 from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig
 from avtd_dist.envs import make_env
+from avtd_dist.evaluation import rollout
 from avtd_dist.runners.serial import SerialRunner
 from avtd_dist.schedule import EpisodeSchedule
 
@@ -72,6 +74,41 @@ def test_non_finite_steps_are_rejected_counted_and_end_the_episode() -> None:
     assert all(np.all(np.isfinite(s.obs)) for s in steps)  # Nothing continues from a NaN state.
     assert np.isfinite(col.finished[0][1])  # The rejected reward is not added to the return.
     env.close()
+
+
+class NonFiniteResets(gym.Wrapper):
+    """A real env whose first `bad` resets return a NaN observation."""
+
+    def __init__(self, env: gym.Env, bad: int) -> None:
+        super().__init__(env)
+        self.bad = bad
+
+    def reset(self, **kwargs):  # noqa: ANN003, ANN201
+        obs, info = self.env.reset(**kwargs)
+        if self.bad > 0:
+            self.bad -= 1
+            obs = np.full_like(obs, np.nan)
+        return obs, info
+
+
+def test_non_finite_resets_are_counted_and_an_env_that_never_recovers_is_an_error() -> None:
+    col = Collector(NonFiniteResets(make_env("Pendulum-v1"), bad=3), EpisodeSchedule(heldout_every=10), seed=0)
+    step = col.step(0, None)
+    assert col.nan_rejections == 3 and step.episode == 3 and np.all(np.isfinite(step.obs))
+    stuck = Collector(NonFiniteResets(make_env("Pendulum-v1"), bad=10**9), EpisodeSchedule(heldout_every=10), seed=0)
+    with pytest.raises(RuntimeError, match="Pendulum-v1: 100 resets in a row returned a non-finite observation"):
+        stuck.step(0, None)
+
+
+def test_an_evaluation_episode_without_a_valid_step_keeps_an_empty_trajectory() -> None:
+    env = InjectNonFinite(make_env("Pendulum-v1"), nan_obs_at={1}, inf_reward_at=set())
+    ro = rollout(env, lambda obs: np.zeros(1, np.float32), episodes=2, seed=0, keep=2)
+    assert [len(r) for r in ro.rewards] == [0, 200] and ro.returns[0] == 0.0
+    assert [o.shape for o in ro.obs] == [(0, 3), (200, 3)] and [a.shape for a in ro.actions] == [(0, 1), (200, 1)]
+    assert np.concatenate(ro.obs).shape == (200, 3)  # The MC-bias evaluation concatenates them.
+    nan_start = rollout(NonFiniteResets(make_env("Pendulum-v1"), bad=1), lambda obs: np.zeros(1, np.float32),
+                        episodes=1, seed=0, keep=1)
+    assert nan_start.returns == [0.0] and nan_start.obs[0].shape == (0, 3)
 
 
 def test_policy_is_used_after_warmup() -> None:
