@@ -239,9 +239,7 @@ class SerialRunner:
         counts = np.zeros(len(self.config.agents), np.int64)
         counts[: len(worker["counts"])] = worker["counts"]
         self.selector.counts = counts
-        metric = self.config.avtd.selection
-        self.selector.update_scores(np.concatenate([lr.score(metric, self.train, self.heldout)
-                                                    for lr in self.learners]))
+        self.update_scores()
         return True
 
     def load_checkpoint(self, resume: bool = True) -> bool:
