@@ -8,7 +8,16 @@ resets each episode with the seed it is given, produces the same data and the sa
 limiter (DESIGN.md §4, Reverb's SampleToInsertRatio) holds back Act, BeginEpisode and every
 transition while a learner is more than `tolerance` updates behind UTD × (train transitions −
 warm-up); with tolerance 0 each env step waits until its updates, resets, scores and
-evaluation are done, exactly as in the serial loop.
+evaluation are done, exactly as in the serial loop. With tolerance > 0 the worker still processes
+step s as the serial loop would at step s (the updates due at s, resets, scores, and an evaluation
+recorded under env step s with the counts at s); only the buffers may already hold later data.
+
+Checkpoints (periodic, Checkpoint, Stop) are written when the learners have processed every
+transition received, whether or not episodes are open: once a periodic one is due, new data waits
+until the learners catch up. A resume does not know the episodes that were open: their transitions
+so far stay in the buffers (each is a whole transition; the learners need no whole episodes), a
+call that names one gets FAILED_PRECONDITION, and the client begins a new episode, which continues
+the schedule. An abandoned episode (a client that went away) therefore blocks nothing.
 """
 
 from __future__ import annotations
@@ -44,6 +53,7 @@ class OpenEpisode:
     split: str
     next_step: int = 0  # The step index the next transition must carry.
     act: tuple[int, Future] | None = None  # The answer to Act at `next_step` (retries get the same one).
+    chosen: tuple[int, int] | None = None  # (step, agent): the ε-rule's choice, kept for a retry of a failed Act.
 
 
 @dataclasses.dataclass
@@ -78,6 +88,10 @@ class Bridge:
         self.insert_lock = threading.Lock()  # One transition batch at a time: check and insert are atomic.
         self.model_lock = threading.Lock()  # Forward passes never interleave with an update or a reset.
         self.env_steps = self.processed = runner.env_steps
+        self.finished = dict(runner.episodes)  # Episodes ended, per split, among the steps received.
+        # (train transitions, held-out transitions, episodes ended) after each step received and not yet
+        # processed: the worker processes step s with the counts at s (runner.env_steps, .episodes follow it).
+        self.counts: collections.deque[tuple[int, int, dict[str, int]]] = collections.deque()
         self.episodes: collections.OrderedDict[int, OpenEpisode] = collections.OrderedDict()
         self.error: str | None = None
         self.stopping = False
@@ -97,6 +111,9 @@ class Bridge:
             return learner.group.act(m, obs, deterministic, None if deterministic else self.runner.act_generator)
 
     def _lagging(self) -> bool:
+        nxt = self.runner.next_checkpoint
+        if nxt and self.env_steps >= nxt and self.processed < self.env_steps:
+            return True  # A periodic checkpoint is due: it needs the learners caught up (any tolerance).
         if self.tolerance == 0:
             return self.processed < self.env_steps
         due = allowed_updates(self.runner.train.inserted, self.config.warmup, self.config.utd)
@@ -157,7 +174,9 @@ class Bridge:
                 ep = self._current(episode_id, step)
                 self._check_budget(1)
                 if ep.act is None or ep.act[0] != step:
-                    agent = self.runner.selector.choose()
+                    if ep.chosen is None or ep.chosen[0] != step:
+                        ep.chosen = (step, self.runner.selector.choose())
+                    agent = ep.chosen[1]
                     fut: Future = Future()
                     ep.act = (step, fut)
                     if len(self.runner.train) < self.config.warmup:
@@ -169,7 +188,10 @@ class Bridge:
         if start:
             try:
                 fut.set_result((self.batcher(obs, agent, False, timeout), agent, False))
-            except Exception as e:  # noqa: BLE001 - the caller and any retry see it
+            except Exception as e:  # noqa: BLE001 - the callers waiting on it see it; a retry recomputes
+                with self.cond:
+                    if ep.act is not None and ep.act[1] is fut:
+                        ep.act = None  # Keeps ep.chosen: the retry acts with the same agent.
                 fut.set_exception(e)
         action, agent, random = fut.result(timeout)
         return action, agent, split, random
@@ -185,10 +207,19 @@ class Bridge:
         return self.batcher(obs, agent, True, timeout), agent
 
     def add(self, steps: list[StepData], timeout: float | None = None) -> int:
-        """Inserts a batch of validated transitions, all or nothing; returns how many."""
+        """Inserts a batch of validated transitions, all or nothing; returns how many.
+
+        The batch is checked whole, then waits (up to `timeout`) for the learners; that is the only
+        wait that may give up, and nothing is inserted before it ends. Once the first transition is
+        in, the rest follow as the learners process each one (with tolerance 0, one by one), whatever
+        the deadline: a client whose deadline passed finds, on resending, either FAILED_PRECONDITION
+        naming the step after the batch (it went in whole) or acceptance (none of it had gone in).
+        Only a learner failure can stop a batch part way; its error says how many went in.
+        """
         with self.insert_lock, self.cond:
             self._serviceable()
             self._check_budget(len(steps))
+            held: dict[int, OpenEpisode] = {}  # Held: an eviction during the batch cannot split it.
             expected: dict[int, int] = {}
             ended: set[int] = set()
             for i, s in enumerate(steps):  # Check the whole batch before inserting any of it.
@@ -198,7 +229,8 @@ class Bridge:
                 if s.episode in expected:
                     nxt = expected[s.episode]
                 elif s.episode in self.episodes:
-                    nxt = self.episodes[s.episode].next_step
+                    held[s.episode] = self.episodes[s.episode]
+                    nxt = held[s.episode].next_step
                 else:
                     raise Precondition(f"transitions[{i}].episode_id", f"{s.episode} is not an open episode "
                                                                         "(call BeginEpisode)")
@@ -208,21 +240,26 @@ class Bridge:
                 expected[s.episode] = s.step + 1
                 if s.terminated or s.truncated:
                     ended.add(s.episode)
-            for s in steps:
-                self._wait_learners(timeout)
-                self._insert(s)
+            self._wait_learners(timeout)
+            for i, s in enumerate(steps):
+                if i:  # Committed: wait as long as the learners take, unless they fail.
+                    self.cond.wait_for(lambda: not self._lagging() or self.error is not None)
+                    if self.error is not None:
+                        raise Unavailable(f"learners stopped: {self.error}; {i} of the batch's {len(steps)} "
+                                          "transitions were inserted")
+                self._insert(s, held[s.episode])
         return len(steps)
 
-    def _insert(self, s: StepData) -> None:
-        ep = self.episodes[s.episode]
-        buffer = self.runner.train if ep.split == "train" else self.runner.heldout
+    def _insert(self, s: StepData, ep: OpenEpisode) -> None:
+        runner = self.runner
+        buffer = runner.train if ep.split == "train" else runner.heldout
         buffer.add(s.obs, s.action, s.reward, s.next_obs, s.terminated, s.truncated, s.episode)
         ep.next_step += 1
         self.env_steps += 1
-        self.runner.env_steps = self.env_steps
         if s.terminated or s.truncated:
-            self.runner.episodes[ep.split] += 1
-            del self.episodes[s.episode]
+            self.finished[ep.split] += 1
+            self.episodes.pop(s.episode, None)
+        self.counts.append((runner.train.inserted, runner.heldout.inserted, dict(self.finished)))
         self.cond.notify_all()
 
     # ----------------------------------------------------------------- the learners' thread
@@ -235,8 +272,10 @@ class Bridge:
                     if self.processed >= self.env_steps:
                         return
                     s = self.processed + 1
-                    due = allowed_updates(runner.train.inserted, cfg.warmup, cfg.utd)
+                    train_n, heldout_n, finished = self.counts.popleft()  # The counts at step s.
+                    due = allowed_updates(train_n, cfg.warmup, cfg.utd)
                 with self.model_lock:
+                    runner.env_steps, runner.episodes = s, finished
                     for lr in runner.learners:
                         if due > lr.updates:
                             lr.update(runner.train, due - lr.updates)
@@ -245,12 +284,18 @@ class Bridge:
                     if s % cfg.avtd.validate_every == 0:
                         runner.update_scores()
                     if s % cfg.eval_every == 0 or s == cfg.steps:
-                        runner.evaluate()
+                        log = runner.log
+                        runner.log = _CountsAt(log, train_n, heldout_n)  # type: ignore[assignment]
+                        try:
+                            runner.evaluate()
+                        finally:
+                            runner.log = log
                 with self.cond:
                     self.processed = s
-                    # Periodic checkpoints at an episode boundary, as the serial loop takes them.
-                    at_boundary = not self.episodes and self.processed == self.env_steps
-                    if s == cfg.steps or (runner.next_checkpoint and s >= runner.next_checkpoint and at_boundary):
+                    # Periodic checkpoints once the learners are caught up (_lagging holds new data for them);
+                    # open episodes do not block them (see the module docstring for their fate on resume).
+                    caught_up = self.processed == self.env_steps
+                    if s == cfg.steps or (runner.next_checkpoint and s >= runner.next_checkpoint and caught_up):
                         self._save_locked()
                         if runner.next_checkpoint and s >= runner.next_checkpoint:
                             runner.next_checkpoint += cfg.checkpoint_every
@@ -289,16 +334,18 @@ class Bridge:
             return path, self.env_steps
 
     def status(self) -> dict:
+        """Counts of the steps received; agents' `valid_td` is the selector's score under config.avtd.selection."""
         runner = self.runner
         with self.cond:
             updates = [runner.slots[a][0].updates for a in range(len(runner.slots))]
             scores = runner.selector.scores
             greedy = runner.selector.greedy
             fracs = runner.selector.selected_fractions()
+            last_return = runner.last_eval.get("eval_return")  # 0.0 is a return; None: no evaluation yet.
             return {
                 "env_steps": self.env_steps, "train_transitions": runner.train.inserted,
-                "heldout_transitions": runner.heldout.inserted, "train_episodes": runner.episodes["train"],
-                "heldout_episodes": runner.episodes["heldout"],
+                "heldout_transitions": runner.heldout.inserted, "train_episodes": self.finished["train"],
+                "heldout_episodes": self.finished["heldout"],
                 "greedy_agent": "" if greedy is None else self.config.agents[greedy],
                 "agents": [{"name": n, "valid_td": float("nan") if scores is None else float(scores[a]),
                             "updates": updates[a], "selected_frac": fracs[n], "greedy": a == greedy}
@@ -307,7 +354,18 @@ class Bridge:
                             "updates_due": allowed_updates(runner.train.inserted, self.config.warmup, self.config.utd),
                             "pending_steps": self.env_steps - self.processed, "error": self.error or ""},
                 "done": self.done and self.processed >= self.env_steps, "open_episodes": len(self.episodes),
-                "last_eval_return": float(runner.last_eval.get("eval_return", float("nan")) or float("nan")),
+                "last_eval_return": float("nan") if last_return is None else float(last_return),
                 "run_dir": str(runner.run_dir),
                 "act_requests": self.batcher.requests, "act_batches": self.batcher.batches,
             }
+
+
+class _CountsAt:
+    """runner.log while the worker evaluates step s: the record carries the transition counts at s."""
+
+    def __init__(self, log: object, train: int, heldout: int) -> None:
+        self.log, self.train, self.heldout = log, train, heldout
+
+    def write(self, record: dict) -> None:
+        record.update(train_transitions=self.train, heldout_transitions=self.heldout)  # Also runner.last_eval.
+        self.log.write(record)  # type: ignore[attr-defined]

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -16,6 +17,7 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from avtd_dist.config import ConfigError
 from avtd_dist.rpc.bridge import Bridge
 from avtd_dist.rpc.security import Security, read_token, split_address
 from avtd_dist.rpc.servicer import AvtdServicer, register
@@ -32,33 +34,63 @@ class Running:
     health: health.HealthServicer
 
 
+@dataclasses.dataclass
+class Listening:
+    """A gRPC server bound to its port, not yet serving (listen's result, build_server's input)."""
+
+    server: grpc.Server
+    port: int
+
+
+def listen(security: Security, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES, workers: int = 128) -> Listening:
+    """Binds the server's port (security.check() first: an unsafe bind never listens).
+
+    Raises ConfigError('bind', …), one line naming the address, if the port is taken or the host is
+    not this machine's. gRPC's SO_REUSEPORT is off: with it, a second server would share a port in
+    use by another avtd-dist serve, and each client would reach one of the two at random.
+    """
+    security.check()
+    host, port = split_address(security.bind)
+    address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    try:  # A plain bind first, for the OS's reason (gRPC's own failure is a RuntimeError and a log line).
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+        with socket.socket(family, socket.SOCK_STREAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # As gRPC: TIME_WAIT is no conflict.
+            probe.bind((host, port))
+    except OSError as e:
+        raise ConfigError("bind", f"cannot listen on {address}: {e.strerror or e}") from None
+    options = [("grpc.max_receive_message_length", max_message_bytes),
+               ("grpc.max_send_message_length", max_message_bytes), ("grpc.so_reuseport", 0)]
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="avtd-rpc"),
+                         interceptors=security.interceptors(), options=options, maximum_concurrent_rpcs=4 * workers)
+    creds = security.credentials()
+    try:
+        bound = server.add_secure_port(address, creds) if creds is not None else server.add_insecure_port(address)
+    except RuntimeError:  # Taken between the probe and now.
+        bound = 0
+    if bound == 0:
+        raise ConfigError("bind", f"cannot listen on {address}: the port is in use")
+    return Listening(server, bound)
+
+
 def build_server(bridge: Bridge, security: Security, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  max_transitions_per_batch: int = 1024, workers: int = 128,
-                 on_stop: Callable[[], None] | None = None) -> Running:
-    """Starts the gRPC server (security.check() first: an unsafe bind never listens).
+                 on_stop: Callable[[], None] | None = None, listening: Listening | None = None) -> Running:
+    """Starts the gRPC server on `listening` (by default, listen(security, ...) now).
 
     The thread pool must exceed the number of concurrent Act callers, or callers queue in gRPC
     instead of in the batcher and batches stay small.
     """
-    security.check()
-    options = [("grpc.max_receive_message_length", max_message_bytes),
-               ("grpc.max_send_message_length", max_message_bytes)]
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="avtd-rpc"),
-                         interceptors=security.interceptors(), options=options, maximum_concurrent_rpcs=4 * workers)
+    listening = listening or listen(security, max_message_bytes, workers)
+    server = listening.server
     servicer = AvtdServicer(bridge, max_transitions_per_batch, on_stop)
     register(servicer, server)
     health_servicer = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     for name in ("", SERVICE_NAME):
         health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
-    host, port = split_address(security.bind)
-    address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-    creds = security.credentials()
-    bound = server.add_secure_port(address, creds) if creds is not None else server.add_insecure_port(address)
-    if bound == 0:
-        raise OSError(f"cannot listen on {address}")
     server.start()
-    return Running(server, bound, servicer, health_servicer)
+    return Running(server, listening.port, servicer, health_servicer)
 
 
 def shutdown(running: Running, grace: float = 2.0) -> None:
@@ -99,31 +131,37 @@ def main(argv: Sequence[str]) -> int:
         raise ConfigError("act_max_wait_ms", f"must be ≥ 0; got {args.act_max_wait_ms}")
     security = Security(args.bind, args.tls_cert, args.tls_key, read_token(args.token_file, dict(os.environ)),
                         args.insecure)
-    security.check()  # Before the run directory or any learner exists.
     if args.resume:
         if rest:
             raise UsageError(f"--resume takes no experiment fields; got {' '.join(rest)}")
         config = rundir.open_existing(args.resume)
-        path = Path(args.resume)
     else:
         config, _ = parse_train_args(rest)
         validate(config)
         if config.backend != "serial":
             # The bridge drives in-process learners; the Ray service's actors are not behind it yet.
             raise ConfigError("backend", f"serve runs its learners in-process (serial); got {config.backend!r}")
-        path = rundir.create(config)
-        config = dataclasses.replace(config, run_dir=str(path))
-    runner = SerialRunner(dataclasses.replace(config, progress=False), path)
-    if args.resume and not runner.load_checkpoint():
-        raise ConfigError("resume", f"{path} has no checkpoint")
-    from avtd_dist import telemetry
+    listening = listen(security, args.max_message_bytes)  # Before the run directory: a taken port is a usage error.
+    try:
+        if args.resume:
+            path = Path(args.resume)
+        else:
+            path = rundir.create(config)
+            config = dataclasses.replace(config, run_dir=str(path))
+        runner = SerialRunner(dataclasses.replace(config, progress=False), path)
+        if args.resume and not runner.load_checkpoint():
+            raise ConfigError("resume", f"{path} has no checkpoint")
+        from avtd_dist import telemetry
 
-    exporter = telemetry.attach(runner.log, config)  # Prometheus gauges per evaluation, if --service.metrics-port.
+        exporter = telemetry.attach(runner.log, config)  # Prometheus gauges per evaluation, if --service.metrics-port.
+    except BaseException:
+        listening.server.stop(None)
+        raise
     bridge = Bridge(runner, tolerance=config.service.tolerance, max_batch=args.act_max_batch,
                     max_wait_s=args.act_max_wait_ms / 1000)
     stop = threading.Event()
     running = build_server(bridge, security, args.max_message_bytes, args.max_transitions_per_batch,
-                           on_stop=stop.set)
+                           on_stop=stop.set, listening=listening)
     host, _ = split_address(args.bind)
     print(f"avtd-dist: serving avtd.v1 on {host}:{running.port} (run directory {path})", file=sys.stderr, flush=True)
     if exporter is not None:
