@@ -96,12 +96,17 @@ def aggregate_table(records: Sequence[dict[str, Any]], how: Normalization = "max
     return sorted(rows, key=lambda r: -r["iqm"])
 
 
-def score_curve(records: Sequence[dict[str, Any]], how: Normalization = "max", reps: int = 1000,
-                seed: int = 0) -> list[dict[str, Any]]:
-    """The sample-efficiency curve: per method and step, the IQM of normalized returns and its CI."""
-    norm = normalizers(records, how)
+def score_curve(records: Sequence[dict[str, Any]], how: Normalization = "max", max_step: int | None = None,
+                reps: int = 1000, seed: int = 0) -> list[dict[str, Any]]:
+    """The sample-efficiency curve: per method and step ≤ max_step, the IQM of normalized returns and its CI.
+
+    It normalizes as aggregate_table does with the same max_step, so the curve and the table agree.
+    """
+    norm = normalizers(records, how, max_step)
     cells: dict[tuple, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for r in records:
+        if max_step is not None and r["step"] > max_step:
+            continue
         low, high = norm[r["env"]]
         cells[(r["method"], r["step"])][r["env"]].append((float(r["eval_return"]) - low) / (high - low))
     rows = []

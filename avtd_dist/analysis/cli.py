@@ -52,7 +52,7 @@ def cmd_tandem(argv: Sequence[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shuffle-seed", type=int, default=0)
     p.add_argument("--warmup", type=int, default=1000)
-    p.add_argument("--limit", type=int, default=None, help="replay only the first N transitions")
+    p.add_argument("--limit", type=int, default=None, help="stop after N replayed steps (a prefix of the full replay)")
     p.add_argument("--eval-every", type=int, default=1000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--mc-trajectories", type=int, default=10)
@@ -90,11 +90,14 @@ def cmd_tables(argv: Sequence[str]) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--normalize", choices=("max", "minmax"), default="max")
     p.add_argument("--max-step", type=int, default=None, help="Table 1 / aggregate over steps ≤ this")
+    p.add_argument("--table2-mode", choices=("streaming", "shuffled"), default=None,
+                   help="rank only this replay mode in Table 2 (default: both; the paper's: shuffled)")
     p.add_argument("--no-plots", action="store_true")
     args = p.parse_args(list(argv))
     if not args.runs and not args.tandem:
         raise ConfigError("runs", "give --runs and/or --tandem")
-    texts = tables.build(args.runs, args.tandem, args.out, args.normalize, args.max_step, not args.no_plots)
+    texts = tables.build(args.runs, args.tandem, args.out, args.normalize, args.max_step, not args.no_plots,
+                         table2_modes=None if args.table2_mode is None else (args.table2_mode,))
     for name, text in texts.items():
         print(f"## {name}\n{text}")
     return 0
@@ -131,7 +134,8 @@ def cmd_repro(argv: Sequence[str]) -> int:
         repro.run_tandem(jobs, args.backend, args.workers, args.ray_address)
         tandem_dirs = [d for _, d in jobs]
     docs = Path(args.docs) if args.docs else out / "report"
-    tables.build([out / "runs"], tandem_dirs, docs, scale.normalize, scale.rank_steps)
+    tables.build([out / "runs"], tandem_dirs, docs, scale.normalize, scale.rank_steps,
+                 table2_modes=scale.table2_modes)
     print(json.dumps({"runs": len(dirs), "tandem": len(tandem_dirs), "report": str(docs)}))
     return 0
 

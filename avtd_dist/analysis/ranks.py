@@ -63,9 +63,12 @@ def selection_ranks(records: Sequence[dict[str, Any]], metrics: Sequence[str] = 
     out: dict[str, dict[tuple, float]] = {m: {} for m in metrics}
     for unit, steps in by_step.items():
         per_metric: dict[str, list[float]] = {m: [] for m in metrics}
+        unit_configs = {r[config_key] for rows in steps.values() for r in rows}  # Every UTD the unit ran.
         for rows in steps.values():
             configs = [r[config_key] for r in rows]
-            if len(rows) < 2 or len(set(configs)) != len(configs) or not all(_finite(r["eval_return"]) for r in rows):
+            if len(unit_configs) < 2 or len(set(configs)) != len(configs) or set(configs) != unit_configs:
+                continue  # A step where some configuration has no record (or two) ranks nothing.
+            if not all(_finite(r["eval_return"]) for r in rows):
                 continue
             if all(r.get("updates", 1) == 0 for r in rows):
                 continue  # Before the first update every UTD is the same network: nothing to select.
@@ -100,23 +103,30 @@ def method_ranks(records: Sequence[dict[str, Any]], max_step: int | None = None,
                  step_key: str = "step") -> dict[str, dict[Any, float]]:
     """Table 1's raw numbers: per method and seed, its rank in return averaged over tasks and steps.
 
-    At each (task, seed, step ≤ max_step) where every method of the task has a return, methods are
-    ranked by return; a seed's value is the mean over its tasks and steps.
+    At each (task, seed, step ≤ max_step) where every method of the task (every method with a record
+    on that task) has a return, those methods are ranked by return; a seed's value is the mean over
+    its tasks and steps. A method that never ran on a task is left out of that task's ranks; a task
+    with a single method ranks nothing.
 
     Returns:
         {method: {seed: average rank}}.
     """
     methods = sorted({r[method_key] for r in records})
+    task_methods: dict[Any, set[str]] = defaultdict(set)
     cells: dict[tuple, dict[str, float]] = defaultdict(dict)
     for r in records:
-        if (max_step is None or r[step_key] <= max_step) and _finite(r["eval_return"]):
+        if max_step is not None and r[step_key] > max_step:
+            continue
+        task_methods[r["env"]].add(r[method_key])
+        if _finite(r["eval_return"]):
             cells[(r["env"], r["seed"], r[step_key])][r[method_key]] = float(r["eval_return"])
     per_seed: dict[str, dict[Any, list[float]]] = {m: defaultdict(list) for m in methods}
-    for (_, seed, _), returns in cells.items():
-        if len(returns) != len(methods):
-            continue
-        ranks = return_ranks([returns[m] for m in methods])
-        for m, rank in zip(methods, ranks, strict=True):
+    for (env, seed, _), returns in cells.items():
+        present = sorted(task_methods[env])
+        if len(present) < 2 or set(returns) != set(present):
+            continue  # One method alone has nothing to rank against.
+        ranks = return_ranks([returns[m] for m in present])
+        for m, rank in zip(present, ranks, strict=True):
             per_seed[m][seed].append(float(rank))
     return {m: {s: float(np.mean(v)) for s, v in seeds.items()} for m, seeds in per_seed.items()}
 

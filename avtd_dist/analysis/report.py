@@ -24,16 +24,21 @@ def method_label(config: ExperimentConfig) -> str:
             "random": "uniform ensemble"}.get(sel, sel)
 
 
+def run_dirs(paths: Sequence[str | Path]) -> list[Path]:
+    """The run directories `paths` name: each path itself if it is one, else those found under it."""
+    dirs: list[Path] = []
+    for p in map(Path, paths):
+        dirs += [p] if (p / rundir.CONFIG).is_file() else sorted(c.parent for c in p.rglob(rundir.CONFIG))
+    return dirs
+
+
 def load_runs(paths: Sequence[str | Path]) -> list[dict[str, Any]]:
     """One record per evaluation of each run directory under `paths`: env, method, seed, step, eval_return.
 
     A path is a run directory or a folder searched recursively for them.
     """
-    dirs: list[Path] = []
-    for p in map(Path, paths):
-        dirs += [p] if (p / rundir.CONFIG).is_file() else sorted(c.parent for c in p.rglob(rundir.CONFIG))
     records = []
-    for d in dirs:
+    for d in run_dirs(paths):
         config = rundir.open_existing(d)
         for line in rundir.MetricsLog(d).read():
             if line.get("eval_return") is not None:

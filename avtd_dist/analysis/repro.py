@@ -27,6 +27,10 @@ GYM_TASKS = ("Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
 DMC_TASKS = tuple(f"dm_control/{t}-v0" for t in (
     "acrobot-swingup", "finger-turn_hard", "fish-swim", "hopper-hop", "hopper-stand", "humanoid-run",
     "humanoid-stand", "quadruped-run", "cheetah-run"))
+# Table 2's "7 DMC tasks" (paper, Section 3.3): the paper does not list them; these are the seven DMC
+# tasks its offline-analysis figures (Appendix, DMC analysis) name. acrobot-swingup is not among them.
+TABLE2_TASKS = tuple(f"dm_control/{t}-v0" for t in (
+    "finger-turn_hard", "fish-swim", "hopper-hop", "hopper-stand", "humanoid-run", "humanoid-stand", "quadruped-run"))
 SELECTIONS = ("valid_td", "random", "train_td", "q_gap")  # AVTD, uniform ensemble, train-TD, Q-gap.
 NO_HELDOUT = 10**9  # heldout_every for the single-regularizer baselines: they collect no held-out set.
 
@@ -50,6 +54,10 @@ class Scale:
     tandem_utds: tuple[int, ...] = (1, 3, 9, 20)
     tandem_seeds: tuple[int, ...] = (0, 1, 2)
     tandem_modes: tuple[Mode, ...] = ("shuffled", "streaming")
+    tandem_envs: tuple[str, ...] | None = None
+    """The tasks whose data the tandem experiments replay (None: every task of the scale)."""
+    table2_modes: tuple[Mode, ...] | None = None
+    """The replay modes Table 2 ranks over (None: all the scale runs); the paper's is shuffled only."""
     tandem_limit: int | None = None
     tandem_eval_every: int | None = None
     """Replayed steps between tandem evaluations (None: eval_every); the paper's Table 2 uses 5000."""
@@ -74,9 +82,17 @@ SCALES = {
                   validate_every=250, heldout_every=4, tandem_utds=(1, 3, 9), tandem_seeds=(0, 1, 2),
                   tandem_modes=("shuffled",), tandem_limit=3000, normalize="minmax"),
     # The paper: 4 Gym + 9 DMC tasks, 8 seeds, the paper-gym / paper-dmc presets; ranks over 300k steps.
+    # Table 2 as in the paper: shuffled streaming on 7 DMC tasks, 7 seeds, ranks every 5000 steps
+    # (streaming runs too, for the plots).
     "paper": Scale(name="paper", envs=GYM_TASKS + DMC_TASKS, seeds=tuple(range(8)), rank_steps=300_000,
-                   tandem_seeds=tuple(range(7)), tandem_eval_every=5000, tandem_source="reset"),
+                   tandem_envs=TABLE2_TASKS, table2_modes=("shuffled",), tandem_seeds=tuple(range(7)),
+                   tandem_eval_every=5000, tandem_source="reset"),
 }
+
+
+def tandem_envs(scale: Scale) -> tuple[str, ...]:
+    """The scale's tasks that get tandem experiments, in the scale's order."""
+    return tuple(e for e in scale.envs if scale.tandem_envs is None or e in scale.tandem_envs)
 
 
 def get_scale(name: str) -> Scale:
@@ -127,7 +143,7 @@ def plan(scale: Scale, out: Path, device: str = "cpu") -> list[Path]:
                 if not (d / rundir.CONFIG).exists():
                     rundir.create(dataclasses.replace(config, run_dir=str(d)))
                 dirs.append(d)
-        if scale.tandem_source == "reset":
+        if scale.tandem_source == "reset" and env in tandem_envs(scale):
             d = data_run(scale, out, env)
             if not (d / rundir.CONFIG).exists():
                 # Paper, Section 3: the logged data comes from one run of SAC with resets (200k DMC, 100k Gym).
@@ -197,7 +213,7 @@ def tandem_configs(scale: Scale, out: Path) -> list[tuple[Any, Path]]:
     from avtd_dist.analysis.tandem import TandemConfig
 
     jobs = []
-    for env in scale.envs:
+    for env in tandem_envs(scale):
         source = data_run(scale, out, env)
         data_path = out / "datasets" / f"{env.replace('/', '_')}.npz"
         if not data_path.exists():

@@ -7,30 +7,51 @@ from pathlib import Path
 from typing import Any
 
 from avtd_dist.analysis import aggregate, ranks, report
-from avtd_dist.analysis.tandem import read_log
+from avtd_dist.analysis.tandem import LOG, read_log
+from avtd_dist.config import ConfigError
 from avtd_dist.specs import PAPER_AGENTS
 
 PAPER_TABLE1 = (*PAPER_AGENTS, "Q-gap", "AVTD")
 
 
+def tandem_files(paths: Sequence[str | Path]) -> list[Path]:
+    """Every tandem.jsonl `paths` name (files, or folders searched recursively)."""
+    return [f for p in map(Path, paths) for f in ([p] if p.is_file() else sorted(p.rglob(LOG)))]
+
+
 def tandem_records(paths: Sequence[str | Path]) -> list[dict[str, Any]]:
     """Records of every tandem.jsonl under `paths` (files or folders, searched recursively)."""
-    out: list[dict[str, Any]] = []
-    for p in map(Path, paths):
-        files = [p] if p.is_file() else sorted(p.rglob("tandem.jsonl"))
-        for f in files:
-            out += read_log(f)
-    return out
+    return [r for f in tandem_files(paths) for r in read_log(f)]
+
+
+def check_inputs(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path]) -> None:
+    """ConfigError naming the flag (runs, tandem) for a path that is missing or holds nothing to read."""
+    for flag, paths, find, what in (("runs", run_paths, report.run_dirs, "run directory"),
+                                    ("tandem", tandem_paths, tandem_files, LOG)):
+        for p in map(Path, paths):
+            if not p.exists():
+                raise ConfigError(flag, f"{p}: no such file or directory")
+            if not find([p]):
+                raise ConfigError(flag, f"{p}: holds no {what}")
 
 
 def build(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path], out: str | Path,
           normalize: aggregate.Normalization = "max", max_step: int | None = None, plots: bool = True,
-          reps: int = 2000) -> dict[str, str]:
-    """Writes Table 1, the aggregate score, Table 2 (Markdown + CSV) and the plots; returns the Markdown."""
+          reps: int = 2000, table2_modes: Sequence[str] | None = None) -> dict[str, str]:
+    """Writes Table 1, the aggregate score, Table 2 (Markdown + CSV) and the plots; returns the Markdown.
+
+    Every input is read and checked (paths, the normalization) before anything is written.
+    table2_modes: the replay modes Table 2 ranks over (None: all; the paper's is shuffled only);
+    the tandem plot shows every mode.
+    """
+    check_inputs(run_paths, tandem_paths)
+    runs = report.load_runs(run_paths) if run_paths else []
+    tandem = tandem_records(tandem_paths) if tandem_paths else []
+    if runs:
+        aggregate.normalizers(runs, normalize, max_step)  # Raises for `max` on non-positive returns.
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     texts: dict[str, str] = {}
-    runs = report.load_runs(run_paths) if run_paths else []
     if runs:
         t1 = ranks.method_table(runs, max_step)
         texts["table1"] = report.write_table(
@@ -46,7 +67,7 @@ def build(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path], o
         texts["aggregate"] = report.write_table(
             agg, out / "aggregate_score", ["method", "iqm", "ci_low", "ci_high", "mean", "runs", "tasks"],
             titles={"iqm": "IQM", "ci_low": "95% CI low", "ci_high": "95% CI high", "mean": "mean"})
-        curve = aggregate.score_curve(runs, normalize, reps=min(reps, 1000))
+        curve = aggregate.score_curve(runs, normalize, max_step, reps=min(reps, 1000))
         report.write_table(curve, out / "aggregate_curve")
         per_task = _final_returns(runs, max_step)
         texts["returns"] = report.write_table(per_task, out / "returns_per_task", pm={"return": "return_se"},
@@ -54,9 +75,8 @@ def build(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path], o
         if plots:
             report.plot_learning_curves(runs, out / "learning_curves.png")
             report.plot_score_curve(curve, out / "aggregate_curve.png")
-    tandem = tandem_records(tandem_paths) if tandem_paths else []
     if tandem:
-        t2 = ranks.selection_table(tandem)
+        t2 = ranks.selection_table([r for r in tandem if table2_modes is None or r["mode"] in table2_modes])
         metrics = list(ranks.SELECTION_SCORES)
         texts["table2"] = report.write_table(
             t2, out / "table2_selection_rank", ["tasks", *metrics, "n"], pm={m: f"{m}_se" for m in metrics},

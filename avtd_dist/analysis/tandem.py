@@ -51,7 +51,7 @@ class TandemConfig:
     warmup: int = 1000
     """Replayed transitions before the first update."""
     limit: int | None = None
-    """Replay only the first this many transitions of the stream (None: all)."""
+    """Stop after this many replayed steps, a prefix of the full replay, held-out reveal included (None: all)."""
     eval_every: int = 1000
     """Replayed transitions between evaluations."""
     eval_episodes: int = 10
@@ -106,13 +106,18 @@ def _transition(split: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
 
 
 def replay_plan(config: TandemConfig, data: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(training indices in replay order, held-out indices in joining order, held-out visible per step)."""
+    """(training indices in replay order, held-out indices in joining order, held-out visible per step).
+
+    A limit cuts the full replay after `limit` steps: the first `limit` transitions of the stream (in
+    shuffled mode a random subset of the whole run) and the held-out set the full replay has revealed
+    by then, so a limited run is a prefix of the unlimited one.
+    """
     order = stream.stream_order(len(data), config.mode, config.shuffle_seed)
-    if config.limit is not None:
-        order = order[: config.limit]
     h_order = stream.heldout_order(len(data.heldout["reward"]), config.mode, config.shuffle_seed)
     visible = stream.heldout_visible(data.train["order"][order], data.heldout["order"][h_order], config.mode,
                                      config.heldout_growing)
+    if config.limit is not None:
+        order, visible = order[: config.limit], visible[: config.limit]
     return order, h_order, visible
 
 
@@ -145,6 +150,9 @@ def run_utd(config: TandemConfig, utd: int, dataset: Dataset | None = None,
         due = allowed_updates(train.inserted, config.warmup, utd)
         if due > learner.updates:
             learner.update(train, due - learner.updates)
+        # A `reset<N>` agent re-initializes every N replayed transitions: the stream's clock stands in
+        # for the online runner's env steps (runners/serial.py calls maybe_reset after the updates).
+        learner.maybe_reset(t + 1)
         if (t + 1) % config.eval_every == 0 or t + 1 == len(order):
             for record in evaluate(config, exp, learner, train, heldout, eval_env, t + 1):
                 records.append(record)
@@ -169,7 +177,7 @@ def evaluate(config: TandemConfig, exp: ExperimentConfig, learner: Learner, trai
         q = learner.group.q_values(torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev))[m].cpu().numpy()
         out.append({
             "env": exp.env, "mode": config.mode, "seed": config.seed, "utd": exp.utd, "agent": name, "step": step,
-            "updates": learner.updates, "heldout_visible": len(heldout),
+            "updates": learner.updates, "resets": learner.group.resets[m], "heldout_visible": len(heldout),
             "eval_return": float(np.mean(ro.returns)), "mc_bias": mc_bias(q, ro.rewards, exp.sac.gamma),
             "train_td": float(diag["train_td"][m]), "valid_td": float(diag["valid_td"][m]),
             "q_gap": float(diag["q_gap"][m]),

@@ -99,3 +99,26 @@ def test_normalized_scores_by_hand() -> None:
     assert [r["method"] for r in rows] == ["M", "N"] and rows[0]["runs"] == 2
     with pytest.raises(ValueError, match="use --normalize minmax"):
         aggregate.normalizers([_m("M", 0, 1, -3, "E")], "max")
+
+
+def test_a_step_counts_only_if_every_utd_has_a_record() -> None:
+    partial = [_t(0, 300, 1, 10, 1, 3, 0.5, -5), _t(0, 300, 3, 5, 2, 2, 0.1, 1)]  # UTD 9 has no record.
+    assert ranks.selection_ranks(TANDEM + partial) == ranks.selection_ranks(TANDEM)
+
+
+def test_method_ranks_rank_among_the_methods_each_task_has() -> None:
+    # E2 ran only A and B: its steps rank A and B among themselves instead of being dropped.
+    raw = ranks.method_ranks([*RUNS, _m("A", 0, 1, 5, "E2"), _m("B", 0, 1, 1, "E2")], max_step=2)
+    assert raw["A"][0] == pytest.approx((1 + 2.5 + 1) / 3) and raw["B"][0] == pytest.approx((2 + 2.5 + 2) / 3)
+    assert raw["C"] == {0: 2.0, 1: 1.0}  # C's ranks are E1's only.
+    single = ranks.method_ranks([*RUNS, _m("A", 0, 1, 5, "E3")], max_step=2)
+    assert single == ranks.method_ranks(RUNS, max_step=2)  # One method alone ranks nothing.
+
+
+def test_score_curve_uses_the_max_step_normalizers() -> None:
+    curve = aggregate.score_curve(SCORES, "max", max_step=1, reps=50)
+    assert [(r["method"], r["step"]) for r in curve] == [("M", 1), ("N", 1)]  # Stops at max_step.
+    # Normalized by the best seed mean up to step 1 (M: (2 + 6) / 2 = 4), as aggregate_table is.
+    assert aggregate.normalizers(SCORES, "max", max_step=1) == {"E": (0.0, 4.0)}
+    assert curve[0]["iqm"] == pytest.approx(np.mean([2 / 4, 6 / 4]))
+    assert curve[1]["iqm"] == pytest.approx(1 / 4)

@@ -84,3 +84,27 @@ def test_a_limit_stops_the_stream(tiny_dataset: Path) -> None:
     records = tandem.run_utd(config, 1)
     assert [r["step"] for r in records] == [150] and records[0]["updates"] == 50
     assert dataclasses.replace(config, limit=None).limit is None
+
+
+def test_a_reset_agent_resets_in_the_offline_stream(tiny_dataset: Path) -> None:
+    # reset150 re-initializes every 150 replayed transitions, as maybe_reset(env_steps) does online.
+    config = tandem.TandemConfig(dataset=str(tiny_dataset), mode="shuffled", utds=(1,), agents=("reset150", "none"),
+                                 warmup=100, eval_every=200, eval_episodes=1, mc_trajectories=1,
+                                 sac=SACConfig(hidden_dims=(8,), batch_size=8, backup="deterministic"))
+    records = tandem.run_utd(config, 1)
+    resets = {(r["agent"], r["step"]): r["resets"] for r in records}
+    assert resets == {("reset150+fn", 200): 1, ("reset150+fn", 400): 2, ("fn", 200): 0, ("fn", 400): 0}
+
+
+@pytest.mark.parametrize("mode", ["streaming", "shuffled"])
+def test_a_limited_replay_is_a_prefix_of_the_full_one(tiny_dataset: Path, mode: str) -> None:
+    data = dataset.load(tiny_dataset)
+    config = tandem.TandemConfig(dataset=str(tiny_dataset), mode=mode, shuffle_seed=2)
+    order, h_order, visible = tandem.replay_plan(config, data)
+    cut, h_cut, v_cut = tandem.replay_plan(dataclasses.replace(config, limit=250), data)
+    np.testing.assert_array_equal(cut, order[:250])
+    np.testing.assert_array_equal(h_cut, h_order)
+    # The held-out set revealed by step 250 is what the full replay reveals by then, not all of it.
+    np.testing.assert_array_equal(v_cut, visible[:250])
+    if mode == "shuffled":
+        assert v_cut[-1] == len(h_order) * 250 // len(data) < len(h_order)

@@ -122,3 +122,54 @@ def test_repro_runs_on_ray(tmp_path: Path) -> None:
     assert len(repro.run_grid(dirs, backend="ray", workers=2)) == 2
     assert all(repro.finished(d) for d in dirs)
     assert len(rundir.MetricsLog(dirs[0]).read()) == 2  # Evaluations at 225 and 450 steps.
+
+
+def test_tables_missing_or_empty_inputs_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "tables"
+    (tmp_path / "empty").mkdir()
+    for flag, path, message in (("--runs", tmp_path / "nope", "no such file or directory"),
+                                ("--tandem", tmp_path / "nope", "no such file or directory"),
+                                ("--runs", tmp_path / "empty", "holds no run directory"),
+                                ("--tandem", tmp_path / "empty", "holds no tandem.jsonl")):
+        assert cli.main(["analyze", "tables", flag, str(path), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"avtd-dist: error: {flag[2:]}: {path}: {message}"]
+    assert not out.exists()
+
+
+def test_max_normalization_refuses_before_writing_anything(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    for seed in (0, 1):
+        _fake_run(tmp_path / "runs", "valid_td", seed, [-10, -5])
+        _fake_run(tmp_path / "runs", "fixed:ln", seed, [-20, -5])
+    out = tmp_path / "tables"
+    assert cli.main(["analyze", "tables", "--runs", str(tmp_path / "runs"), "--out", str(out), "--no-plots"]) == 2
+    assert "normalize minmax" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_table2_ranks_only_the_chosen_modes(tmp_path: Path) -> None:
+    from avtd_dist.analysis import tables
+
+    for mode in ("shuffled", "streaming"):
+        d = tmp_path / mode
+        d.mkdir()
+        rows = [{"env": "E", "seed": 0, "agent": "fn", "mode": mode, "step": 100, "utd": u, "updates": 1,
+                 "eval_return": float(u if mode == "shuffled" else -u), "valid_td": float(u), "train_td": 1.0,
+                 "q_gap": 1.0, "mc_bias": 1.0} for u in (1, 3)]
+        (d / "tandem.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    both = tables.build([], [tmp_path], tmp_path / "both", plots=False)
+    assert "| all tasks | 1.500 ± 0.500" in both["table2"]  # Valid TD picks UTD 1: rank 2, then rank 1.
+    shuffled = tables.build([], [tmp_path], tmp_path / "shuffled_only", plots=False, table2_modes=("shuffled",))
+    t2 = list(csv.DictReader((tmp_path / "shuffled_only" / "table2_selection_rank.csv").open()))
+    assert float(t2[-1]["valid_td"]) == 2.0 and t2[-1]["n"] == "1" and "table2" in shuffled
+
+
+def test_paper_scale_table2_is_shuffled_on_seven_dmc_tasks(tmp_path: Path) -> None:
+    scale = repro.SCALES["paper"]
+    assert scale.table2_modes == ("shuffled",) and len(scale.tandem_envs or ()) == 7
+    assert set(repro.tandem_envs(scale)) <= set(repro.DMC_TASKS) and "dm_control/fish-swim-v0" in scale.tandem_envs
+    # Only the tandem tasks get a data run (the resetting SAC agent whose data Table 2 replays).
+    small = dataclasses.replace(scale, envs=("Hopper-v5", "dm_control/fish-swim-v0"), seeds=(0,))
+    dirs = repro.plan(small, tmp_path)
+    assert [d for d in dirs if "data" in d.parts] == [tmp_path / "data" / "dm_control_fish-swim-v0" / "reset" / "seed0"]
+    assert len(dirs) == 2 * (len(PAPER_AGENTS) + 4) + 1
