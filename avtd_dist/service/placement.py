@@ -102,7 +102,7 @@ def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
         if not any(nd.get("CPU", 0.0) >= cpus for nd in nodes):
             raise ConfigError("service.learner_cpus", f"no node has {cpus:g} CPUs for one learner")
         if not _fits(nodes, n, cpus, gpus):
-            raise ConfigError("service.learner_cpus", f"{n} learners × {cpus:g} CPUs{f' and {gpus:g} GPUs' if gpus else ''}"
-                              f" and the other actors ({small:g} CPUs) do not fit on nodes of "
-                              f"{_node_cpus(nodes)} CPUs")
+            with_gpus = f" and {gpus:g} GPUs" if gpus else ""
+            raise ConfigError("service.learner_cpus", f"{n} learners × {cpus:g} CPUs{with_gpus} and the other "
+                              f"actors ({small:g} CPUs) do not fit on nodes of {_node_cpus(nodes)} CPUs")
     return Plan(n, cpus, gpus, max(1, int(cpus)), dict(SMALL_CPUS))
