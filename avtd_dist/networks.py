@@ -188,6 +188,10 @@ class EnsembleCritic(nn.Module):
         self.do_mode = mode([s.dropout for s in self.specs])
         self.sn_mode = mode([float(s.spectral_norm) for s in self.specs])
         self.register_buffer("sn_mask", torch.tensor([s.spectral_norm for s in self.specs]), persistent=False)
+        # FN members have no output bias (Q = wᵀ f / ‖f‖₂ exactly): theirs is multiplied by 0 wherever
+        # it enters, so it gets no gradient and stays at its initial 0.
+        self.register_buffer("out_bias_keep", torch.tensor([0.0 if s.feature_norm else 1.0 for s in self.specs])
+                             .view(-1, 1, 1), persistent=False)
         # Spectral norm: running left/right singular vectors of the penultimate matrix [in, out].
         self.sn_layer = len(hidden) - 1 if len(hidden) >= 2 else None
         if self.sn_mode != "none" and self.sn_layer is None:
@@ -198,7 +202,8 @@ class EnsembleCritic(nn.Module):
         self.register_buffer("sn_v", torch.zeros(m, sn_out))
         self.plan = self._plan()
         # Where each of `parameters()` sits in MLPStack's parameter order.
-        stacked = {id(p): i for i, p in enumerate(self._params([layer.weight for layer in self.hidden]))}
+        stacked = {id(p): i for i, p in enumerate(stack_params([layer.weight for layer in self.hidden], self.hidden,
+                                                                [*self.ln_scale, *self.ln_bias], self.out))}
         self._order = [stacked[id(p)] for p in self.parameters()]
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
@@ -295,7 +300,16 @@ class EnsembleCritic(nn.Module):
         return weights, sigma
 
     def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        return stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+        params = stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+        if self.fn_mode != "none":
+            params[-1] = self._out_bias()
+        return params
+
+    def _out_bias(self) -> torch.Tensor:
+        """The last layer's bias as it enters Q: zero for FN members."""
+        if self.fn_mode == "none":
+            return self.out.bias
+        return self.out.bias * self.out_bias_keep
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
@@ -337,7 +351,7 @@ class EnsembleCritic(nn.Module):
     def reference_forward(self, obs: torch.Tensor, act: torch.Tensor,
                           dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
         """`forward` computed layer by layer under autograd (for tests and as documentation)."""
-        return self.out(self.features(obs, act, dropout)).squeeze(-1)
+        return torch.baddbmm(self._out_bias(), self.features(obs, act, dropout), self.out.weight).squeeze(-1)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor,
                 dropout: Sequence[torch.Generator] | None = None, weight_grads: bool = True) -> torch.Tensor:
@@ -372,6 +386,8 @@ class EnsembleCritic(nn.Module):
         """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`."""
         _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1))
         assert grads is not None
+        if self.fn_mode != "none":
+            grads[-1].mul_(self.out_bias_keep)  # d/d(out.bias) through its keep mask.
         if tape.sigma is not None:
             # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
             i = 2 * self.sn_layer  # type: ignore[operator]

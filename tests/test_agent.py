@@ -97,6 +97,23 @@ def test_update_changes_parameters_and_reports_per_agent_info(make_batch) -> Non
     assert "actor/loss" not in info and group.actor_updates == 1
 
 
+def test_feature_norm_critics_have_no_output_bias(make_batch) -> None:  # noqa: ANN001
+    group = group_of(["fn", "ln"])  # Members 0, 1: fn; 2, 3: ln.
+    _train(group, make_batch)
+    bias = group.critic.out.bias.detach().view(-1)
+    assert torch.count_nonzero(bias[:2]) == 0 and torch.count_nonzero(bias[2:]) == 2  # LN's moved, FN's did not.
+    # Even a nonzero stored bias does not enter an FN member's Q = wᵀ f / ‖f‖₂ (e.g. an older checkpoint).
+    with torch.no_grad():
+        group.critic.out.bias.add_(1.0)
+    obs, act = torch.randn(4, 5, OBS_DIM), torch.rand(4, 5, ACT_DIM) * 2 - 1
+    f = group.critic.features(obs, act)
+    with torch.no_grad():
+        q = group.critic(obs, act)
+    manual = (f @ group.critic.out.weight).squeeze(-1)
+    assert torch.allclose(q[:2], manual[:2], atol=1e-6)
+    assert torch.allclose(q[2:], manual[2:] + group.critic.out.bias.view(-1)[2:, None], atol=1e-6)
+
+
 def test_alpha_update_direction(make_batch) -> None:  # noqa: ANN001
     # A huge target entropy (entropy below target) must raise α; a very low one must lower it.
     for target, sign in ((50.0, 1), (-50.0, -1)):

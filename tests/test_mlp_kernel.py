@@ -73,8 +73,12 @@ def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, 
             continue
         assert g is not None, name
         assert torch.allclose(g, r, atol=1e-5, rtol=1e-4), f"{case}: d/d{name} differs by {(g - r).abs().max()}"
-    # Not vacuous: the gradients are not all zero.
-    assert all(torch.count_nonzero(g) > 0 for g in grads if g is not None)
+    # Not vacuous: the gradients are not all zero; FN members' output bias (Q = wᵀ f / ‖f‖₂, no bias)
+    # alone gets none.
+    by_name = dict(zip(names, grads, strict=True))
+    assert all(torch.count_nonzero(g) > 0 for n, g in by_name.items() if g is not None and n != "out.bias")
+    fn = torch.tensor([s.feature_norm for s in c.specs])
+    assert torch.equal(by_name["out.bias"].view(-1) != 0, ~fn)
 
 
 def test_input_gradient_alone_when_the_weights_are_detached() -> None:
