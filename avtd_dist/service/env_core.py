@@ -20,7 +20,7 @@ from avtd_dist.networks import TanhGaussianActor
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
 from avtd_dist.service.resend import ResendBuffer
-from avtd_dist.service.timeline import HELDOUT, TRAIN, columns
+from avtd_dist.service.timeline import HELDOUT, TRAIN, columns, eval_due
 
 
 def learner_groups(config: ExperimentConfig) -> list[list[int]]:
@@ -82,6 +82,9 @@ class EnvCore:
         self.nan_base = int(state["nan_rejections"])  # The collector counts this incarnation's.
         self.resend = ResendBuffer(s)
         self.score_tag = 0  # Env step of the scores in use.
+        # An evaluation due at step s whose point the replay never got (the previous incarnation died
+        # after step s's records were acknowledged, before its event was): this one sends it.
+        self.eval_missing = s > 0 and eval_due(config, s) and not state.get("event_at_n", True)
 
     def step(self) -> None:
         """One env step with the acting agent of the ε-rule; its record joins the resend buffer."""

@@ -128,6 +128,18 @@ class EnvWorker:
         cfg, sv, core = self.config, self.config.service, self.core
         try:
             self._sync(self._live(), weights=True, wait_s=0.0)
+            if core.eval_missing:
+                # Step s's point as the loop below makes it: in lockstep once every learner is done with s
+                # and has its scores (the selector pushes them again to this incarnation).
+                s = core.env_steps
+                if self.lockstep:
+                    self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
+                    if scores_due(cfg, s, core.train_inserted, core.heldout_inserted):
+                        self._apply_scores(wait_for=s)
+                else:
+                    self._apply_scores()
+                core.resend.add_event(s, core.eval_point())
+                self._flush()
             while core.env_steps < cfg.steps and not self.stopping:
                 # Lockstep takes scores only at the steps the serial runner measures them (waiting for
                 # them below); after a restart, whatever the selector last pushed until then.

@@ -98,6 +98,9 @@ class ReplayStore:
             "episodes": {"train": int((done & (split == TRAIN)).sum()),
                          "heldout": int((done & (split == HELDOUT)).sum())},
             "nan_rejections": int((~tl["inserted"][:n]).sum()),
+            # Whether the evaluation point of step n (if one is due there) has arrived: a worker killed
+            # between step n's records and its event leaves it to the next incarnation.
+            "event_at_n": n in self.events,
         }
 
     def eval_points(self, after: int) -> list[tuple[int, dict[str, Any]]]:

@@ -110,3 +110,18 @@ def test_resend_after_a_lost_ack_and_a_replay_restart_leaves_no_gap_and_no_dupli
     assert np.array_equal(got, np.arange(60, dtype=np.float32))  # Every step once.
     with pytest.raises(ValueError):
         sender.ack(61)  # Never acknowledges what was never sent.
+
+
+def test_a_restarted_env_worker_sends_the_evaluation_point_its_predecessor_lost(make_config):
+    from avtd_dist.service.env_core import EnvCore
+
+    config = make_config(steps=400, eval_every=200)
+    store = ReplayStore(OBS, ACT, config.steps, None, 64)
+    store.insert(0, chunk(0, 200))  # Step 200's records are in; the worker died before its event.
+    assert store.worker_state()["event_at_n"] is False
+    assert EnvCore(config, store.worker_state()).eval_missing  # The next incarnation makes it up.
+    store.insert(200, chunk(200, 0), {200: {"env_steps": 200}})
+    assert not EnvCore(config, store.worker_state()).eval_missing  # It arrived: nothing to redo.
+    store.insert(200, chunk(200, 50))
+    assert not EnvCore(config, store.worker_state()).eval_missing  # Step 250: no evaluation due.
+    assert not EnvCore(config, ReplayStore(OBS, ACT, 1, None, 1).worker_state()).eval_missing  # A fresh run.
