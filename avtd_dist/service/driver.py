@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import ray
-from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError
+from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError, RayTaskError
 
 from avtd_dist import rundir
 from avtd_dist.config import ExperimentConfig
@@ -78,7 +78,8 @@ class Service:
     """The actors of one run. `start()` places them; `run()` drives the run to its budget; `stop()` ends it."""
 
     def __init__(self, config: ExperimentConfig, run_dir: Path, block_size: int | None = None) -> None:
-        self.config, self.run_dir = config, Path(run_dir)
+        # Absolute: the actors, on whatever node and working directory, write into this same directory.
+        self.config, self.run_dir = config, Path(run_dir).resolve()
         env = make_env(config.env, config.seed)
         self.obs_dim, self.act_dim = env_dims(env)
         env.close()
@@ -144,7 +145,9 @@ class Service:
                           timeout=900)
             self.log.write(record)
             self.last_record = record
-            self.selector.observe_record.remote(record)
+            # Waited for (best effort): the endpoint has the record before a later stop() closes it.
+            with contextlib.suppress(RayActorError, GetTimeoutError):
+                ray.get(self.selector.observe_record.remote(record), timeout=10)
             for learner in self.learners:
                 learner.release.remote(t)
 
@@ -184,19 +187,22 @@ class Service:
 
     @contextlib.contextmanager
     def sigint_stops(self) -> Iterator[None]:
-        """Within: a first SIGINT asks for a graceful stop (the checkpoints), a second one interrupts.
+        """Within: a first SIGINT or SIGTERM asks for a graceful stop (the checkpoints), a second one
+        interrupts.
 
-        It covers the actors' start and the final stop too, so a Ctrl-C at any moment of a run
-        leaves a resumable run directory behind (only the main thread can set signal handlers).
+        It covers the actors' start and the final stop too, so a Ctrl-C at any moment of a run, or the
+        SIGTERM of `ray job stop` or a pod's deletion, leaves its final checkpoints behind (only the
+        main thread can set signal handlers).
         """
         if threading.current_thread() is not threading.main_thread():
             yield
             return
-        old = signal.signal(signal.SIGINT, self._on_sigint)
+        old = {sig: signal.signal(sig, self._on_sigint) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             yield
         finally:
-            signal.signal(signal.SIGINT, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
 
     def stop(self) -> None:
         """Stops collection, then training; every learner writes a final checkpoint."""
@@ -285,8 +291,11 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
             print(f"stopped; every learner wrote its checkpoint. Continue with: avtd-dist resume {run_dir}",
                   file=sys.stderr)
         return record
-    except (RaySystemError, ServiceError, ConnectionError) as e:
-        raise SystemExit(f"avtd-dist: error: the Ray service failed: {e}\n"
+    except (RaySystemError, ServiceError, ConnectionError, RayTaskError) as e:
+        # A task's error carries its remote traceback; its last line names the exception.
+        what = str(e) if not isinstance(e, RayTaskError) else \
+            next((line for line in reversed(str(e).splitlines()) if line.strip()), type(e).__name__)
+        raise SystemExit(f"avtd-dist: error: the Ray service failed: {what}\n"
                          f"the run directory is resumable: avtd-dist resume {run_dir}") from None
     finally:
         if watch is not None:

@@ -59,6 +59,8 @@ class LearnerCore:
         self.every = config.service.learner_checkpoint_every
         self.next_checkpoint = self.every
         self.path = None if checkpoint_dir is None else checkpoint_dir / f"learner-{index}.pt"
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # A node that has not seen the run directory.
         self.restored = self.load_checkpoint()
 
     @property

@@ -116,13 +116,14 @@ def test_a_first_sigint_asks_for_a_graceful_stop_and_a_second_interrupts(make_co
 
     from avtd_dist.service.driver import Service
 
-    service = Service(make_config(), tmp_path)  # No actor starts: only the handler is exercised.
-    before = signal.getsignal(signal.SIGINT)
-    with service.sigint_stops():
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.05)  # The handler runs between bytecodes of the main thread.
-        assert service.stop_requested
-        with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.5)
-    assert signal.getsignal(signal.SIGINT) is before
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for first, second in ((signal.SIGINT, signal.SIGINT), (signal.SIGTERM, signal.SIGINT)):  # SIGTERM: ray job stop.
+        service = Service(make_config(), tmp_path)  # No actor starts: only the handler is exercised.
+        with service.sigint_stops():
+            os.kill(os.getpid(), first)
+            time.sleep(0.05)  # The handler runs between bytecodes of the main thread.
+            assert service.stop_requested
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), second)
+                time.sleep(0.5)
+    assert {sig: signal.getsignal(sig) for sig in before} == before
