@@ -141,6 +141,8 @@ class Telemetry:
         """Sets the gauges and counters from one metrics.jsonl record (a MetricsLog sink).
 
         Fields the record lacks keep their previous value; a null field becomes NaN, as in the file.
+        A counter never goes down here: on the Ray service the live numbers (set_*) run ahead of the
+        evaluation a record describes, and a record's older total would read as a counter reset.
         """
         agents = record.get("agents", {})
         unknown = sorted(set(agents) - set(self.agents))
@@ -149,24 +151,31 @@ class Telemetry:
                              f"for ({self.agents})")
         with self._store.lock:  # One lock for the whole record: a scrape never sees half of it.
             values = self._store.values
+
+            def count(name: str, key: tuple[str, ...], value: float) -> None:
+                values[name][key] = max(value, values[name].get(key, value))
+
             for agent, fields in agents.items():
                 for field, name in _AGENT_FIELDS.items():
                     if field in fields:
-                        values[name][(agent,)] = _number(fields[field])
+                        if METRICS[name][0] == "counter":
+                            count(name, (agent,), _number(fields[field]))
+                        else:
+                            values[name][(agent,)] = _number(fields[field])
             if "greedy_agent" in record:
                 self._greedy_locked(record["greedy_agent"])
             if "eval_return" in record:
                 values["avtd_selected_eval_return"][()] = _number(record["eval_return"])
             if "env_steps" in record:
-                values["avtd_env_steps_total"][()] = float(record["env_steps"])
+                count("avtd_env_steps_total", (), float(record["env_steps"]))
                 values["avtd_evaluation_env_steps"][()] = float(record["env_steps"])
             for split in _SPLITS:
                 if f"{split}_episodes" in record:
-                    values["avtd_episodes_total"][(split,)] = float(record[f"{split}_episodes"])
+                    count("avtd_episodes_total", (split,), float(record[f"{split}_episodes"]))
                 if f"{split}_transitions" in record:
                     values["avtd_replay_transitions"][(split,)] = float(record[f"{split}_transitions"])
             if "nan_rejections" in record:
-                values["avtd_nan_rejections_total"][()] = float(record["nan_rejections"])
+                count("avtd_nan_rejections_total", (), float(record["nan_rejections"]))
             values["avtd_last_evaluation_timestamp_seconds"][()] = time.time()
             self._store.scrapes_at_record = self._store.scrapes
 

@@ -71,7 +71,11 @@ class SelectorActor:
             from avtd_dist.telemetry import Telemetry
         except ImportError:  # pragma: no cover - the exporter ships with the package
             return None
+        from avtd_dist.telemetry import FINAL_SCRAPE_TIMEOUT_S
+
         telemetry = Telemetry(cfg.agents)
+        # As the serial backend's exporter: stop() waits (if a scraper has come) for the final record's scrape.
+        telemetry.final_scrape_timeout = FINAL_SCRAPE_TIMEOUT_S
         telemetry.start_http(getattr(cfg.service, "metrics_host", "127.0.0.1"), cfg.service.metrics_port)
         return telemetry
 

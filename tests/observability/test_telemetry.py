@@ -128,6 +128,20 @@ def test_operational_setters_and_bad_input(served: Telemetry) -> None:
         served.set_greedy("sn")
 
 
+def test_an_older_record_does_not_turn_live_counters_back(served: Telemetry) -> None:
+    # The Ray service's live numbers run ahead of the evaluation a record describes.
+    served.set_learner_updates("ln", 9000)
+    served.set_env_steps(3500)
+    served.set_episodes("train", 16)
+    served.observe_record(RECORD)  # Taken at 3000 env steps, 5000 updates, 14 episodes.
+    f = scrape(served)
+    assert f["avtd_learner_updates"][1][(("agent", "ln"),)] == 9000  # Not back to 5000: no counter reset.
+    assert f["avtd_learner_updates"][1][(("agent", "wd0.01"),)] == 5000  # Ahead of the live value (0).
+    assert f["avtd_env_steps"][1][()] == 3500 and f["avtd_episodes"][1][(("split", "train"),)] == 16
+    assert served.value("avtd_evaluation_env_steps") == 3000  # The gauges say which evaluation it was.
+    assert served.value("avtd_validation_td_error", agent="ln") == RECORD["agents"]["ln"]["valid_td"]
+
+
 def test_endpoint_is_loopback_and_private() -> None:
     a, b = Telemetry(AGENTS), Telemetry(["sn"], registry=CollectorRegistry())
     try:
