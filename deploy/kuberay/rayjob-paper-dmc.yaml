@@ -1,5 +1,6 @@
 # KubeRay RayJob: the paper-dmc preset (fish-swim, the paper's 5 agents, UTD 9, 1M steps) on a
-# RayCluster with a CPU and a GPU worker group, exporting AVTD's Prometheus metrics from the head pod.
+# RayCluster with a CPU and a GPU worker group, exporting AVTD's Prometheus metrics from the pod Ray
+# places the SelectorActor on (the head or a worker; every pod declares the port and scrape settings).
 #
 #   kubectl create secret generic avtd-ray-auth --from-literal=auth_token="$(openssl rand -hex 32)"
 #   kubectl apply -f deploy/kuberay/rayjob-paper-dmc.yaml -f deploy/kuberay/podmonitor.yaml
@@ -12,7 +13,11 @@ metadata:
   labels:
     app.kubernetes.io/name: avtd-dist
 spec:
-  accessModes: ["ReadWriteOnce"]
+  # Shared by the head and every worker pod (learners write checkpoints and the replay actor its
+  # segments from whichever pod they run on): needs a storage class that provides ReadWriteMany
+  # (NFS, Amazon EFS, GKE Filestore, Azure Files). Name it here if it is not the cluster's default:
+  # storageClassName: efs-sc
+  accessModes: ["ReadWriteMany"]
   resources:
     requests:
       storage: 50Gi
@@ -24,8 +29,8 @@ metadata:
   labels:
     app.kubernetes.io/name: avtd-dist
 spec:
-  # The driver runs on the head pod; the SelectorActor serves /metrics there on 0.0.0.0:9464 (inside the
-  # pod network only; nothing is exposed outside the cluster).
+  # The driver runs on the head pod; the SelectorActor serves /metrics on 0.0.0.0:9464 of the pod it is
+  # placed on (inside the pod network only; nothing is exposed outside the cluster).
   entrypoint: >-
     avtd-dist train --preset paper-dmc --backend ray --device cuda --service.learner-gpus 0.2
     --service.learner-cpus 1 --service.metrics-port 9464 --service.metrics-host 0.0.0.0
@@ -68,6 +73,8 @@ spec:
             prometheus.io/port: "9464"
             prometheus.io/path: /metrics
         spec:
+          securityContext:
+            fsGroup: 1000  # the image's user ray (uid 1000) writes the runs volume
           containers:
             - name: ray-head
               image: registry.example.com/avtd-dist:0.1.0
@@ -83,13 +90,14 @@ spec:
                 limits: {cpu: "4", memory: 16Gi}
               volumeMounts:
                 - {name: runs, mountPath: /data/runs}
-          volumes:
+          volumes: &runs_volume
             - name: runs
               persistentVolumeClaim:
                 claimName: avtd-runs
     workerGroupSpecs:
       - groupName: cpu
-        # Env worker, replay, evaluator.
+        # CPU pods. Ray places each actor wherever the resources it asks for are free: the env worker,
+        # replay, evaluator and SelectorActor land here or on the head; GPU learners on the gpu group.
         replicas: 1
         minReplicas: 1
         maxReplicas: 2
@@ -100,16 +108,26 @@ spec:
             labels:
               app.kubernetes.io/name: avtd-dist
               app.kubernetes.io/component: ray-worker-cpu
+            annotations: &scrape_annotations
+              prometheus.io/scrape: "true"
+              prometheus.io/port: "9464"
+              prometheus.io/path: /metrics
           spec:
+            securityContext:
+              fsGroup: 1000
             containers:
               - name: ray-worker
                 image: registry.example.com/avtd-dist:0.1.0
                 env: *auth_env
                 ports:
                   - {name: metrics, containerPort: 8080}
+                  - {name: avtd-metrics, containerPort: 9464}
                 resources:
                   requests: {cpu: "8", memory: 16Gi}
                   limits: {cpu: "8", memory: 16Gi}
+                volumeMounts:
+                  - {name: runs, mountPath: /data/runs}
+            volumes: *runs_volume
       - groupName: gpu
         # The five learners share one GPU (0.2 each).
         replicas: 1
@@ -122,15 +140,22 @@ spec:
             labels:
               app.kubernetes.io/name: avtd-dist
               app.kubernetes.io/component: ray-worker-gpu
+            annotations: *scrape_annotations
           spec:
+            securityContext:
+              fsGroup: 1000
             containers:
               - name: ray-worker
                 image: registry.example.com/avtd-dist:0.1.0
                 env: *auth_env
                 ports:
                   - {name: metrics, containerPort: 8080}
+                  - {name: avtd-metrics, containerPort: 9464}
                 resources:
                   requests: {cpu: "8", memory: 32Gi, nvidia.com/gpu: 1}
                   limits: {cpu: "8", memory: 32Gi, nvidia.com/gpu: 1}
+                volumeMounts:
+                  - {name: runs, mountPath: /data/runs}
+            volumes: *runs_volume
             tolerations:
               - {key: nvidia.com/gpu, operator: Exists, effect: NoSchedule}

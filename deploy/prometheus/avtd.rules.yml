@@ -2,8 +2,11 @@
 # Check:   promtool check rules deploy/prometheus/avtd.rules.yml
 # Test:    promtool test rules deploy/prometheus/tests/avtd.rules.test.yml
 #
-# The serial runner exports once per evaluation (every `eval_every` env steps); the Ray service
-# exports continuously. The windows below (15–30 min) are long enough for a serial paper-gym run.
+# The serial runner exports once per evaluation (every `eval_every` env steps). The Ray service
+# refreshes the operator metrics (learner updates, rate-limiter waits, env steps, weight-sync lag,
+# restarts) every 2 s, but the evaluation numbers (validation/train TD errors, returns, the greedy
+# agent, replay sizes) only once per evaluation. The windows below (15–30 min) are long enough for a
+# serial paper-gym run.
 groups:
   - name: avtd.recording
     rules:
@@ -23,12 +26,15 @@ groups:
   - name: avtd.alerts
     rules:
       - alert: AvtdExporterDown
-        expr: up{job=~"avtd.*"} == 0
+        # No target of the job is up. On Kubernetes every pod of the Ray cluster is scraped
+        # (deploy/kuberay/podmonitor.yaml) and only the one the SelectorActor runs on answers, so one
+        # down target alone means nothing.
+        expr: max by (job, namespace, ray_cluster) (up{job=~"avtd.*"}) == 0
         for: 2m
         labels:
           severity: warning
         annotations:
-          summary: "avtd-dist metrics endpoint {{ $labels.instance }} is down"
+          summary: "no avtd-dist metrics endpoint of job {{ $labels.job }} is up"
           description: "The run has ended, crashed, or its SelectorActor was not placed where Prometheus looks."
 
       - alert: AvtdLearnerStalled
@@ -74,11 +80,14 @@ groups:
           description: "Now {{ $value | humanize }}; compare the agents on the 'Validation TD error' panel."
 
       - alert: AvtdReplayNotGrowing
-        # The training buffer received nothing in 30 minutes: the env worker is down or blocked.
+        # No env step in 30 minutes, so nothing entered the replay buffer (every step inserts a
+        # transition): the env worker is down or blocked. Keyed off the env-step counter, which the Ray
+        # service refreshes every 2 s; avtd_replay_transitions changes only at evaluations (every
+        # 10k steps for paper-dmc) and would look flat between them.
         expr: |
-          changes(avtd_replay_transitions{split="train"}[30m]) == 0
+          increase(avtd_env_steps_total[30m]) == 0
           and
-          avtd_replay_transitions{split="train"} > 0
+          avtd_env_steps_total > 0
         for: 5m
         labels:
           severity: critical

@@ -23,5 +23,7 @@ scrape_configs:
     file_sd_configs:
       - files: ["/tmp/ray/prom_metrics_service_discovery.json"]
 
-  # On Kubernetes, the Prometheus Operator scrapes the Ray head through the PodMonitor in
+  # On a `ray up` cluster the SelectorActor serves /metrics on whichever node Ray placed it: point the
+  # avtd target at that node (deploy/README.md says how to find it). On Kubernetes, the Prometheus
+  # Operator scrapes every pod of the Ray cluster through the PodMonitors in
   # deploy/kuberay/podmonitor.yaml instead of this file.

@@ -84,6 +84,30 @@ def test_ray_cluster_yaml_passes_rays_own_validation() -> None:
     with pytest.raises(Exception, match="avtd_jobs"):
         validate_config(prepare_config(broken))
 
+    # The service plans from the nodes alive at submission: a GPU job needs a GPU node already up.
+    assert any(t.get("min_workers", 0) >= 1 for n, t in types.items() if workers.get(n, {}).get("GPU", 0) >= 1)
+    # Ray's image of the project's Python (3.11) and of the Ray version that setup pins.
+    images = [raw["docker"]["image"], *(t["docker"]["worker_image"] for t in types.values() if "docker" in t)]
+    pinned = re.search(r'ray\[default\]==([\d.]+)', " ".join(raw["setup_commands"]))
+    assert pinned and all(re.fullmatch(rf"rayproject/ray:{re.escape(pinned.group(1))}-py311-(cpu|gpu)", i)
+                          for i in images), images
+    assert {".venv", "runs", ".git"} <= set(raw["rsync_exclude"]) and raw["rsync_filter"] == [".gitignore"]
+    # Every job writes its run directory on the shared file system mounted into every node's container.
+    mounts = [o.split()[1].split(":")[1] for o in raw["docker"]["run_options"] if o.startswith("-v ")]
+    for name, command in raw["metadata"]["avtd_jobs"].items():
+        run_dir = dry_run(command)["run_dir"]
+        assert any(run_dir.startswith(m.rstrip("/") + "/") for m in mounts), (name, run_dir, mounts)
+
+
+def test_ray_up_readme_submits_with_token_auth() -> None:
+    lines = (DEPLOY / "README.md").read_text().splitlines()
+    submit = next(i for i, line in enumerate(lines) if line.startswith("ray job submit"))
+    assert any(line.startswith("export RAY_AUTH_MODE=token") for line in lines[:submit])
+    header = CLUSTER.read_text().split("cluster_name:")[0]
+    assert header.index("export RAY_AUTH_MODE=token") < header.index("ray job submit")
+    bound = re.search(r'"ray\[default\]>=(\d+)\.(\d+)', (DEPLOY.parent / "pyproject.toml").read_text())
+    assert bound and (int(bound.group(1)), int(bound.group(2))) >= (2, 52)  # RAY_AUTH_MODE=token
+
 
 def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
     docs = {d["kind"]: d for d in load_all(RAYJOB)}
@@ -113,8 +137,21 @@ def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
         assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == "avtd-ray-auth"
     image_ray = re.search(r"rayproject/ray:([\d.]+)", (DEPLOY / "Dockerfile").read_text())
     assert image_ray and image_ray.group(1) == cluster["rayVersion"]
-    # The PodMonitor selects the head pod and scrapes the port the entrypoint serves on.
+    # The SelectorActor may land on any pod: the PodMonitor selects head and worker pods, and every pod
+    # declares the port the entrypoint serves on, carries the scrape annotations and mounts the shared
+    # run directory at the same path, writable by the image's user (uid 1000).
     monitor = next(d for d in load_all(PODMONITOR) if d["metadata"]["name"] == "avtd-dist")
     labels = monitor["spec"]["selector"]["matchLabels"]
-    assert labels.items() <= head["metadata"]["labels"].items()
     assert monitor["spec"]["podMetricsEndpoints"][0]["port"] == "avtd-metrics"
+    claim = docs["PersistentVolumeClaim"]
+    assert claim["spec"]["accessModes"] == ["ReadWriteMany"]
+    pods = [head, *(g["template"] for g in cluster["workerGroupSpecs"])]
+    for pod in pods:
+        assert labels.items() <= pod["metadata"]["labels"].items()
+        assert pod["metadata"]["annotations"]["prometheus.io/port"] == str(port)
+        c = pod["spec"]["containers"][0]
+        assert {p["name"]: p["containerPort"] for p in c["ports"]}["avtd-metrics"] == port
+        volumes = {v["name"]: v for v in pod["spec"]["volumes"]}
+        runs = [m for m in c["volumeMounts"] if m["mountPath"] == mount]
+        assert runs and volumes[runs[0]["name"]]["persistentVolumeClaim"]["claimName"] == claim["metadata"]["name"]
+        assert pod["spec"]["securityContext"]["fsGroup"] == 1000

@@ -104,10 +104,10 @@ tests:
         alertname: AvtdGreedyValidationTDRising
         exp_alerts: []
 
-  # The training buffer grows for 30 min, then nothing arrives.
+  # The env worker steps for 30 min, then takes no step: nothing enters the replay buffer.
   - interval: 1m
     input_series:
-      - series: 'avtd_replay_transitions{job="avtd", instance="run:9464", split="train"}'
+      - series: 'avtd_env_steps_total{job="avtd", instance="run:9464"}'
         values: '0+100x30 3000x60'
     alert_rule_test:
       - eval_time: 40m
@@ -120,9 +120,36 @@ tests:
               severity: critical
               job: avtd
               instance: run:9464
-              split: train
             exp_annotations:
               summary: "replay buffer of run:9464 is not growing"
+
+  # The Ray service between evaluations: env steps advance every scrape, the replay gauge only at an
+  # evaluation (here once in 90 min). Nothing fires.
+  - interval: 1m
+    input_series:
+      - series: 'avtd_env_steps_total{job="avtd", instance="run:9464"}'
+        values: '0+100x90'
+      - series: 'avtd_replay_transitions{job="avtd", instance="run:9464", split="train"}'
+        values: '1000x45 5500x45'
+    alert_rule_test:
+      - eval_time: 40m
+        alertname: AvtdReplayNotGrowing
+        exp_alerts: []
+      - eval_time: 85m
+        alertname: AvtdReplayNotGrowing
+        exp_alerts: []
+
+  # On Kubernetes every pod is scraped and only the selector's answers: no alert while one target is up.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="avtd", namespace="default", ray_cluster="c1", instance="10.0.0.1:9464"}'
+        values: '1x30'
+      - series: 'up{job="avtd", namespace="default", ray_cluster="c1", instance="10.0.0.2:9464"}'
+        values: '0x30'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: AvtdExporterDown
+        exp_alerts: []
 
   # Restarts, NaN rejections, a throttled env worker and a down endpoint.
   - interval: 1m
@@ -166,7 +193,6 @@ tests:
           - exp_labels:
               severity: warning
               job: avtd
-              instance: run:9464
             exp_annotations:
-              summary: "avtd-dist metrics endpoint run:9464 is down"
+              summary: "no avtd-dist metrics endpoint of job avtd is up"
               description: "The run has ended, crashed, or its SelectorActor was not placed where Prometheus looks."
