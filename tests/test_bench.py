@@ -89,8 +89,11 @@ def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> Non
     assert code == 0, out
     assert re.search(r"wall-time ratio avtd / sb3: \d+\.\d+", out), out
     assert "scaled to 5" in out
-    done = int(re.search(r"avtd did (\d+) critic updates", out).group(1))
-    assert done >= 2 * 5  # The timed steps are past the warm-up: every agent updates every step.
+    done, sb3 = map(int, re.search(r"critic updates in the timed steps: avtd (\d+) .*, sb3 (\d+)", out).groups())
+    # The timed steps are past the warm-up, and training ones: every agent does --utd updates per step
+    # on both sides (`--utd` sets AVTD's UTD too, not SB3's alone).
+    assert done == sb3 == 2 * 1 * 5
+    assert re.search(r"per critic update \(avtd s/update / sb3 s/update\): \d+\.\d+", out), out
 
 
 @pytest.mark.slow

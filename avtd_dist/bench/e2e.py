@@ -19,8 +19,10 @@ from pathlib import Path
 from avtd_dist.bench.common import check_positive, machine, set_threads, table
 
 
-def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, seed: int = 0) -> tuple[float, int]:
-    """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run, and the critic updates done."""
+def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: int = 20,
+              seed: int = 0) -> tuple[float, int]:
+    """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run at UTD `utd`, and the
+    critic updates done."""
     from avtd_dist import rundir
     from avtd_dist.config import preset
     from avtd_dist.runners.serial import SerialRunner
@@ -29,7 +31,7 @@ def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, seed: 
     with tempfile.TemporaryDirectory(prefix="avtd-e2e-") as tmp:
         # A budget past the timed steps, so the runner's end-of-run evaluation is never reached.
         config = dataclasses.replace(
-            base, env=env, steps=2 * (warmup + steps) + 1, warmup=warmup, seed=seed, eval_every=10**9,
+            base, env=env, utd=utd, steps=2 * (warmup + steps) + 1, warmup=warmup, seed=seed, eval_every=10**9,
             checkpoint_every=0, progress=False, torch_threads=None, run_dir=str(Path(tmp) / "run"),
             service=dataclasses.replace(base.service, agents_per_learner=agents_per_learner))
         runner = SerialRunner(config, rundir.create(config))
@@ -84,12 +86,12 @@ def main(argv: list[str]) -> int:
         raise ConfigError("env", str(e)) from None
     set_threads(args.threads)
     k = 5
-    ours, ours_updates = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner)
+    ours, ours_updates = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner, args.utd)
     runs = [time_sb3(args.env, args.warmup, args.steps, args.utd, seed) for seed in range(args.sb3_runs)]
     sb3 = sum(runs) * k / len(runs)
     updates = args.steps * args.utd * k
-    print(f"end to end on {args.env}: {args.steps} env steps after {args.warmup} warm-up, UTD {args.utd}, "
-          f"{k} agents ({updates} critic updates per side); {machine()}")
+    print(f"end to end on {args.env}: {args.steps} env steps after {args.warmup} warm-up, UTD {args.utd} on both "
+          f"sides, {k} agents; {machine()}")
     scaled = "" if len(runs) == k else f" ({len(runs)} timed, scaled to {k})"
     print(table(["side", "wall s", "env steps/s", "critic updates/s"], [
         [f"avtd paper-gym (agents_per_learner {args.agents_per_learner})", f"{ours:.1f}",
@@ -97,8 +99,10 @@ def main(argv: list[str]) -> int:
         [f"sb3 x{k} sequential{scaled}", f"{sb3:.1f}", f"{args.steps / sb3:.2f}",
          f"{updates / sb3:.0f}"],
     ]))
-    print(f"avtd did {ours_updates} critic updates (agent-updates) in the timed steps")
+    print(f"critic updates in the timed steps: avtd {ours_updates} (held-out steps do none), sb3 {updates}; "
+          f"sb3 also updates its actor at every one, avtd once per 20")
     print(f"wall-time ratio avtd / sb3: {ours / sb3:.2f}")
+    print(f"per critic update (avtd s/update / sb3 s/update): {ours / max(1, ours_updates) / (sb3 / updates):.2f}")
     return 0
 
 
