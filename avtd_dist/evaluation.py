@@ -48,6 +48,22 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
     return out
 
 
+def evaluated_agents(greedy: int | None, agents: int, all_agents: bool) -> list[int]:
+    """The agents an evaluation rolls out: the selected one (or every one), and every one while
+    none is selected (before the first scores, and always for the uniform ensemble)."""
+    if greedy is None or all_agents:
+        return list(range(agents))
+    return [greedy]
+
+
+def reported_return(greedy: int | None, returns: dict[int, float]) -> float:
+    """The return an evaluation reports: the selected agent's; with none selected, the mean over all
+    agents, the expected return of acting with a uniformly chosen agent (the uniform ensemble's rule)."""
+    if greedy is not None:
+        return returns[greedy]
+    return float(np.mean([returns[a] for a in sorted(returns)]))
+
+
 def discounted_reward_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
     """Q̂_t = Σ_{k ≥ t} γ^{k−t} r_k within one trajectory."""
     out = np.zeros(len(rewards), np.float64)

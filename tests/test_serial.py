@@ -121,3 +121,21 @@ def test_run_dir_refuses_to_hold_two_runs(tmp_path: Path) -> None:
     assert rundir.open_existing(tmp_path / "x").agents == cfg.agents
     with pytest.raises(rundir.ConfigError):
         rundir.open_existing(tmp_path / "nothing")
+
+
+def test_with_no_agent_selected_the_reported_return_is_that_of_a_uniform_choice(tmp_path: Path) -> None:
+    # The uniform ensemble (paper: "a randomly selected agent is used to act ... for any given rollout")
+    # never selects one: every agent is evaluated and the reported return is their mean, the expected
+    # return of a uniformly chosen agent. With valid_td, the same holds until the first scores.
+    _, records = run(small_config(tmp_path / "random", steps=400, avtd=AVTDConfig(selection="random")))
+    for r in records:
+        returns = [a["eval_return"] for a in r["agents"].values()]
+        assert r["greedy_agent"] is None and None not in returns
+        assert r["eval_return"] == pytest.approx(float(np.mean(returns)), rel=1e-9)
+    assert len({a["eval_return"] for a in records[-1]["agents"].values()}) == 2  # Two different agents.
+    _, records = run(small_config(tmp_path / "avtd", steps=400))
+    selected = [r for r in records if r["greedy_agent"] is not None]
+    assert selected, records  # Scores exist by the end (held-out episodes every other episode).
+    for r in selected:  # Selected: that agent's return alone, the others not evaluated (eval_all_agents off).
+        assert r["eval_return"] == r["agents"][r["greedy_agent"]]["eval_return"]
+        assert sum(a["eval_return"] is not None for a in r["agents"].values()) == 1

@@ -14,7 +14,7 @@ from avtd_dist import rundir
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
-from avtd_dist.evaluation import mc_bias, rollout
+from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
 from avtd_dist.learner import Learner, allowed_updates
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.schedule import EpisodeSchedule
@@ -106,8 +106,7 @@ class SerialRunner:
     def evaluate(self) -> dict[str, Any]:
         cfg = self.config
         greedy = self.selector.greedy
-        shown = 0 if greedy is None else greedy
-        evaluated = range(len(self.slots)) if cfg.eval_all_agents else [shown]
+        evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents)
         diag: dict[str, list[float]] = {}
         for lr in self.learners:
             for key, vals in lr.diagnostics(self.train, self.heldout).items():
@@ -128,7 +127,7 @@ class SerialRunner:
         record = {
             "env_steps": self.env_steps,
             "greedy_agent": None if greedy is None else cfg.agents[greedy],
-            "eval_return": returns[shown],
+            "eval_return": reported_return(greedy, returns),
             "train_episodes": self.episodes["train"],
             "heldout_episodes": self.episodes["heldout"],
             "train_transitions": self.train.inserted,

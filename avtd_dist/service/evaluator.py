@@ -15,7 +15,7 @@ import torch
 
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
-from avtd_dist.evaluation import mc_bias, rollout
+from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
 from avtd_dist.learner import Learner
 from avtd_dist.service.env_core import learner_groups
 from avtd_dist.service.timeline import resolve
@@ -49,8 +49,7 @@ class EvaluatorCore:
             model.actor.load_state_dict(snap["actor"])
             model.critic.load_state_dict(snap["critic"])
         greedy = point["greedy"]
-        shown = 0 if greedy is None else greedy
-        evaluated = range(len(self.slots)) if cfg.eval_all_agents else [shown]
+        evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents)
         diag: dict[str, list[float]] = {}
         for snap in snapshots:
             for key, vals in snap["diag"].items():
@@ -72,7 +71,7 @@ class EvaluatorCore:
         return {
             "env_steps": point["env_steps"],
             "greedy_agent": None if greedy is None else cfg.agents[greedy],
-            "eval_return": returns[shown],
+            "eval_return": reported_return(greedy, returns),
             "train_episodes": point["train_episodes"],
             "heldout_episodes": point["heldout_episodes"],
             "train_transitions": point["train_transitions"],
