@@ -19,7 +19,7 @@ from avtd_dist.replay import FIELDS
 from avtd_dist.service.blocks import Arrays, BlockBuffer
 from avtd_dist.service.timeline import HELDOUT, STEP_DTYPES, STEP_FIELDS, TRAIN, select
 
-COMPACT_EVERY = 256  # Segment files folded into one snapshot file past this many.
+COMPACT_EVERY = 256  # Segment files folded into one pack past this many; packs into the snapshot past as many.
 
 
 class ReplayStore:
@@ -43,6 +43,9 @@ class ReplayStore:
         self.duplicates = 0  # Records received again and ignored (re-sends).
         self.directory = directory
         self.segments: list[Path] = []
+        self.packs: list[Path] = []
+        self.folded = 0  # Steps [0, folded) are in the snapshot and the packs; the segments hold the rest.
+        self.rows_written = 0  # Step rows written to disk by this incarnation (segments, packs, snapshots).
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
             self._load()
@@ -122,59 +125,78 @@ class ReplayStore:
 
     # ----------------------------------------------------------------- persistence
     def _write_segment(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> None:
-        assert self.directory is not None
         # Unique names: an events-only segment and the records after it share their first seq.
-        path = self.directory / f"seg-{seq:012d}-{time.time_ns():020d}.npz"
+        self.segments.append(self._save(f"seg-{seq:012d}-{time.time_ns():020d}.npz", seq, chunk, events))
+        if len(self.segments) > COMPACT_EVERY:
+            self._fold(extra=(seq, chunk, events))
+
+    def _save(self, name: str, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> Path:
+        assert self.directory is not None
+        path = self.directory / name
         tmp = path.with_name(path.name + ".tmp")
         with tmp.open("wb") as f:
             np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),
                      **chunk)  # type: ignore[arg-type]
-        tmp.replace(path)  # Atomic: a crash mid-write leaves no half segment.
-        self.segments.append(path)
-        if len(self.segments) > COMPACT_EVERY:
-            self._compact(extra=(seq, chunk, events))
+        tmp.replace(path)  # Atomic: a crash mid-write leaves no half file.
+        self.rows_written += len(chunk["split"])
+        return path
 
-    def _compact(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]]) -> None:
-        """Folds every segment into one snapshot of steps [0, n) plus the segment being inserted."""
-        assert self.directory is not None
+    def _fold(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]]) -> None:
+        """Folds the segments, and the one being inserted, into one pack of the steps since the last fold;
+        past COMPACT_EVERY packs, everything into the snapshot instead.
+
+        A step is written once in a segment, once in a pack and once per snapshot rewrite, which comes
+        every COMPACT_EVERY² segments instead of every COMPACT_EVERY: in a lockstep run of 1M steps
+        (a segment per step), about 15 rewrites of the whole replay instead of about 3,900. A crash
+        between writing a fold and deleting what it replaces leaves both; loading ignores duplicates.
+        """
         seq, chunk, events = extra
-        whole = self._as_chunk()
-        m = len(chunk["split"])
-        merged = {k: np.concatenate([whole[k], chunk[k]]) for k in whole}
-        all_events = {**self.events, **events}
-        path = self.directory / "snapshot.npz"
-        tmp = path.with_name("snapshot.npz.tmp")
-        with tmp.open("wb") as f:
-            np.savez(f, seq=np.int64(0), events=np.array(json.dumps({str(t): e for t, e in all_events.items()})),
-                     **merged)  # type: ignore[arg-type]
-        tmp.replace(path)
-        assert seq == self.n and len(merged["split"]) == self.n + m
-        for seg in self.segments:
-            seg.unlink(missing_ok=True)
+        assert seq == self.n
+        start = 0 if len(self.packs) >= COMPACT_EVERY else self.folded
+        part = self._as_chunk(start, self.n)
+        merged = {k: np.concatenate([part[k], chunk[k]]) for k in part}
+        top = self.n + len(chunk["split"])
+        kept = {t: e for t, e in {**self.events, **events}.items() if t <= top}  # Events are small: all of them.
+        if start == 0:
+            self._save("snapshot.npz", 0, merged, kept)
+            replaced, self.packs = self.segments + self.packs, []
+        else:
+            self.packs.append(self._save(f"pack-{start:012d}-{time.time_ns():020d}.npz", start, merged, kept))
+            replaced = self.segments
+        for path in replaced:
+            path.unlink(missing_ok=True)
         self.segments = []
+        self.folded = top
 
-    def _as_chunk(self) -> Arrays:
-        """Steps [0, n) in the insert format (non-inserted rows carry zeros)."""
-        n, tl = self.n, self.timeline
-        out: Arrays = {k: tl[k][:n].copy() for k in STEP_FIELDS}
-        data = {k: np.zeros((n, *v.shape[1:]), v.dtype) for k, v in self.train.tail.items()}
+    def _as_chunk(self, start: int, stop: int) -> Arrays:
+        """Steps [start, stop) in the insert format (non-inserted rows carry zeros)."""
+        tl = self.timeline
+        out: Arrays = {k: tl[k][start:stop].copy() for k in STEP_FIELDS}
+        data = {k: np.zeros((stop - start, *v.shape[1:]), v.dtype) for k, v in self.train.tail.items()}
         for split, buf in ((TRAIN, self.train), (HELDOUT, self.heldout)):
-            rows = np.flatnonzero(tl["inserted"][:n] & (tl["split"][:n] == split))
-            part = buf.chunk(0, buf.available)
+            mine = tl["inserted"][:stop] & (tl["split"][:stop] == split)
+            before = int(mine[:start].sum())
+            rows = np.flatnonzero(mine[start:])
+            part = buf.chunk(before, before + len(rows))
             for k in FIELDS:
                 data[k][rows] = part[k]
-        data["episode"] = self.episode[:n].copy()
+        data["episode"] = self.episode[start:stop].copy()
         out.update(data)
         return out
 
     def _load(self) -> None:
         assert self.directory is not None
         files = sorted(self.directory.glob("seg-*.npz"))
+        packs = sorted(self.directory.glob("pack-*.npz"))
         snapshot = self.directory / "snapshot.npz"
-        for path in ([snapshot] if snapshot.exists() else []) + files:
+        for path in ([snapshot] if snapshot.exists() else []) + packs + files:
+            if files and path == files[0]:
+                self.folded = self.n  # Where the segments begin.
             with np.load(path) as data:
                 chunk = {k: data[k] for k in data.files if k not in ("seq", "events")}
                 events = {int(t): e for t, e in json.loads(str(data["events"])).items()}
                 self.insert(int(data["seq"]), chunk, events, persist=False)
-        self.segments = [f for f in files]
+        if not files:
+            self.folded = self.n
+        self.segments, self.packs = list(files), list(packs)
         self.duplicates = 0

@@ -87,6 +87,29 @@ def test_replay_restart_reloads_everything_it_acknowledged(tmp_path, monkeypatch
     assert again.worker_state()["nan_rejections"] == 1 and again.worker_state()["next_episode"] == 11
 
 
+def test_replay_persistence_writes_each_step_a_bounded_number_of_times(tmp_path, monkeypatch):
+    import avtd_dist.service.replay_store as rs
+
+    monkeypatch.setattr(rs, "COMPACT_EVERY", 4)  # Packs of 5 segments; the snapshot after 4 packs.
+    store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
+    for s in range(300):  # Lockstep: one record per insert.
+        store.insert(s, chunk(s, 1, reject={77}), {s + 1: {"env_steps": s + 1}} if (s + 1) % 100 == 0 else None)
+        files = [p.name.split("-")[0] for p in tmp_path.glob("*.npz")]
+        assert files.count("seg") <= 4 and files.count("pack") <= 4 and files.count("snapshot.npz") <= 1
+    # Rewriting the whole replay at every fold (every 5 segments) writes 300 + Σ 5k for k ≤ 60 = 9,450
+    # rows; here a step is written as a segment, in a pack, and in the snapshot rewrites, which come
+    # every 25 steps: 300 + 300 + Σ 25k for k ≤ 12 = 2,550 at most.
+    assert store.rows_written <= 2550, store.rows_written
+    again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
+    assert again.n == 300 and again.worker_state() == store.worker_state()
+    assert [t for t, _ in again.eval_points(0)] == [100, 200, 300]
+    for buf in ("train", "heldout"):
+        for name in FIELDS:
+            assert np.array_equal(getattr(again, buf).chunk(0, 10**6)[name], getattr(store, buf).chunk(0, 10**6)[name])
+    again.insert(300, chunk(300, 7))  # The reloaded store folds on from where it is.
+    assert ReplayStore(OBS, ACT, 500, tmp_path, block_size=16).n == 307
+
+
 def test_resend_after_a_lost_ack_and_a_replay_restart_leaves_no_gap_and_no_duplicate(tmp_path):
     sender, store = ResendBuffer(), ReplayStore(OBS, ACT, 100, tmp_path, block_size=64)
     recs = records(0, 60)
