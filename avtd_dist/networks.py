@@ -301,8 +301,7 @@ class EnsembleCritic(nn.Module):
 
     def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         params = stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
-        if self.fn_mode != "none":
-            params[-1] = self._out_bias()
+        params[-1] = self._out_bias()
         return params
 
     def _out_bias(self) -> torch.Tensor:

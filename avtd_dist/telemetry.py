@@ -30,8 +30,9 @@ METRICS: dict[str, tuple[Kind, str, tuple[str, ...]]] = {
     "avtd_episodes_total": ("counter", "Episodes finished, by split (train or heldout).", ("split",)),
     "avtd_replay_transitions": ("gauge", "Transitions inserted into the replay buffer, by split.", ("split",)),
     # Operator metrics.
-    "avtd_selected_eval_return": ("gauge", "Mean return of the selected agent's deterministic policy: "
-                                           "the reported return of AVTD.", ()),
+    "avtd_selected_eval_return": ("gauge", "Mean return of the selected agent's deterministic policy "
+                                           "(with none selected, the agents' mean): the reported return of AVTD.",
+                                  ()),
     "avtd_mc_bias": ("gauge", "Monte-Carlo bias E[Q(s,a) − Q̂(s,a)] on evaluation trajectories.", ("agent",)),
     "avtd_selection_ratio": ("gauge", "Fraction of env steps the agent acted (as logged in metrics.jsonl).",
                              ("agent",)),
@@ -152,30 +153,29 @@ class Telemetry:
         with self._store.lock:  # One lock for the whole record: a scrape never sees half of it.
             values = self._store.values
 
-            def count(name: str, key: tuple[str, ...], value: float) -> None:
-                values[name][key] = max(value, values[name].get(key, value))
+            def put(name: str, key: tuple[str, ...], value: float) -> None:
+                if METRICS[name][0] == "counter":
+                    value = max(value, values[name].get(key, value))
+                values[name][key] = value
 
             for agent, fields in agents.items():
                 for field, name in _AGENT_FIELDS.items():
                     if field in fields:
-                        if METRICS[name][0] == "counter":
-                            count(name, (agent,), _number(fields[field]))
-                        else:
-                            values[name][(agent,)] = _number(fields[field])
+                        put(name, (agent,), _number(fields[field]))
             if "greedy_agent" in record:
                 self._greedy_locked(record["greedy_agent"])
             if "eval_return" in record:
-                values["avtd_selected_eval_return"][()] = _number(record["eval_return"])
+                put("avtd_selected_eval_return", (), _number(record["eval_return"]))
             if "env_steps" in record:
-                count("avtd_env_steps_total", (), float(record["env_steps"]))
-                values["avtd_evaluation_env_steps"][()] = float(record["env_steps"])
+                put("avtd_env_steps_total", (), float(record["env_steps"]))
+                put("avtd_evaluation_env_steps", (), float(record["env_steps"]))
             for split in _SPLITS:
                 if f"{split}_episodes" in record:
-                    count("avtd_episodes_total", (split,), float(record[f"{split}_episodes"]))
+                    put("avtd_episodes_total", (split,), float(record[f"{split}_episodes"]))
                 if f"{split}_transitions" in record:
-                    values["avtd_replay_transitions"][(split,)] = float(record[f"{split}_transitions"])
+                    put("avtd_replay_transitions", (split,), float(record[f"{split}_transitions"]))
             if "nan_rejections" in record:
-                count("avtd_nan_rejections_total", (), float(record["nan_rejections"]))
+                put("avtd_nan_rejections_total", (), float(record["nan_rejections"]))
             values["avtd_last_evaluation_timestamp_seconds"][()] = time.time()
             self._store.scrapes_at_record = self._store.scrapes
 

@@ -51,7 +51,8 @@ def selection_ranks(records: Sequence[dict[str, Any]], metrics: Sequence[str] = 
     At every evaluation step of a unit (a task × seed × agent × mode), each metric picks the
     configuration (a UTD) with the lowest score; that configuration's rank in return among all
     configurations is averaged over the unit's evaluation steps. A step counts only where every
-    configuration has a return and a finite value of the metric, and not before any update.
+    configuration the unit ran has exactly one record with a return (and, for a metric, a finite
+    value of it), and not before any update; a unit of fewer than two configurations ranks nothing.
 
     Returns:
         {metric: {unit: average rank}}.
@@ -63,10 +64,11 @@ def selection_ranks(records: Sequence[dict[str, Any]], metrics: Sequence[str] = 
     out: dict[str, dict[tuple, float]] = {m: {} for m in metrics}
     for unit, steps in by_step.items():
         per_metric: dict[str, list[float]] = {m: [] for m in metrics}
-        unit_configs = {r[config_key] for rows in steps.values() for r in rows}  # Every UTD the unit ran.
+        unit_configs = sorted({r[config_key] for rows in steps.values() for r in rows})  # Every UTD it ran.
+        if len(unit_configs) < 2:
+            continue
         for rows in steps.values():
-            configs = [r[config_key] for r in rows]
-            if len(unit_configs) < 2 or len(set(configs)) != len(configs) or set(configs) != unit_configs:
+            if sorted(r[config_key] for r in rows) != unit_configs:
                 continue  # A step where some configuration has no record (or two) ranks nothing.
             if not all(_finite(r["eval_return"]) for r in rows):
                 continue

@@ -10,7 +10,9 @@ transition while a learner is more than `tolerance` updates behind UTD × (train
 warm-up); with tolerance 0 each env step waits until its updates, resets, scores and
 evaluation are done, exactly as in the serial loop. With tolerance > 0 the worker still processes
 step s as the serial loop would at step s (the updates due at s, resets, scores, and an evaluation
-recorded under env step s with the counts at s); only the buffers may already hold later data.
+recorded under env step s with the transition and episode counts at s). What it reads live may
+already include later data: the buffers (updates and diagnostics sample them, and update_scores
+checks their sizes), the selection fractions and the NaN count.
 
 Checkpoints (periodic, Checkpoint, Stop) are written when the learners have processed every
 transition received, whether or not episodes are open: once a periodic one is due, new data waits
@@ -52,8 +54,10 @@ class Unavailable(Exception):
 class OpenEpisode:
     split: str
     next_step: int = 0  # The step index the next transition must carry.
-    act: tuple[int, Future] | None = None  # The answer to Act at `next_step` (retries get the same one).
-    chosen: tuple[int, int] | None = None  # (step, agent): the ε-rule's choice, kept for a retry of a failed Act.
+    # Act at `next_step`: (step, agent the ε-rule chose, warm-up random, the action's future). A retry
+    # waits on the same future (a timed-out wait leaves it running); one that failed is submitted again
+    # with the same agent, so the ε-rule chooses once per step.
+    act: tuple[int, int, bool, Future] | None = None
 
 
 @dataclasses.dataclass
@@ -165,7 +169,6 @@ class Bridge:
     def act(self, episode_id: int, step: int, obs: np.ndarray,
             timeout: float | None = None) -> tuple[np.ndarray, int, str, bool]:
         """The action for step `step` of an open episode: (action, agent, split, warm-up random)."""
-        start = False
         with self.cond:
             self._serviceable()
             ep = self._current(episode_id, step)
@@ -174,27 +177,19 @@ class Bridge:
                 ep = self._current(episode_id, step)
                 self._check_budget(1)
                 if ep.act is None or ep.act[0] != step:
-                    if ep.chosen is None or ep.chosen[0] != step:
-                        ep.chosen = (step, self.runner.selector.choose())
-                    agent = ep.chosen[1]
-                    fut: Future = Future()
-                    ep.act = (step, fut)
+                    agent = self.runner.selector.choose()
                     if len(self.runner.train) < self.config.warmup:
-                        fut.set_result((self.runner.collector.random_action(), agent, True))
+                        fut: Future = Future()
+                        fut.set_result(self.runner.collector.random_action())
+                        ep.act = (step, agent, True, fut)
                     else:
-                        start = True
-            fut = ep.act[1]
+                        ep.act = (step, agent, False, self.batcher.submit(obs, agent, False))
+            _, agent, random, fut = ep.act
+            if fut.done() and fut.exception() is not None:  # The forward pass failed: compute it again.
+                fut = self.batcher.submit(obs, agent, False)
+                ep.act = (step, agent, random, fut)
             split = ep.split
-        if start:
-            try:
-                fut.set_result((self.batcher(obs, agent, False, timeout), agent, False))
-            except Exception as e:  # noqa: BLE001 - the callers waiting on it see it; a retry recomputes
-                with self.cond:
-                    if ep.act is not None and ep.act[1] is fut:
-                        ep.act = None  # Keeps ep.chosen: the retry acts with the same agent.
-                fut.set_exception(e)
-        action, agent, random = fut.result(timeout)
-        return action, agent, split, random
+        return fut.result(timeout), agent, split, random
 
     def act_eval(self, obs: np.ndarray, agent_name: str, timeout: float | None = None) -> tuple[np.ndarray, int]:
         """The deterministic action of `agent_name` ('' = the selected agent); not part of the data stream."""
@@ -257,9 +252,10 @@ class Bridge:
         ep.next_step += 1
         self.env_steps += 1
         if s.terminated or s.truncated:
-            self.finished[ep.split] += 1
+            # A new dict: the counts of the steps queued before keep the old one (shared, never changed).
+            self.finished = {**self.finished, ep.split: self.finished[ep.split] + 1}
             self.episodes.pop(s.episode, None)
-        self.counts.append((runner.train.inserted, runner.heldout.inserted, dict(self.finished)))
+        self.counts.append((runner.train.inserted, runner.heldout.inserted, self.finished))
         self.cond.notify_all()
 
     # ----------------------------------------------------------------- the learners' thread
@@ -284,12 +280,7 @@ class Bridge:
                     if s % cfg.avtd.validate_every == 0:
                         runner.update_scores()
                     if s % cfg.eval_every == 0 or s == cfg.steps:
-                        log = runner.log
-                        runner.log = _CountsAt(log, train_n, heldout_n)  # type: ignore[assignment]
-                        try:
-                            runner.evaluate()
-                        finally:
-                            runner.log = log
+                        runner.evaluate((train_n, heldout_n))
                 with self.cond:
                     self.processed = s
                     # Periodic checkpoints once the learners are caught up (_lagging holds new data for them);
@@ -359,13 +350,3 @@ class Bridge:
                 "act_requests": self.batcher.requests, "act_batches": self.batcher.batches,
             }
 
-
-class _CountsAt:
-    """runner.log while the worker evaluates step s: the record carries the transition counts at s."""
-
-    def __init__(self, log: object, train: int, heldout: int) -> None:
-        self.log, self.train, self.heldout = log, train, heldout
-
-    def write(self, record: dict) -> None:
-        record.update(train_transitions=self.train, heldout_transitions=self.heldout)  # Also runner.last_eval.
-        self.log.write(record)  # type: ignore[attr-defined]

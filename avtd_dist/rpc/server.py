@@ -76,7 +76,8 @@ def listen(security: Security, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTE
 def build_server(bridge: Bridge, security: Security, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
                  max_transitions_per_batch: int = 1024, workers: int = 128,
                  on_stop: Callable[[], None] | None = None, listening: Listening | None = None) -> Running:
-    """Starts the gRPC server on `listening` (by default, listen(security, ...) now).
+    """Starts the gRPC server on `listening` (by default, listen(security, max_message_bytes, workers) now;
+    a server already bound keeps the message limit and pool it was bound with).
 
     The thread pool must exceed the number of concurrent Act callers, or callers queue in gRPC
     instead of in the batcher and batches stay small.
@@ -120,7 +121,6 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str]) -> int:
     from avtd_dist import rundir
     from avtd_dist.cli import UsageError, parse_train_args, validate
-    from avtd_dist.config import ConfigError
     from avtd_dist.runners.serial import SerialRunner
 
     args, rest = _parser().parse_known_args(list(argv))
@@ -160,7 +160,7 @@ def main(argv: Sequence[str]) -> int:
     bridge = Bridge(runner, tolerance=config.service.tolerance, max_batch=args.act_max_batch,
                     max_wait_s=args.act_max_wait_ms / 1000)
     stop = threading.Event()
-    running = build_server(bridge, security, args.max_message_bytes, args.max_transitions_per_batch,
+    running = build_server(bridge, security, max_transitions_per_batch=args.max_transitions_per_batch,
                            on_stop=stop.set, listening=listening)
     host, _ = split_address(args.bind)
     print(f"avtd-dist: serving avtd.v1 on {host}:{running.port} (run directory {path})", file=sys.stderr, flush=True)

@@ -103,8 +103,14 @@ class SerialRunner:
         self.selector.update_scores(scores)
 
     # ----------------------------------------------------------------- evaluation and logging
-    def evaluate(self) -> dict[str, Any]:
+    def evaluate(self, transitions: tuple[int, int] | None = None) -> dict[str, Any]:
+        """One metrics.jsonl record of the current agents.
+
+        transitions: the (train, held-out) counts to record; None: the buffers' (a caller processing a
+        step after more data arrived, as `serve` with slack, passes those of the step).
+        """
         cfg = self.config
+        train_n, heldout_n = transitions if transitions is not None else (self.train.inserted, self.heldout.inserted)
         greedy = self.selector.greedy
         evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents)
         diag: dict[str, list[float]] = {}
@@ -130,8 +136,8 @@ class SerialRunner:
             "eval_return": reported_return(greedy, returns),
             "train_episodes": self.episodes["train"],
             "heldout_episodes": self.episodes["heldout"],
-            "train_transitions": self.train.inserted,
-            "heldout_transitions": self.heldout.inserted,
+            "train_transitions": train_n,
+            "heldout_transitions": heldout_n,
             "nan_rejections": self.collector.nan_rejections,
             "wall_time_s": elapsed,
             "agents": {
@@ -215,19 +221,14 @@ class SerialRunner:
         """
         from avtd_dist.service.blocks import default_block_size
         from avtd_dist.service.driver import REPLAY_DIR
+        from avtd_dist.service.learner_core import checkpoint_path, restore_learner
         from avtd_dist.service.replay_store import ReplayStore
 
         ckpt = self.run_dir / rundir.CHECKPOINTS
-        paths = [ckpt / f"learner-{j}.pt" for j in range(len(self.learners))]
+        paths = [checkpoint_path(ckpt, j) for j in range(len(self.learners))]
         if not all(p.exists() for p in paths) or not (ckpt / REPLAY_DIR).is_dir():
             return False
-        steps = []
-        for lr, path in zip(self.learners, paths):
-            state = torch.load(path, weights_only=False)
-            if state["names"] != lr.names:
-                raise ValueError(f"{path} holds agents {state['names']}, the run's config puts {lr.names} there")
-            lr.load_state_dict(state["learner"])
-            steps.append(int(state["steps_done"]))
+        steps = [int(restore_learner(lr, path)["steps_done"]) for lr, path in zip(self.learners, paths)]
         store = ReplayStore(self.obs_dim, self.act_dim, self.config.steps, ckpt / REPLAY_DIR,
                             default_block_size(self.obs_dim, self.act_dim))
         worker = store.worker_state()

@@ -84,7 +84,7 @@ class EnvCore:
         self.score_tag = 0  # Env step of the scores in use.
         # An evaluation due at step s whose point the replay never got (the previous incarnation died
         # after step s's records were acknowledged, before its event was): this one sends it.
-        self.eval_missing = s > 0 and eval_due(config, s) and not state.get("event_at_n", True)
+        self.eval_missing = s > 0 and eval_due(config, s) and not state["event_at_n"]
 
     def step(self) -> None:
         """One env step with the acting agent of the ε-rule; its record joins the resend buffer."""

@@ -123,6 +123,18 @@ class EnvWorker:
                 self.core.set_scores(*self.pending_scores)
                 self.pending_scores = None
 
+    def _await_step(self, s: int) -> None:
+        """Lockstep: every live learner done with step s, then, when due, the selector's scores of s."""
+        core = self.core
+        self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
+        if scores_due(self.config, s, core.train_inserted, core.heldout_inserted):
+            self._apply_scores(wait_for=s)
+
+    def _send_eval(self, s: int) -> None:
+        """Step s's evaluation point to the replay."""
+        self.core.resend.add_event(s, self.core.eval_point())
+        self._flush()
+
     # ----------------------------------------------------------------- the loop
     def _run(self) -> None:
         cfg, sv, core = self.config, self.config.service, self.core
@@ -131,15 +143,11 @@ class EnvWorker:
             if core.eval_missing:
                 # Step s's point as the loop below makes it: in lockstep once every learner is done with s
                 # and has its scores (the selector pushes them again to this incarnation).
-                s = core.env_steps
                 if self.lockstep:
-                    self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
-                    if scores_due(cfg, s, core.train_inserted, core.heldout_inserted):
-                        self._apply_scores(wait_for=s)
+                    self._await_step(core.env_steps)
                 else:
                     self._apply_scores()
-                core.resend.add_event(s, core.eval_point())
-                self._flush()
+                self._send_eval(core.env_steps)
             while core.env_steps < cfg.steps and not self.stopping:
                 # Lockstep takes scores only at the steps the serial runner measures them (waiting for
                 # them below); after a restart, whatever the selector last pushed until then.
@@ -153,9 +161,7 @@ class EnvWorker:
                     # then its scores.
                     t = time.perf_counter()
                     self._flush()
-                    self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
-                    if scores_due(cfg, s, core.train_inserted, core.heldout_inserted):
-                        self._apply_scores(wait_for=s)
+                    self._await_step(s)
                     self.wait_time += time.perf_counter() - t
                 else:
                     if s % sv.weight_sync_every == 0:
@@ -164,8 +170,7 @@ class EnvWorker:
                         self._flush()
                     self._rate_limit()
                 if eval_due(cfg, s):
-                    core.resend.add_event(s, core.eval_point())
-                    self._flush()
+                    self._send_eval(s)
             self._flush()
             self.finished = core.env_steps >= cfg.steps
         except Exception as e:  # noqa: BLE001 - die loudly so Ray restarts the worker from the replay's state.

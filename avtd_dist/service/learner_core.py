@@ -28,6 +28,20 @@ def _clone(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone() for k, v in sd.items()}
 
 
+def checkpoint_path(checkpoint_dir: Path, index: int) -> Path:
+    """Where learner `index` of a run keeps its checkpoint."""
+    return checkpoint_dir / f"learner-{index}.pt"
+
+
+def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:
+    """Loads the checkpoint at `path` into `learner` (refusing one of other agents); the whole state."""
+    state = torch.load(path, weights_only=False)
+    if state["names"] != learner.names:
+        raise ValueError(f"{path} holds agents {state['names']}, this learner hosts {learner.names}")
+    learner.load_state_dict(state["learner"])
+    return state
+
+
 class LearnerCore:
     """Learner `index` of the service, hosting agents `indices`.
 
@@ -58,7 +72,7 @@ class LearnerCore:
         self.update_time = 0.0  # Seconds spent in update math.
         self.every = config.service.learner_checkpoint_every
         self.next_checkpoint = self.every
-        self.path = None if checkpoint_dir is None else checkpoint_dir / f"learner-{index}.pt"
+        self.path = None if checkpoint_dir is None else checkpoint_path(checkpoint_dir, index)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)  # A node that has not seen the run directory.
         self.restored = self.load_checkpoint()
@@ -166,10 +180,7 @@ class LearnerCore:
         """Restores the last checkpoint; the replica is then refilled from the replay up to it."""
         if self.path is None or not self.path.exists():
             return False
-        state = torch.load(self.path, weights_only=False)
-        if state["names"] != self.names:
-            raise ValueError(f"{self.path} holds agents {state['names']}, this learner hosts {self.names}")
-        self.learner.load_state_dict(state["learner"])
+        state = restore_learner(self.learner, self.path)
         self.steps_done = state["steps_done"]
         self.train.inserted, self.heldout.inserted = state["train_visible"], state["heldout_visible"]
         self.snapshots = state["snapshots"]

@@ -54,8 +54,11 @@ def _floor(x: float) -> float:
     return math.floor(x * 100 + 1e-6) / 100  # Hundredths of a CPU, rounded down.
 
 
-def _node_cpus(nodes: list[dict[str, float]]) -> str:
-    return ", ".join(f"{nd.get('CPU', 0.0):g}" for nd in nodes)
+def _unplaceable(learners: str, gpus: float, small: float, nodes: list[dict[str, float]]) -> ConfigError:
+    with_gpus = f" ({gpus:g} GPUs each)" if gpus else ""
+    cpus = ", ".join(f"{nd.get('CPU', 0.0):g}" for nd in nodes)
+    return ConfigError("service.learner_cpus", f"{learners}{with_gpus} and the other actors ({small:g} CPUs) do "
+                       f"not fit on nodes of {cpus} CPUs")
 
 
 def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
@@ -91,9 +94,7 @@ def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
         candidates = sorted((x for x in shares | {even} if 0 < x <= even), reverse=True)
         cpus = next((x for x in candidates if _fits(nodes, n, x, gpus)), 0.0)
         if cpus <= 0:
-            raise ConfigError("service.learner_cpus", f"{n} learners{f' of {gpus:g} GPUs' if gpus else ''} and "
-                              f"the other actors ({small:g} CPUs) do not fit on nodes of {_node_cpus(nodes)} "
-                              f"CPUs{f' and {total_gpus:g} GPUs' if gpus else ''}")
+            raise _unplaceable(f"{n} learners", gpus, small, nodes)
     else:
         cpus = sv.learner_cpus
         if cpus * n + small > total_cpus + 1e-9:
@@ -102,7 +103,5 @@ def plan(config: ExperimentConfig, nodes: list[dict[str, float]]) -> Plan:
         if not any(nd.get("CPU", 0.0) >= cpus for nd in nodes):
             raise ConfigError("service.learner_cpus", f"no node has {cpus:g} CPUs for one learner")
         if not _fits(nodes, n, cpus, gpus):
-            with_gpus = f" and {gpus:g} GPUs" if gpus else ""
-            raise ConfigError("service.learner_cpus", f"{n} learners × {cpus:g} CPUs{with_gpus} and the other "
-                              f"actors ({small:g} CPUs) do not fit on nodes of {_node_cpus(nodes)} CPUs")
+            raise _unplaceable(f"{n} learners × {cpus:g} CPUs", gpus, small, nodes)
     return Plan(n, cpus, gpus, max(1, int(cpus)), dict(SMALL_CPUS))

@@ -45,7 +45,6 @@ class ReplayStore:
         self.segments: list[Path] = []
         self.packs: list[Path] = []
         self.folded = 0  # Steps [0, folded) are in the snapshot and the packs; the segments hold the rest.
-        self.rows_written = 0  # Step rows written to disk by this incarnation (segments, packs, snapshots).
         if directory is not None:
             directory.mkdir(parents=True, exist_ok=True)
             self._load()
@@ -138,7 +137,6 @@ class ReplayStore:
             np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),
                      **chunk)  # type: ignore[arg-type]
         tmp.replace(path)  # Atomic: a crash mid-write leaves no half file.
-        self.rows_written += len(chunk["split"])
         return path
 
     def _fold(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]]) -> None:
@@ -186,17 +184,20 @@ class ReplayStore:
 
     def _load(self) -> None:
         assert self.directory is not None
-        files = sorted(self.directory.glob("seg-*.npz"))
-        packs = sorted(self.directory.glob("pack-*.npz"))
         snapshot = self.directory / "snapshot.npz"
-        for path in ([snapshot] if snapshot.exists() else []) + packs + files:
-            if files and path == files[0]:
-                self.folded = self.n  # Where the segments begin.
-            with np.load(path) as data:
-                chunk = {k: data[k] for k in data.files if k not in ("seq", "events")}
-                events = {int(t): e for t, e in json.loads(str(data["events"])).items()}
-                self.insert(int(data["seq"]), chunk, events, persist=False)
-        if not files:
-            self.folded = self.n
-        self.segments, self.packs = list(files), list(packs)
+        self.packs = sorted(self.directory.glob("pack-*.npz"))
+        self.segments = sorted(self.directory.glob("seg-*.npz"))
+        for path in [snapshot] if snapshot.exists() else []:
+            self._load_file(path)
+        for path in self.packs:
+            self._load_file(path)
+        self.folded = self.n  # The segments hold what follows.
+        for path in self.segments:
+            self._load_file(path)
         self.duplicates = 0
+
+    def _load_file(self, path: Path) -> None:
+        with np.load(path) as data:
+            chunk = {k: data[k] for k in data.files if k not in ("seq", "events")}
+            events = {int(t): e for t, e in json.loads(str(data["events"])).items()}
+            self.insert(int(data["seq"]), chunk, events, persist=False)

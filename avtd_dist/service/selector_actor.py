@@ -68,11 +68,9 @@ class SelectorActor:
         if cfg.service.metrics_port is None:
             return None
         try:
-            from avtd_dist.telemetry import Telemetry
+            from avtd_dist.telemetry import FINAL_SCRAPE_TIMEOUT_S, Telemetry
         except ImportError:  # pragma: no cover - the exporter ships with the package
             return None
-        from avtd_dist.telemetry import FINAL_SCRAPE_TIMEOUT_S
-
         telemetry = Telemetry(cfg.agents)
         # As the serial backend's exporter: stop() waits (if a scraper has come) for the final record's scrape.
         telemetry.final_scrape_timeout = FINAL_SCRAPE_TIMEOUT_S

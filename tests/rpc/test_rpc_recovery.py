@@ -88,7 +88,7 @@ def test_an_abandoned_episode_does_not_stop_periodic_checkpoints(serve, tmp_path
         shutdown(running, grace=0.5)
 
 
-def test_a_failed_act_is_recomputed_on_retry_with_the_same_agent(serve, tmp_path):
+def test_a_timed_out_act_is_answered_on_retry_with_the_same_choice(serve, tmp_path):
     served = serve(small_config(str(tmp_path / "run"), warmup=5, steps=200, eval_every=1000))
     bridge = served.bridge
     with served.client() as c, served.client(timeout=0.5) as short:
@@ -104,6 +104,7 @@ def test_a_failed_act_is_recomputed_on_retry_with_the_same_agent(serve, tmp_path
         action, r = c.act(ep, 5, OBS)
     assert not r.random and action.shape == (1,) and np.all(np.abs(action) <= 1)
     assert bridge.runner.selector.counts.sum() == 1  # The ε-rule chose once for step 5, not once per try.
+    assert bridge.batcher.requests == 1  # One forward pass: the retry waited on the first one.
 
 
 def test_a_batch_that_outlives_its_deadline_goes_in_whole(serve, tmp_path):

@@ -91,6 +91,14 @@ def test_replay_persistence_writes_each_step_a_bounded_number_of_times(tmp_path,
     import avtd_dist.service.replay_store as rs
 
     monkeypatch.setattr(rs, "COMPACT_EVERY", 4)  # Packs of 5 segments; the snapshot after 4 packs.
+    written = [0]  # Step rows written to disk (segments, packs, snapshots).
+    save = ReplayStore._save
+
+    def counting_save(self, name, seq, chunk, events):  # noqa: ANN001, ANN202
+        written[0] += len(chunk["split"])
+        return save(self, name, seq, chunk, events)
+
+    monkeypatch.setattr(ReplayStore, "_save", counting_save)
     store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
     for s in range(300):  # Lockstep: one record per insert.
         store.insert(s, chunk(s, 1, reject={77}), {s + 1: {"env_steps": s + 1}} if (s + 1) % 100 == 0 else None)
@@ -99,7 +107,7 @@ def test_replay_persistence_writes_each_step_a_bounded_number_of_times(tmp_path,
     # Rewriting the whole replay at every fold (every 5 segments) writes 300 + Σ 5k for k ≤ 60 = 9,450
     # rows; here a step is written as a segment, in a pack, and in the snapshot rewrites, which come
     # every 25 steps: 300 + 300 + Σ 25k for k ≤ 12 = 2,550 at most.
-    assert store.rows_written <= 2550, store.rows_written
+    assert written[0] <= 2550, written[0]
     again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
     assert again.n == 300 and again.worker_state() == store.worker_state()
     assert [t for t, _ in again.eval_points(0)] == [100, 200, 300]
