@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
+from avtd_dist.runtime import MATMUL_PRECISIONS
 from avtd_dist.specs import PAPER_AGENTS, SpecError, parse_agent_spec
 
 
@@ -179,6 +180,10 @@ class ExperimentConfig:
     """torch.compile the learners' networks; auto: on CUDA only (on a CPU it measured no faster)."""
     torch_threads: int | None = None
     """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
+    matmul_precision: Literal["highest", "high", "medium"] = "highest"
+    """torch.set_float32_matmul_precision of every process that runs the networks: highest (float32
+    products); high (TF32 on CUDA); medium (bfloat16 products with float32 accumulation, on CUDA and on
+    CPUs with AMX or AVX512-BF16: faster and less exact)."""
     progress: bool = True
     """Show a progress bar."""
     sac: SACConfig = SACConfig()
@@ -208,6 +213,8 @@ class ExperimentConfig:
                  f"must be cpu or cuda[:N]; got {self.device!r}")
         _require(self.compile in ("auto", "on", "off"), "compile", f"must be auto, on or off; got {self.compile!r}")
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
+        _require(self.matmul_precision in MATMUL_PRECISIONS, "matmul_precision",
+                 f"must be one of {', '.join(MATMUL_PRECISIONS)}; got {self.matmul_precision!r}")
         if len(self.sac.hidden_dims) < 2:
             sn = [a for a in agents if parse_agent_spec(a).spectral_norm]
             _require(not sn, "sac.hidden_dims", f"agents {', '.join(sn)} use spectral norm, which normalizes the "

@@ -18,6 +18,27 @@ torch.set_num_threads(1)
 OBS_DIM, ACT_DIM = 3, 2
 
 
+@pytest.fixture(autouse=True)
+def _float32_matmuls():  # noqa: ANN202
+    """Every test starts at float32 matmul precision, and a test that lowers it cannot leak it."""
+    torch.set_float32_matmul_precision("highest")
+    yield
+    torch.set_float32_matmul_precision("highest")
+
+
+@pytest.fixture(scope="session")
+def bf16_matmuls() -> bool:
+    """Whether `medium` really changes a float32 product on this machine (oneDNN bf16 kernels)."""
+    a, b = torch.randn(2, 64, 64, generator=torch.Generator().manual_seed(0)).unbind(0)
+    exact = torch.bmm(a[None], b[None])
+    torch.set_float32_matmul_precision("medium")
+    try:
+        low = torch.bmm(a[None], b[None])
+    finally:
+        torch.set_float32_matmul_precision("highest")
+    return not torch.equal(exact, low)
+
+
 @pytest.fixture
 def small_sac() -> SACConfig:
     """A SAC config small enough for millisecond updates."""

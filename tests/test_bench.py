@@ -40,6 +40,33 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
 
 
+def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(
+        capsys: pytest.CaptureFixture[str], bf16_matmuls: bool) -> None:
+    code, out = run(capsys, "precision", *TINY, "--hidden", "64", "64", "--agents", "ln", "droq0.01",
+                    "--drift-updates", "5")
+    assert code == 0, out
+    rows = [line for line in out.splitlines() if line.startswith(("| highest", "| medium")) and RATIO.search(line)]
+    assert len(rows) == 2 and all(len(RATIO.findall(r)) == 2 for r in rows), out
+    assert re.search(r"fused medium vs fused highest: \d+\.\d+x", out), out
+    sci = r"(\d\.\d\de[-+]\d\d)"
+    control = re.search(rf"\| float32 control \| {sci} \| {sci} \|", out)
+    low = re.search(rf"\| medium \| {sci} \| {sci} \|", out)
+    assert control and low, out
+    # Two float32 copies with the same seeds and batches are the same network; the bfloat16 one is not.
+    assert float(control[1]) == float(control[2]) == 0.0
+    assert (float(low[1]) > 0) == bf16_matmuls and float(low[1]) < 0.5, out
+    assert torch.get_float32_matmul_precision() == "highest"  # Switched around each call, then restored.
+
+
+def test_the_matmul_precision_option_reaches_the_run_and_its_header(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "update", *TINY, "--matmul-precision", "medium")
+    assert code == 0 and "matmul precision medium" in out.splitlines()[0], out
+    assert torch.get_float32_matmul_precision() == "medium"  # Set for the process: both sides ran under it.
+    with pytest.raises(SystemExit) as exit_:
+        run(capsys, "update", *TINY, "--matmul-precision", "low")
+    assert exit_.value.code == 2 and "--matmul-precision: invalid choice: 'low'" in capsys.readouterr().err
+
+
 def test_flops_reports_a_utilization_and_the_matmul_floor_for_both_updates(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "flops", *TINY)
     assert code == 0, out

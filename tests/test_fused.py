@@ -142,3 +142,24 @@ def _single(g: SACGroup, m: int) -> SACGroup:
     for name, t in member_params(view, 0).items():
         t.copy_(state[name])
     return view
+
+
+def test_bf16_matmuls_stay_close_to_float32_and_reach_every_product(bf16_matmuls: bool) -> None:
+    # `matmul_precision: medium`: the same seeds and batches, one copy at bfloat16 products.
+    names = ["ln+wd0.01", "droq0.03", "sn", "fn"]
+    exact, low = group(names, list(range(4))), group(names, list(range(4)))
+    start = torch.cat([p.detach().reshape(-1) for p in exact.critic_params])
+    for b in batches(len(names), 30):
+        exact.update(b, True)
+        torch.set_float32_matmul_precision("medium")
+        low.update(b, True)
+        torch.set_float32_matmul_precision("highest")
+    ref = torch.cat([p.detach().reshape(-1) for p in exact.critic_params])
+    got = torch.cat([p.detach().reshape(-1) for p in low.critic_params])
+    moved, apart = (ref - start).norm().item(), (got - ref).norm().item()
+    # bfloat16 keeps 8 mantissa bits: the copies part by a few percent of what training moved them.
+    assert apart <= 0.1 * moved, (apart, moved)
+    if bf16_matmuls:
+        assert apart > 1e-4 * moved  # The products really ran at the lower precision.
+    else:
+        assert apart == 0.0

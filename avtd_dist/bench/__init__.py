@@ -11,6 +11,7 @@ CASES: dict[str, tuple[str, str]] = {
     "update": ("avtd_dist.bench.update", "one SAC update vs Stable-Baselines3 (critic-only and full)"),
     "fused": ("avtd_dist.bench.fused", "K paper agents fused vs K separate vs SB3 per agent-update"),
     "flops": ("avtd_dist.bench.flops", "analytic matmul FLOPs / time / the machine's matmul rate"),
+    "precision": ("avtd_dist.bench.precision", "the fused update at float32 vs bfloat16 matmuls: speed and drift"),
     "e2e": ("avtd_dist.bench.e2e", "env steps/s of AVTD (K = 5, UTD 20) vs five SB3 SAC runs at UTD 20"),
     "parity": ("avtd_dist.bench.parity", "eval returns of this SAC vs SB3's SAC on Hopper-v5 (3 seeds)"),
     "gpu": ("avtd_dist.bench.gpu", "ms per fused K = 5 update on CUDA and a paper-gym run's projected time"),

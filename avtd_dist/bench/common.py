@@ -10,6 +10,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import torch
 
+from avtd_dist.runtime import MATMUL_PRECISIONS
+
 HOPPER_OBS, HOPPER_ACT = 11, 3  # Hopper-v5's dimensions: the default of every update benchmark.
 
 
@@ -23,6 +25,8 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--obs-dim", type=int, default=HOPPER_OBS)
     p.add_argument("--act-dim", type=int, default=HOPPER_ACT)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
+                   help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
     return p
 
 
@@ -36,12 +40,15 @@ def check_positive(args: argparse.Namespace, *names: str) -> None:
             raise ConfigError(f"--{name.replace('_', '-')}", f"must be ≥ 1; got {value}")
 
 
-def set_threads(threads: int | None) -> int:
-    """Sets torch's intra-op threads (default: every core of the machine) and returns the count."""
+def set_threads(threads: int | None, matmul_precision: str = "highest") -> int:
+    """Sets torch's intra-op threads (default: every core of the machine) and float32 matmul
+    precision for the whole process, so both sides of a comparison run under them; returns the count."""
     import os
 
+    from avtd_dist.runtime import configure_torch
+
     n = threads or len(os.sched_getaffinity(0))
-    torch.set_num_threads(n)
+    configure_torch(n, matmul_precision)
     return n
 
 
@@ -122,4 +129,6 @@ def machine() -> str:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return f"{cpu}, {len(os.sched_getaffinity(0))} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    precision = torch.get_float32_matmul_precision()
+    return (f"{cpu}, {len(os.sched_getaffinity(0))} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
+            + ("" if precision == "highest" else f", matmul precision {precision}"))

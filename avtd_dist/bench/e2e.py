@@ -17,10 +17,11 @@ import time
 from pathlib import Path
 
 from avtd_dist.bench.common import check_positive, machine, set_threads, table
+from avtd_dist.runtime import MATMUL_PRECISIONS
 
 
 def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: int = 20,
-              seed: int = 0) -> tuple[float, int]:
+              seed: int = 0, matmul_precision: str = "highest") -> tuple[float, int]:
     """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run at UTD `utd`, and the
     critic updates done."""
     from avtd_dist import rundir
@@ -32,7 +33,8 @@ def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: i
         # A budget past the timed steps, so the runner's end-of-run evaluation is never reached.
         config = dataclasses.replace(
             base, env=env, utd=utd, steps=2 * (warmup + steps) + 1, warmup=warmup, seed=seed, eval_every=10**9,
-            checkpoint_every=0, progress=False, torch_threads=None, run_dir=str(Path(tmp) / "run"),
+            checkpoint_every=0, progress=False, torch_threads=None, matmul_precision=matmul_precision,
+            run_dir=str(Path(tmp) / "run"),
             service=dataclasses.replace(base.service, agents_per_learner=agents_per_learner))
         runner = SerialRunner(config, rundir.create(config))
         # Warm-up counts training transitions (held-out episodes do not fill D).
@@ -75,6 +77,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--sb3-runs", type=int, default=5, help="SB3 runs actually timed; the total is scaled to 5")
     p.add_argument("--agents-per-learner", type=int, default=5, help="5: one fused learner; 1: five learners")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
+                   help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
     args = p.parse_args(argv)
     check_positive(args, "warmup", "steps", "utd", "sb3_runs", "agents_per_learner")
     from avtd_dist.config import ConfigError
@@ -84,9 +88,10 @@ def main(argv: list[str]) -> int:
         check_env_id(args.env)
     except UnknownEnvError as e:
         raise ConfigError("env", str(e)) from None
-    set_threads(args.threads)
+    set_threads(args.threads, args.matmul_precision)
     k = 5
-    ours, ours_updates = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner, args.utd)
+    ours, ours_updates = time_avtd(args.env, args.warmup, args.steps, args.agents_per_learner, args.utd,
+                                   matmul_precision=args.matmul_precision)
     runs = [time_sb3(args.env, args.warmup, args.steps, args.utd, seed) for seed in range(args.sb3_runs)]
     sb3 = sum(runs) * k / len(runs)
     updates = args.steps * args.utd * k

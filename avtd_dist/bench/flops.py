@@ -92,7 +92,7 @@ def main(argv: list[str]) -> int:
     check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
     from avtd_dist.bench.workloads import AVTDWorkload
 
-    set_threads(args.threads)
+    set_threads(args.threads, args.matmul_precision)
     work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch)
     k = len(args.agents)
     # The reference matmuls run interleaved with the updates, under the same load.
@@ -118,7 +118,8 @@ def main(argv: list[str]) -> int:
                      f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
           f"{machine()}")
-    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} fp32, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
+    kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
+    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
     print(table(["case", "MFLOP", "MFLOP run", "ms", "matmuls alone ms", "matmul share", "GFLOP/s",
                  "utilization"], rows))
     print("MFLOP run: the products the update dispatched (recorded); matmuls alone: those products replayed "

@@ -24,7 +24,7 @@ def main(argv: list[str]) -> int:
 
     for a in args.agents:
         parse_agent_spec(a)  # A bad spec fails here with the grammar in the message.
-    set_threads(args.threads)
+    set_threads(args.threads, args.matmul_precision)
     k, actor = len(args.agents), not args.critic_only
     dims = (args.obs_dim, args.act_dim, args.hidden, args.batch)
     fused = AVTDWorkload(args.agents, *dims)

@@ -64,6 +64,7 @@ def main(argv: list[str]) -> int:
         return 0
     from avtd_dist.bench.workloads import AVTDWorkload
 
+    torch.set_float32_matmul_precision(args.matmul_precision)  # high: TF32 on GPUs that have it.
     work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch, device="cuda")
     modes = {"eager": work}
     if args.compile:
@@ -89,7 +90,8 @@ def main(argv: list[str]) -> int:
         run_s = updates * ((PAPER_PERIOD - 1) * critic + full) / PAPER_PERIOD + PAPER_STEPS * step_s
         rows.append([name, f"{critic * 1e3:.2f}", f"{full * 1e3:.2f}", f"{step_s * 1e3:.2f}", f"{run_s / 3600:.2f}"])
     print(f"fused K = {len(args.agents)} on {torch.cuda.get_device_name()}, batch {args.batch}, hidden {args.hidden}, "
-          f"dims {args.obs_dim}/{args.act_dim}, median of {args.reps}x{args.iters}")
+          f"dims {args.obs_dim}/{args.act_dim}, matmul precision {args.matmul_precision}, "
+          f"median of {args.reps}x{args.iters}")
     print(table(["mode", "ms / critic update", "ms / full update", "ms / env step", "paper-gym run (300k) h"], rows))
     return 0
 

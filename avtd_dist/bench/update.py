@@ -18,7 +18,7 @@ def main(argv: list[str]) -> int:
     check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
     from avtd_dist.bench.workloads import AVTDWorkload, SB3Workload
 
-    set_threads(args.threads)
+    set_threads(args.threads, args.matmul_precision)
     ours = AVTDWorkload(["none"], args.obs_dim, args.act_dim, args.hidden, args.batch)
     sb3 = SB3Workload(args.obs_dim, args.act_dim, args.hidden, args.batch)
     t = interleaved({"avtd critic": ours.step(False), "sb3 critic": sb3.critic,

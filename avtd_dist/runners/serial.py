@@ -17,6 +17,7 @@ from avtd_dist.envs import env_dims, make_env
 from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
 from avtd_dist.learner import Learner, allowed_updates
 from avtd_dist.replay import ReplayBuffer
+from avtd_dist.runtime import configure_torch
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
 
@@ -38,7 +39,7 @@ class SerialRunner:
 
     def __init__(self, config: ExperimentConfig, run_dir: Path) -> None:
         self.config, self.run_dir = config, Path(run_dir)
-        torch.set_num_threads(config.torch_threads or max(1, torch.get_num_threads()))
+        configure_torch(config.torch_threads or max(1, torch.get_num_threads()), config.matmul_precision)
         self.env = make_env(config.env, config.seed)
         self.eval_env = make_env(config.env, config.seed + 1)
         self.obs_dim, self.act_dim = env_dims(self.env)

@@ -16,10 +16,10 @@ import traceback
 from typing import Any
 
 import ray
-import torch
 from ray.exceptions import GetTimeoutError, RayActorError
 
 from avtd_dist.config import ExperimentConfig
+from avtd_dist.runtime import configure_torch, torch_settings
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.rate_limiter import RateLimiter
 from avtd_dist.service.scoreboard import PushOrder
@@ -33,8 +33,8 @@ SCORES_TIMEOUT_S = 60.0
 
 class EnvWorker:
     def __init__(self, config: dict[str, Any], replay: Any, learners: list[Any]) -> None:
-        torch.set_num_threads(1)
         self.config = cfg = ExperimentConfig.from_dict(config)
+        configure_torch(1, cfg.matmul_precision)
         self.replay, self.learners = resolve(replay), [resolve(h) for h in learners]
         self.core = EnvCore(cfg, ray.get(self.replay.worker_state.remote()))
         self.limiter = RateLimiter.from_config(cfg)
@@ -191,6 +191,9 @@ class EnvWorker:
         self.thread.join(timeout=120)
         self._flush()
         return self.status()
+
+    def torch_settings(self) -> dict[str, Any]:
+        return torch_settings()
 
     def pid(self) -> int:
         return os.getpid()

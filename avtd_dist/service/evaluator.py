@@ -17,6 +17,7 @@ from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
 from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
 from avtd_dist.learner import Learner
+from avtd_dist.runtime import configure_torch, torch_settings
 from avtd_dist.service.env_core import learner_groups
 from avtd_dist.service.timeline import resolve
 
@@ -97,8 +98,9 @@ class EvaluatorActor:
     SNAPSHOT_TIMEOUT_S = 600.0
 
     def __init__(self, config: dict[str, Any], obs_dim: int, act_dim: int, learners: list[Any]) -> None:
-        torch.set_num_threads(1)
-        self.core = EvaluatorCore(ExperimentConfig.from_dict(config), obs_dim, act_dim)
+        cfg = ExperimentConfig.from_dict(config)
+        configure_torch(1, cfg.matmul_precision)
+        self.core = EvaluatorCore(cfg, obs_dim, act_dim)
         self.learners = [resolve(h) for h in learners]
 
     def evaluate(self, point: dict[str, Any], started: float) -> dict[str, Any]:
@@ -120,6 +122,9 @@ class EvaluatorActor:
                     except (RayActorError, GetTimeoutError):
                         time.sleep(0.5)
         return self.core.record(point, snapshots, started)  # type: ignore[arg-type]
+
+    def torch_settings(self) -> dict[str, Any]:
+        return torch_settings()
 
     def pid(self) -> int:
         import os

@@ -21,6 +21,7 @@ import torch
 from ray.exceptions import GetTimeoutError, RayActorError
 
 from avtd_dist.config import ExperimentConfig
+from avtd_dist.runtime import configure_torch, torch_settings
 from avtd_dist.service.learner_core import LearnerCore
 from avtd_dist.service.timeline import resolve
 
@@ -69,8 +70,8 @@ CAUGHT_UP_FETCH_S = 0.05  # Replay polls while caught up but updating on the tol
 class LearnerActor:
     def __init__(self, config: dict[str, Any], index: int, indices: list[int], obs_dim: int, act_dim: int,
                  block_size: int, checkpoint_dir: str | None, replay: Any, threads: int) -> None:
-        torch.set_num_threads(threads)  # The CPU share Ray gave this actor.
         self.config = ExperimentConfig.from_dict(config)
+        configure_torch(threads, self.config.matmul_precision)  # Threads: the CPU share Ray gave this actor.
         self.core = LearnerCore(self.config, index, indices, obs_dim, act_dim, block_size,
                                 None if checkpoint_dir is None else Path(checkpoint_dir))
         self.replay = resolve(replay)
@@ -197,6 +198,9 @@ class LearnerActor:
             out.update(store_private_bytes=store_private, store_shared_bytes=store_shared,
                        private_bytes=private_memory(), shared_bytes=shared_memory(), pss_bytes=_smaps(("Pss",)))
         return out
+
+    def torch_settings(self) -> dict[str, Any]:
+        return torch_settings()
 
     def pid(self) -> int:
         return os.getpid()

@@ -99,12 +99,35 @@ def test_a_reset_agent_resets_in_the_offline_stream(tiny_dataset: Path) -> None:
 @pytest.mark.parametrize("mode", ["streaming", "shuffled"])
 def test_a_limited_replay_is_a_prefix_of_the_full_one(tiny_dataset: Path, mode: str) -> None:
     data = dataset.load(tiny_dataset)
+    n, h = len(data), len(data.heldout["reward"])  # 400 training and 200 held-out transitions: T H T.
+    train_at, held_at = data.train["order"], data.heldout["order"]  # Positions in the run's collection order.
     config = tandem.TandemConfig(dataset=str(tiny_dataset), mode=mode, shuffle_seed=2)
     order, h_order, visible = tandem.replay_plan(config, data)
+    # Every held-out transition joins exactly once.
+    np.testing.assert_array_equal(np.sort(h_order), np.arange(h))
+    if mode == "streaming":
+        # Held-out transitions join in the order they were collected, each once the stream has passed
+        # the point where it was collected: then exactly those collected before the furthest streamed
+        # training transition are in the held-out buffer.
+        np.testing.assert_array_equal(h_order, np.argsort(held_at, kind="stable"))
+        for t in range(n):
+            reached = train_at[order[: t + 1]].max()
+            assert set(h_order[: visible[t]].tolist()) == set(np.flatnonzero(held_at < reached).tolist()), t
+        assert visible[n // 2 - 1] == 0 and visible[n // 2] == h  # All at once, when the stream passes episode 1.
+    else:
+        # One fixed random joining order (set by the shuffle seed), revealed in proportion to the stream:
+        # after t steps, the largest count whose share of the held-out set is at most t / n.
+        assert not np.array_equal(h_order, np.arange(h))
+        again = tandem.replay_plan(config, data)[1]
+        other = tandem.replay_plan(dataclasses.replace(config, shuffle_seed=3), data)[1]
+        assert np.array_equal(again, h_order) and not np.array_equal(other, h_order)
+        steps = np.arange(1, n + 1)
+        assert np.all(visible * n <= h * steps) and np.all((visible + 1) * n > h * steps)
+    assert visible[-1] == h
     cut, h_cut, v_cut = tandem.replay_plan(dataclasses.replace(config, limit=250), data)
     np.testing.assert_array_equal(cut, order[:250])
-    np.testing.assert_array_equal(h_cut, h_order)
+    np.testing.assert_array_equal(h_cut, h_order)  # The limit cuts the stream, not the held-out order.
     # The held-out set revealed by step 250 is what the full replay reveals by then, not all of it.
     np.testing.assert_array_equal(v_cut, visible[:250])
     if mode == "shuffled":
-        assert v_cut[-1] == len(h_order) * 250 // len(data) < len(h_order)
+        assert v_cut[-1] == 125 < h  # 250 of 400 steps: 5/8 of the 200 held-out transitions.

@@ -111,9 +111,13 @@ def test_a_batch_that_outlives_its_deadline_goes_in_whole(serve, tmp_path):
     served = serve(small_config(str(tmp_path / "run"), warmup=1000, steps=200, eval_every=1000))
     with served.client() as c, served.client(timeout=0.5) as short:
         ep = c.begin_episode().episode_id
-        timer = block_learners(served.bridge, 1.5)  # Tolerance 0: each step waits for the previous one.
-        assert refused(lambda: short.send(steps(ep, 0, 4))).code() in (grpc.StatusCode.DEADLINE_EXCEEDED,
-                                                                         grpc.StatusCode.UNAVAILABLE)
+        timer = block_learners(served.bridge, 2.5)  # Tolerance 0: each step waits for the previous one.
+        # The learners were caught up, so the batch's one wait that may give up passes at once: the server
+        # never refuses it (no UNAVAILABLE) and the client's own deadline is what ends the call.
+        assert refused(lambda: short.send(steps(ep, 0, 4))).code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        # Committed: step 0 is in and step 1 waits on the learners, past the deadline.
+        status = c.status()
+        assert (status.env_steps, status.learner.pending_steps) == (1, 1)
         timer.join()
         until(lambda: c.status().env_steps == 4)
         # The client can tell: resending names the step after the batch; the next batch continues.
@@ -124,19 +128,30 @@ def test_a_batch_that_outlives_its_deadline_goes_in_whole(serve, tmp_path):
 
 def test_records_with_slack_carry_the_step_and_counts_they_were_due_at(serve, tmp_path):
     cfg = small_config(str(tmp_path / "run"), warmup=5, steps=200, eval_every=10,
-                       avtd=AVTDConfig(heldout_every=2, validate_every=50, train_td_samples=16))
+                       avtd=AVTDConfig(heldout_every=1, validate_every=50, train_td_samples=16))
     served = serve(cfg, tolerance=10_000)
     with served.client() as c:
-        first, second = c.begin_episode().episode_id, c.begin_episode().episode_id
-        timer = block_learners(served.bridge, 0.5)  # The env runs 25 steps ahead of the learners.
-        c.send(steps(first, 0, 12, end=True))
-        c.send(steps(second, 0, 13))
+        episodes = [c.begin_episode() for _ in range(4)]  # heldout_every=1: train, held out, train, held out.
+        assert [e.split for e in episodes] == [pb.SPLIT_TRAIN, pb.SPLIT_HELDOUT] * 2
+        ids = [e.episode_id for e in episodes]
+        timer = block_learners(served.bridge, 2.0)  # Long enough for the four sends below on a loaded machine.
+        c.send(steps(ids[0], 0, 6, end=True))  # Env steps 1-6: train.
+        c.send(steps(ids[1], 0, 8, end=True))  # 7-14: held out.
+        c.send(steps(ids[2], 0, 8, end=True))  # 15-22: train.
+        c.send(steps(ids[3], 0, 4))  # 23-26: held out, still open.
+        assert c.status().learner.pending_steps == 26  # The env ran 26 steps ahead of the learners.
         timer.join()
         until(lambda: c.status().learner.pending_steps == 0)
+        live = c.status()
+    # The live counts are past both records, so a record that read them would differ from its step's.
+    assert (live.train_transitions, live.heldout_transitions, live.train_episodes, live.heldout_episodes) == \
+        (14, 12, 2, 1)
     records = served.bridge.runner.log.read()
     assert [r["env_steps"] for r in records] == [10, 20]
-    assert [r["train_transitions"] for r in records] == [10, 20]
-    assert [r["train_episodes"] for r in records] == [0, 1]
+    assert [r["train_transitions"] for r in records] == [6, 12]
+    assert [r["heldout_transitions"] for r in records] == [4, 8]
+    assert [r["train_episodes"] for r in records] == [1, 1]
+    assert [r["heldout_episodes"] for r in records] == [0, 1]
     for r in records:  # The updates due at that step, as the serial loop would have done them.
         assert {a["updates"] for a in r["agents"].values()} == {cfg.utd * (r["train_transitions"] - cfg.warmup)}
 

@@ -11,7 +11,7 @@ import pytest
 from avtd_dist import cli, rundir
 from avtd_dist.config import ConfigError, ServiceConfig
 from avtd_dist.runners.serial import SerialRunner
-from avtd_dist.service.driver import Service, run_service
+from avtd_dist.service.driver import Service, call, run_service
 
 pytestmark = pytest.mark.ray
 
@@ -19,8 +19,11 @@ KEYS = ("env_steps", "greedy_agent", "train_episodes", "heldout_episodes", "trai
 
 
 @pytest.mark.slow
-def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config, capsys):
-    config = make_config(steps=400, eval_every=200)
+@pytest.mark.parametrize("precision", ["highest", "medium"])
+def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config, capsys, precision):
+    # At medium every process that runs a network (env worker, learners, evaluator) must use bfloat16
+    # products as the serial runner does, or actions and TD errors part from it beyond 1e-5.
+    config = make_config(steps=400, eval_every=200, matmul_precision=precision)
     serial_dir = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "serial")))
     SerialRunner(config, serial_dir).run()
     ray_config = dataclasses.replace(config, backend="ray", run_dir=str(tmp_path / "ray"))
@@ -52,6 +55,18 @@ def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make
     evaluated = json.loads((ray_dir / "eval.jsonl").read_text())
     assert {k: evaluated[k] for k in KEYS} == {k: last[k] for k in KEYS}
     assert (ray_dir / "metrics.jsonl").read_text() == logged
+
+
+def test_every_actor_that_runs_networks_takes_the_runs_torch_settings(ray_local, tmp_path, make_config):
+    config = make_config(backend="ray", matmul_precision="medium", torch_threads=1)
+    service = Service(config, rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run"))))
+    service.start()
+    try:
+        actors = [*service.learners, service.env_worker, service.evaluator]
+        settings = [call(lambda h=h: h.torch_settings.remote(), "actor") for h in actors]
+    finally:
+        service.kill()
+    assert settings == [{"threads": 1, "matmul_precision": "medium"}] * len(actors)
 
 
 def test_a_request_the_cluster_cannot_place_fails_fast(ray_local, tmp_path, make_config):

@@ -1,0 +1,33 @@
+"""Per-process torch settings: the intra-op thread count and the float32 matmul precision.
+
+Every process that runs the networks (the serial runner, each learner actor, the env worker, the
+evaluator, the gRPC server's runner) applies the same settings, so an action chosen in the env
+worker is computed as the serial runner computes it.
+"""
+
+from __future__ import annotations
+
+MATMUL_PRECISIONS = ("highest", "high", "medium")
+
+
+def configure_torch(threads: int, matmul_precision: str = "highest") -> None:
+    """Sets torch's intra-op threads and `torch.set_float32_matmul_precision`.
+
+    highest: float32 products (the default; the parity tests and the SB3 comparison hold this).
+    high: TF32 products on CUDA GPUs that have them; float32 elsewhere.
+    medium: bfloat16 products with float32 accumulation where a fast kernel exists (CUDA, and CPUs
+    whose oneDNN build has bf16 kernels: AMX or AVX512-BF16); inputs lose all but 8 mantissa bits.
+    """
+    import torch
+
+    if matmul_precision not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul_precision must be one of {', '.join(MATMUL_PRECISIONS)}; got {matmul_precision!r}")
+    torch.set_num_threads(threads)
+    torch.set_float32_matmul_precision(matmul_precision)
+
+
+def torch_settings() -> dict[str, object]:
+    """This process's settings, as `configure_torch` left them (actors report them for checks)."""
+    import torch
+
+    return {"threads": torch.get_num_threads(), "matmul_precision": torch.get_float32_matmul_precision()}
