@@ -20,7 +20,7 @@ commands:
   resume   continue a stopped run to its step budget: avtd-dist resume RUN_DIR
   eval     evaluate the agents of a run's last checkpoint: avtd-dist eval RUN_DIR [--episodes N]
   serve    learn from an external environment over gRPC (avtd.v1): avtd-dist serve --preset demo [--bind ...]
-  bench    benchmarks: avtd-dist bench update|fused|flops|e2e|parity|gpu|scale|act
+  bench    benchmarks: avtd-dist bench update|fused|flops|precision|e2e|parity|gpu|scale|act
   plot     PNGs of a run's metrics.jsonl into RUN_DIR/plots: avtd-dist plot RUN_DIR
 
 `avtd-dist train --help` lists every field."""

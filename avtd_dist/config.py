@@ -182,8 +182,8 @@ class ExperimentConfig:
     """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
     """torch.set_float32_matmul_precision of every process that runs the networks: highest (float32
-    products); high (TF32 on CUDA); medium (bfloat16 products with float32 accumulation, on CUDA and on
-    CPUs with AMX or AVX512-BF16: faster and less exact)."""
+    products); high (TF32 on CUDA); medium (on CPUs whose oneDNN has bf16 kernels, e.g. AMX: bfloat16
+    inputs with float32 accumulation, faster and less exact; on CUDA the same as high)."""
     progress: bool = True
     """Show a progress bar."""
     sac: SACConfig = SACConfig()

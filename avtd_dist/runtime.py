@@ -15,8 +15,9 @@ def configure_torch(threads: int, matmul_precision: str = "highest") -> None:
 
     highest: float32 products (the default; the parity tests and the SB3 comparison hold this).
     high: TF32 products on CUDA GPUs that have them; float32 elsewhere.
-    medium: bfloat16 products with float32 accumulation where a fast kernel exists (CUDA, and CPUs
-    whose oneDNN build has bf16 kernels: AMX or AVX512-BF16); inputs lose all but 8 mantissa bits.
+    medium: on a CPU whose oneDNN build has bf16 kernels (measured on AMX), bfloat16 inputs with
+    float32 accumulation: the inputs keep 8 of their 24 mantissa bits. On CUDA the same as high.
+    The setting is the process's: it stays after the call (a runner sets it and leaves it).
     """
     import torch
 

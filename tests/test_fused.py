@@ -144,7 +144,7 @@ def _single(g: SACGroup, m: int) -> SACGroup:
     return view
 
 
-def test_bf16_matmuls_stay_close_to_float32_and_reach_every_product(bf16_matmuls: bool) -> None:
+def test_bf16_matmuls_stay_close_to_float32_and_change_the_update(bf16_matmuls: bool) -> None:
     # `matmul_precision: medium`: the same seeds and batches, one copy at bfloat16 products.
     names = ["ln+wd0.01", "droq0.03", "sn", "fn"]
     exact, low = group(names, list(range(4))), group(names, list(range(4)))

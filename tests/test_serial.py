@@ -144,12 +144,13 @@ def test_with_no_agent_selected_the_reported_return_is_that_of_a_uniform_choice(
 def test_matmul_precision_is_validated_and_set_for_the_run(tmp_path: Path, bf16_matmuls: bool) -> None:
     with pytest.raises(ConfigError, match="matmul_precision: must be one of highest, high, medium; got 'low'"):
         ExperimentConfig.from_dict({"matmul_precision": "low"})
-    _, low = run(small_config(tmp_path / "low", steps=400, matmul_precision="medium"))
+    _, low = run(small_config(tmp_path / "low", matmul_precision="medium"))
     assert torch.get_float32_matmul_precision() == "medium"
-    _, exact = run(small_config(tmp_path / "exact", steps=400))
+    _, exact = run(small_config(tmp_path / "exact"))
     assert torch.get_float32_matmul_precision() == "highest"
+    assert {a["updates"] for r in (low[-1], exact[-1]) for a in r["agents"].values()} == {200}
     td = [[r["agents"][a]["valid_td"] for a in ("ln", "droq0.01")] for r in (low[-1], exact[-1])]
-    if bf16_matmuls:  # The learners' products ran in bfloat16: close to float32, not equal.
-        assert td[0] != td[1] and np.allclose(td[0], td[1], rtol=0.2), td
+    if bf16_matmuls:  # 200 updates with bfloat16 products: close to the float32 run, not equal.
+        assert td[0] != td[1] and np.allclose(td[0], td[1], rtol=0.05), td
     else:
         assert td[0] == td[1]

@@ -27,6 +27,7 @@ from avtd_dist.evaluation import mc_bias, rollout
 from avtd_dist.learner import Learner, allowed_updates
 from avtd_dist.replay import FIELDS as BUFFER_FIELDS
 from avtd_dist.replay import ReplayBuffer
+from avtd_dist.runtime import configure_torch
 from avtd_dist.specs import parse_agent_spec, with_feature_norm
 
 LOG, HEADER = "tandem.jsonl", "tandem.json"
@@ -136,6 +137,8 @@ def run_utd(config: TandemConfig, utd: int, dataset: Dataset | None = None,
     torch.manual_seed(config.seed)  # Only for third-party code that reads the global RNG.
     data = dataset if dataset is not None else load(config.dataset)
     exp = config.experiment(data.env, utd)
+    # Float32 products (exp's default), whatever a previous task in this process set.
+    configure_torch(torch.get_num_threads(), exp.matmul_precision)
     obs_dim, act_dim = int(data.header["obs_dim"]), int(data.header["act_dim"])
     order, h_order, visible = replay_plan(config, data)
     train = ReplayBuffer(obs_dim, act_dim, len(order))

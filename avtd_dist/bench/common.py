@@ -15,8 +15,8 @@ from avtd_dist.runtime import MATMUL_PRECISIONS
 HOPPER_OBS, HOPPER_ACT = 11, 3  # Hopper-v5's dimensions: the default of every update benchmark.
 
 
-def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """The options every timing case shares."""
+def base_parser(prog: str, description: str, precision_option: bool = True) -> argparse.ArgumentParser:
+    """The options every timing case shares (`--matmul-precision` unless the case sets precisions itself)."""
     p = argparse.ArgumentParser(prog=f"avtd-dist bench {prog}", description=description)
     p.add_argument("--reps", type=int, default=7, help="repetitions; the median is reported")
     p.add_argument("--iters", type=int, default=30, help="updates per repetition")
@@ -25,8 +25,9 @@ def base_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--obs-dim", type=int, default=HOPPER_OBS)
     p.add_argument("--act-dim", type=int, default=HOPPER_ACT)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
-    p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
-                   help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
+    if precision_option:
+        p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
+                       help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
     return p
 
 

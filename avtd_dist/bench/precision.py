@@ -7,9 +7,10 @@ given against SB3 at the same precision and against SB3 at whichever precision r
 
 It also measures what the reduced precision does to the numbers: three copies of the group start
 from the same seeds and take the same minibatches, two in float32 and one at `--precision`. After
-`--drift-updates` updates it prints how far the reduced-precision copy's critic parameters and Q
-values are from the float32 copy's, relative to how far training moved them; the second float32
-copy is the control (0 when the update is deterministic, as it is on a CPU).
+`--drift-updates` updates it prints how far the reduced-precision copy's critic parameters are from
+the float32 copy's, relative to how far training moved them, and how far its Q values (read at
+float32 on fixed inputs) are, relative to their mean size; the second float32 copy is the control
+(0 when the update is deterministic, as it is on a CPU).
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def drift(agents: list[str], dims: tuple, precision: str, updates: int) -> dict[
 
 
 def main(argv: list[str]) -> int:
-    p = base_parser("precision", __doc__.splitlines()[0])
+    p = base_parser("precision", __doc__.splitlines()[0], precision_option=False)
     p.add_argument("--agents", nargs="+", default=list(PAPER_AGENTS), help="agent specs (default: the paper's five)")
     p.add_argument("--precision", choices=[m for m in MATMUL_PRECISIONS if m != "highest"], default="medium",
                    help="the reduced precision compared with highest (default: medium, bfloat16 products)")
@@ -103,7 +104,7 @@ def main(argv: list[str]) -> int:
     d = drift(args.agents, dims, low, args.drift_updates)
     print(f"after {args.drift_updates} identical full updates (training moved the critic parameters by "
           f"{d['moved']:.3g}, norm {d['param_norm']:.3g}):")
-    print(table(["copy", "|θ - θ_fp32| / |θ_fp32 - θ_0|", "mean |Q - Q_fp32| / mean |Q_fp32|"], [
+    print(table(["copy", "‖θ − θ_fp32‖ / ‖θ_fp32 − θ_0‖", "mean abs(Q − Q_fp32) / mean abs(Q_fp32)"], [
         ["float32 control", f"{d['control params']:.2e}", f"{d['control q']:.2e}"],
         [low, f"{d[low + ' params']:.2e}", f"{d[low + ' q']:.2e}"],
     ]))

@@ -21,8 +21,10 @@ KEYS = ("env_steps", "greedy_agent", "train_episodes", "heldout_episodes", "trai
 @pytest.mark.slow
 @pytest.mark.parametrize("precision", ["highest", "medium"])
 def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make_config, capsys, precision):
-    # At medium every process that runs a network (env worker, learners, evaluator) must use bfloat16
-    # products as the serial runner does, or actions and TD errors part from it beyond 1e-5.
+    # At medium the learners and the evaluator must use bfloat16 products as the serial runner does, or
+    # TD errors and returns part from it beyond 1e-5 (a single observation's action at these sizes is
+    # the same either way; test_every_actor_that_runs_networks_takes_the_runs_torch_settings covers the
+    # env worker).
     config = make_config(steps=400, eval_every=200, matmul_precision=precision)
     serial_dir = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "serial")))
     SerialRunner(config, serial_dir).run()
