@@ -74,6 +74,11 @@ def call(ref_factory: Any, what: str, timeout: float = 120.0, deadline_s: float 
             time.sleep(0.5)
 
 
+def last_line(e: BaseException) -> str:
+    """A task error's last non-empty line, which names the exception (its remote traceback precedes it)."""
+    return next((line.strip() for line in reversed(str(e).splitlines()) if line.strip()), type(e).__name__)
+
+
 class Service:
     """The actors of one run. `start()` places them; `run()` drives the run to its budget; `stop()` ends it."""
 
@@ -205,11 +210,22 @@ class Service:
                 signal.signal(sig, handler)
 
     def stop(self) -> None:
-        """Stops collection, then training; every learner writes a final checkpoint."""
-        call(lambda: self.env_worker.stop.remote(), "env worker", timeout=300)
-        for learner in self.learners:
-            call(lambda h=learner: h.stop.remote(), "learner", timeout=300)
-        call(lambda: self.selector.stop.remote(), "selector")
+        """Stops collection, then training (every learner writes a final checkpoint), then the selector.
+
+        Each is asked even if one before it fails, so one learner that cannot write its checkpoint
+        does not cost the others theirs; the first failure is raised once all were asked.
+        """
+        steps = [("env worker", lambda: self.env_worker.stop.remote(), 300.0),
+                 *[(f"learner {j}", lambda h=h: h.stop.remote(), 300.0) for j, h in enumerate(self.learners)],
+                 ("selector", lambda: self.selector.stop.remote(), 120.0)]
+        failed: list[str] = []
+        for what, ref, timeout in steps:
+            try:
+                call(ref, what, timeout=timeout)
+            except (RayTaskError, ServiceError) as e:
+                failed.append(f"{what} did not stop cleanly: {last_line(e)}")
+        if failed:
+            raise ServiceError("; ".join(failed))
 
     def kill(self) -> None:
         for h in self.handles:
@@ -292,9 +308,7 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
                   file=sys.stderr)
         return record
     except (RaySystemError, ServiceError, ConnectionError, RayTaskError) as e:
-        # A task's error carries its remote traceback; its last line names the exception.
-        what = str(e) if not isinstance(e, RayTaskError) else \
-            next((line for line in reversed(str(e).splitlines()) if line.strip()), type(e).__name__)
+        what = last_line(e) if isinstance(e, RayTaskError) else str(e)
         raise SystemExit(f"avtd-dist: error: the Ray service failed: {what}\n"
                          f"the run directory is resumable: avtd-dist resume {run_dir}") from None
     finally:

@@ -11,7 +11,7 @@ import pytest
 from avtd_dist import cli, rundir
 from avtd_dist.config import ConfigError, ServiceConfig
 from avtd_dist.runners.serial import SerialRunner
-from avtd_dist.service.driver import Service, call, run_service
+from avtd_dist.service.driver import Service, ServiceError, call, run_service
 
 pytestmark = pytest.mark.ray
 
@@ -69,6 +69,29 @@ def test_every_actor_that_runs_networks_takes_the_runs_torch_settings(ray_local,
     finally:
         service.kill()
     assert settings == [{"threads": 1, "matmul_precision": "medium"}] * len(actors)
+
+
+def test_a_learner_that_cannot_stop_does_not_keep_the_others_from_their_checkpoints(ray_local, tmp_path,
+                                                                                  make_config):
+    config = make_config(backend="ray", steps=100_000, service=ServiceConfig(learner_checkpoint_every=0))
+    run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run")))
+    service = Service(config, run)
+    service.start()
+    try:
+        deadline = time.monotonic() + 120
+        while call(lambda: service.replay.status.remote(), "replay")["env_steps"] < 150:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        # Learner 0's final checkpoint cannot be written: its temporary file's name is taken by a folder.
+        (run / "checkpoints" / "learner-0.pt.tmp").mkdir(parents=True)
+        with pytest.raises(ServiceError, match="learner 0 did not stop cleanly: .*Is a directory"):
+            service.stop()
+        # The env worker, learner 1 and the selector were still stopped, learner 1 with its checkpoint.
+        assert (run / "checkpoints" / "learner-1.pt").exists() and not (run / "checkpoints" / "learner-0.pt").exists()
+        assert call(lambda: service.env_worker.status.remote(), "env worker")["env_steps"] < config.steps
+        assert call(lambda: service.learners[1].stats.remote(), "learner")["updates"] > 0
+    finally:
+        service.kill()
 
 
 def test_a_request_the_cluster_cannot_place_fails_fast(ray_local, tmp_path, make_config):
