@@ -202,8 +202,7 @@ class EnsembleCritic(nn.Module):
         self.register_buffer("sn_v", torch.zeros(m, sn_out))
         self.plan = self._plan()
         # Where each of `parameters()` sits in MLPStack's parameter order.
-        stacked = {id(p): i for i, p in enumerate(stack_params([layer.weight for layer in self.hidden], self.hidden,
-                                                                [*self.ln_scale, *self.ln_bias], self.out))}
+        stacked = {id(p): i for i, p in enumerate(self._stacked([layer.weight for layer in self.hidden]))}
         self._order = [stacked[id(p)] for p in self.parameters()]
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
@@ -299,8 +298,12 @@ class EnsembleCritic(nn.Module):
         weights[self.sn_layer] = weights[self.sn_layer] / sigma.view(-1, 1, 1)
         return weights, sigma
 
+    def _stacked(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        return stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+
     def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        params = stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+        """MLPStack's parameters: `_stacked` with the output bias as it enters Q."""
+        params = self._stacked(weights)
         params[-1] = self._out_bias()
         return params
 

@@ -294,12 +294,11 @@ class Telemetry:
         self.close()
 
 
-def attach(log: Any, config: Any) -> Telemetry | None:
-    """Exports a run's metrics log when `config.service.metrics_port` is set; None otherwise.
+def serve(config: Any) -> Telemetry | None:
+    """The endpoint of a run's metrics when `config.service.metrics_port` is set; None otherwise.
 
-    Adds `observe_record` to `log.sinks` (a rundir.MetricsLog) and starts the endpoint on
-    `config.service.metrics_host` (127.0.0.1 unless set) and the configured port. Its close() waits up
-    to FINAL_SCRAPE_TIMEOUT_S for a scraper (if any has come) to read the final record.
+    Serves on `config.service.metrics_host` (127.0.0.1 unless set) and the configured port. Its close()
+    waits up to FINAL_SCRAPE_TIMEOUT_S for a scraper (if any has come) to read the final record.
     """
     port = config.service.metrics_port
     if port is None:
@@ -311,5 +310,12 @@ def attach(log: Any, config: Any) -> Telemetry | None:
     except OSError as e:  # Port taken, or an address this machine does not have.
         raise ConfigError("service.metrics_port", f"cannot serve metrics on {config.service.metrics_host}:{port}: "
                           f"{e.strerror or e}") from None
-    log.sinks.append(telemetry.observe_record)
+    return telemetry
+
+
+def attach(log: Any, config: Any) -> Telemetry | None:
+    """`serve`, with `observe_record` added to `log.sinks` (a rundir.MetricsLog)."""
+    telemetry = serve(config)
+    if telemetry is not None:
+        log.sinks.append(telemetry.observe_record)
     return telemetry

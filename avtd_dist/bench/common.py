@@ -26,9 +26,13 @@ def base_parser(prog: str, description: str, precision_option: bool = True) -> a
     p.add_argument("--act-dim", type=int, default=HOPPER_ACT)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     if precision_option:
-        p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
-                       help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
+        add_precision_option(p)
     return p
+
+
+def add_precision_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
+                   help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
 
 
 def check_positive(args: argparse.Namespace, *names: str) -> None:

@@ -16,11 +16,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from avtd_dist.bench.common import check_positive, machine, set_threads, table
-from avtd_dist.runtime import MATMUL_PRECISIONS
+from avtd_dist.bench.common import add_precision_option, check_positive, machine, set_threads, table
 
 
-def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: int = 20,
+def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: int,
               seed: int = 0, matmul_precision: str = "highest") -> tuple[float, int]:
     """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run at UTD `utd`, and the
     critic updates done."""
@@ -77,11 +76,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--sb3-runs", type=int, default=5, help="SB3 runs actually timed; the total is scaled to 5")
     p.add_argument("--agents-per-learner", type=int, default=5, help="5: one fused learner; 1: five learners")
     p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--matmul-precision", choices=MATMUL_PRECISIONS, default="highest",
-                   help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
+    add_precision_option(p)
     args = p.parse_args(argv)
     check_positive(args, "warmup", "steps", "utd", "sb3_runs", "agents_per_learner")
-    from avtd_dist.config import ConfigError
+    from avtd_dist.config import ConfigError, preset
     from avtd_dist.envs import UnknownEnvError, check_env_id
 
     try:
@@ -105,7 +103,7 @@ def main(argv: list[str]) -> int:
          f"{updates / sb3:.0f}"],
     ]))
     print(f"critic updates in the timed steps: avtd {ours_updates} (held-out steps do none), sb3 {updates}; "
-          f"sb3 also updates its actor at every one, avtd once per 20")
+          f"sb3 also updates its actor at every one, avtd once per {preset('paper-gym').actor_update_period}")
     print(f"wall-time ratio avtd / sb3: {ours / sb3:.2f}")
     print(f"per critic update (avtd s/update / sb3 s/update): {ours / max(1, ours_updates) / (sb3 / updates):.2f}")
     return 0

@@ -151,7 +151,7 @@ class ReplayStore:
         seq, chunk, events = extra
         assert seq == self.n
         start = 0 if len(self.packs) >= COMPACT_EVERY else self.folded
-        part = self._as_chunk(start, self.n)
+        part = self._as_chunk(start)
         merged = {k: np.concatenate([part[k], chunk[k]]) for k in part}
         top = self.n + len(chunk["split"])
         kept = {t: e for t, e in {**self.events, **events}.items() if t <= top}  # Events are small: all of them.
@@ -166,19 +166,21 @@ class ReplayStore:
         self.segments = []
         self.folded = top
 
-    def _as_chunk(self, start: int, stop: int) -> Arrays:
-        """Steps [start, stop) in the insert format (non-inserted rows carry zeros)."""
-        tl = self.timeline
-        out: Arrays = {k: tl[k][start:stop].copy() for k in STEP_FIELDS}
-        data = {k: np.zeros((stop - start, *v.shape[1:]), v.dtype) for k, v in self.train.tail.items()}
+    def _as_chunk(self, start: int) -> Arrays:
+        """Steps [start, n) in the insert format (non-inserted rows carry zeros).
+
+        The buffers hold exactly the inserted rows of [0, n) (`check`), so a split's rows of the
+        range are its last ones: the cost is that of the range, not of the whole replay.
+        """
+        tl, n = self.timeline, self.n
+        out: Arrays = {k: tl[k][start:n].copy() for k in STEP_FIELDS}
+        data = {k: np.zeros((n - start, *v.shape[1:]), v.dtype) for k, v in self.train.tail.items()}
         for split, buf in ((TRAIN, self.train), (HELDOUT, self.heldout)):
-            mine = tl["inserted"][:stop] & (tl["split"][:stop] == split)
-            before = int(mine[:start].sum())
-            rows = np.flatnonzero(mine[start:])
-            part = buf.chunk(before, before + len(rows))
+            rows = np.flatnonzero(tl["inserted"][start:n] & (tl["split"][start:n] == split))
+            part = buf.chunk(buf.available - len(rows), buf.available)
             for k in FIELDS:
                 data[k][rows] = part[k]
-        data["episode"] = self.episode[start:stop].copy()
+        data["episode"] = self.episode[start:n].copy()
         out.update(data)
         return out
 
@@ -187,8 +189,8 @@ class ReplayStore:
         snapshot = self.directory / "snapshot.npz"
         self.packs = sorted(self.directory.glob("pack-*.npz"))
         self.segments = sorted(self.directory.glob("seg-*.npz"))
-        for path in [snapshot] if snapshot.exists() else []:
-            self._load_file(path)
+        if snapshot.exists():
+            self._load_file(snapshot)
         for path in self.packs:
             self._load_file(path)
         self.folded = self.n  # The segments hold what follows.

@@ -65,17 +65,11 @@ class SelectorActor:
 
     @staticmethod
     def _telemetry(cfg: ExperimentConfig) -> Any:
-        if cfg.service.metrics_port is None:
-            return None
         try:
-            from avtd_dist.telemetry import FINAL_SCRAPE_TIMEOUT_S, Telemetry
+            from avtd_dist.telemetry import serve
         except ImportError:  # pragma: no cover - the exporter ships with the package
             return None
-        telemetry = Telemetry(cfg.agents)
-        # As the serial backend's exporter: stop() waits (if a scraper has come) for the final record's scrape.
-        telemetry.final_scrape_timeout = FINAL_SCRAPE_TIMEOUT_S
-        telemetry.start_http(getattr(cfg.service, "metrics_host", "127.0.0.1"), cfg.service.metrics_port)
-        return telemetry
+        return serve(cfg)  # As the serial backend's exporter (telemetry.attach).
 
     def _run(self) -> None:
         try:
