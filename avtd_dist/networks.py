@@ -49,6 +49,36 @@ def keep_mask(bits: torch.Tensor, kept: int, out: torch.Tensor) -> torch.Tensor:
     return out.clamp_(0.0, 0.5).mul_(2 * 65536 / kept)
 
 
+SPARSE_RATE = 1 / 16  # At or below this dropout rate a CPU mask is drawn as its dropped units' positions.
+
+
+def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int | None = None) -> torch.Tensor:
+    """The sorted positions in [0, n) that a Bernoulli(`rate`) process marks: the units a mask drops.
+
+    The gaps between successive marks of a Bernoulli process are geometric on {1, 2, …}; each is
+    drawn by inversion from a float64 uniform U on [0, 1), ⌊log(1 − U) / log(1 − rate)⌋ + 1, so the
+    work is proportional to the units dropped rather than to n. Gaps come in chunks (by default
+    n·rate plus six standard deviations) until the marks pass n; a chunk's uniforms are the
+    generator's next ones, so the positions do not depend on the chunk size.
+    """
+    if chunk is None:
+        mean = n * rate
+        chunk = int(mean + 6 * math.sqrt(mean * (1 - rate))) + 16
+    inv = 1.0 / math.log1p(-rate)
+    parts: list[torch.Tensor] = []
+    start = 0  # The first position the next gap counts from.
+    while True:
+        gaps = torch.rand(chunk, dtype=torch.float64, generator=generator, device=generator.device)
+        gaps.neg_().log1p_().mul_(inv).floor_()
+        pos = gaps.to(torch.int64).add_(1).cumsum_(0).add_(start - 1)
+        last = int(pos[-1])
+        if last >= n:
+            parts.append(pos[: int(torch.searchsorted(pos, n))])
+            return parts[0] if len(parts) == 1 else torch.cat(parts)
+        parts.append(pos)
+        start = last + 1
+
+
 class EnsembleLinear(nn.Module):
     """M independent affine maps: x [M, B, in] → [M, B, out] by one `baddbmm`."""
 
@@ -255,10 +285,15 @@ class EnsembleCritic(nn.Module):
         Each agent draws its own masks from its own generator, layer by layer, so a fused group
         draws exactly the masks that separate agents would (torch's F.dropout uses the global RNG).
         Agents without dropout draw nothing, so their streams match an agent run alone.
-        A unit is kept when a uniform 16-bit integer falls below round(keep·2¹⁶): four per 64-bit
-        draw, a fraction of the cost of a float draw per unit on the CPU. The mask scales kept
-        units by 2¹⁶/round(keep·2¹⁶), the inverse of that keep probability, so its mean is
-        exactly 1; the probability is the spec's to within 2⁻¹⁷ (8·10⁻⁶).
+
+        On the CPU, at rates up to SPARSE_RATE (DroQ's 0.01, the paper's 0.03), an agent's mask is
+        drawn as the positions of its dropped units (`drop_positions`): kept units are 1/keep and
+        dropped ones 0, with the spec's probability. At a rate of 0.01 that costs about a third of
+        the dense draw below, which touches every unit. Otherwise a unit is kept when a uniform
+        16-bit integer falls below round(keep·2¹⁶): four per 64-bit draw, a fraction of the cost
+        of a float draw per unit. That mask scales kept units by 2¹⁶/round(keep·2¹⁶), the inverse
+        of that keep probability, so its mean is exactly 1; the probability is the spec's to
+        within 2⁻¹⁷ (8·10⁻⁶).
         """
         layers = len(self.hidden)
         if generators is None or self.do_mode == "none":
@@ -275,14 +310,20 @@ class EnsembleCritic(nn.Module):
                 masks = torch.empty(run.stop - run.start, batch, width, dtype=layer.weight.dtype,
                                     device=layer.weight.device)
                 for first in range(run.start, run.stop, per):
-                    kept = round((1.0 - self.specs[first].dropout) * 65536)
-                    if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
-                        raise ValueError(f"dropout {self.specs[first].dropout} is below the masks' resolution")
+                    rate, generator = self.specs[first].dropout, generators[first // per]
+                    into = masks[first - run.start : first - run.start + per]
                     n = per * batch * width
+                    if rate <= SPARSE_RATE and masks.device.type == "cpu":
+                        # A contiguous slice: its flat view is the members' units in order.
+                        into.fill_(1.0 / (1.0 - rate)).view(-1).index_fill_(0, drop_positions(n, rate, generator), 0.0)
+                        continue
+                    kept = round((1.0 - rate) * 65536)
+                    if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
+                        raise ValueError(f"dropout {rate} is below the masks' resolution")
                     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
-                    words.random_(-(2**63), None, generator=generators[first // per])  # All 64 bits.
+                    words.random_(-(2**63), None, generator=generator)  # All 64 bits.
                     bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
-                    keep_mask(bits, kept, out=masks[first - run.start : first - run.start + per])
+                    keep_mask(bits, kept, out=into)
                 row.append(masks)
             out.append(row)
         return out

@@ -9,8 +9,9 @@ import re
 DEFAULT_WD = 0.01
 DEFAULT_DO = 0.03
 DEFAULT_DROQ = 0.01
-# Dropout masks keep a unit when a 16-bit draw falls below round(keep·2¹⁶) (networks.py): a rate
-# must be 0 or within [2⁻¹⁶, 1 − 2⁻¹⁶], the masks' resolution.
+# Above networks.SPARSE_RATE, dropout masks keep a unit when a 16-bit draw falls below
+# round(keep·2¹⁶): a rate must be 0 or within [2⁻¹⁶, 1 − 2⁻¹⁶], the masks' resolution (one bound for
+# every rate, so an agent's valid specs do not depend on the device or the drawing method).
 MIN_DROPOUT, MAX_DROPOUT = 2.0**-16, 1.0 - 2.0**-16
 
 #: The paper's AVTD set (Section 5).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from avtd_dist.networks import EnsembleCritic, keep_mask
+from avtd_dist.networks import SPARSE_RATE, EnsembleCritic, drop_positions, keep_mask
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, B = 5, 2, 12
@@ -124,15 +124,19 @@ def test_gradcheck_in_double_precision(case: str, dropout: bool) -> None:
                                     atol=1e-5, rtol=1e-4)
 
 
-def test_dropout_masks_are_inverted_with_mean_one_and_the_spec_keep_rate() -> None:
-    c = critic(["do0.2"], hidden=(256, 256))
+@pytest.mark.parametrize(("rate", "scale"), [(0.2, 65536 / round(0.8 * 65536)), (0.03, 1 / 0.97)])
+def test_dropout_masks_are_inverted_with_mean_one_and_the_spec_keep_rate(rate: float, scale: float) -> None:
+    # 0.2 takes the dense 16-bit draws, 0.03 the dropped units' positions.
+    assert (rate <= SPARSE_RATE) == (rate == 0.03)
+    c = critic([f"do{rate}"], hidden=(256, 256))
     masks = c.draw_masks(4096, gens(c, 5))
     for layer in masks:
         (m,) = layer
         assert m is not None and m.shape == (2, 4096, 256)
         kept = (m > 0).float().mean().item()
-        assert kept == pytest.approx(0.8, abs=2e-3)  # 2M draws: s.e. 3e-4.
-        assert torch.unique(m).tolist() == pytest.approx([0.0, 65536 / round(0.8 * 65536)])
+        assert kept == pytest.approx(1 - rate, abs=2e-3)  # 2M draws: s.e. at most 3e-4.
+        assert torch.unique(m).tolist() == pytest.approx([0.0, scale])
+        assert m.mean().item() == pytest.approx(1.0, abs=3e-3)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -154,22 +158,59 @@ def test_on_cuda_the_node_matches_the_reference_and_the_cpu() -> None:
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_each_mask_is_its_16_bit_draws_compared_with_the_keep_threshold(dtype: torch.dtype) -> None:
-    # Two agents in one run with different rates: each agent's units come from its own stream.
+def test_each_mask_is_its_agents_draws_16_bit_or_dropped_positions(dtype: torch.dtype) -> None:
+    # Two agents in one run with different rates: each agent's units come from its own stream,
+    # 0.3 by 16-bit draws against the keep threshold, 0.01 by the positions of its dropped units.
     c = critic(["do0.3", "do0.01"], hidden=(16, 24), dtype=dtype)
     masks = c.draw_masks(B, gens(c, 9))
     streams = gens(c, 9)
     for layer, width in zip(masks, (16, 24), strict=True):
         (m,) = layer
         assert m is not None and m.dtype == dtype and m.shape == (4, B, width)
-        for agent, rate in enumerate((0.3, 0.01)):
-            kept = round((1 - rate) * 65536)
-            words = torch.empty((2 * B * width + 3) // 4, dtype=torch.int64).random_(-(2**63), None,
-                                                                                    generator=streams[agent])
-            bits = words.view(torch.int16)[: 2 * B * width].view(2, B, width)
-            expected = (bits < kept - 32768).to(dtype) * (65536 / kept)
-            assert torch.equal(m[2 * agent : 2 * agent + 2], expected)
-            assert not torch.signbit(m).any()  # Dropped units are +0.
+        n = 2 * B * width
+        # Agent 0, 16-bit draws.
+        kept = round(0.7 * 65536)
+        words = torch.empty((n + 3) // 4, dtype=torch.int64).random_(-(2**63), None, generator=streams[0])
+        bits = words.view(torch.int16)[:n].view(2, B, width)
+        assert torch.equal(m[:2], (bits < kept - 32768).to(dtype) * (65536 / kept))
+        # Agent 1, dropped positions.
+        expected = torch.full((n,), 1 / 0.99, dtype=dtype)
+        expected[drop_positions(n, 0.01, streams[1])] = 0.0
+        assert torch.equal(m[2:], expected.view(2, B, width))
+        assert not torch.signbit(m).any()  # Dropped units are +0.
+
+
+def test_dropped_positions_do_not_depend_on_the_chunk_size() -> None:
+    # The default chunk covers n in one draw; chunks of 1 and 7 take the continuation path many times.
+    n, rate = 5000, 0.03
+    whole = drop_positions(n, rate, torch.Generator().manual_seed(3))
+    assert whole.numel() > 100
+    for chunk in (1, 7, 64):
+        assert torch.equal(drop_positions(n, rate, torch.Generator().manual_seed(3), chunk=chunk), whole)
+    # Too few units for any drop to be likely: nothing, or a few positions, never one past n.
+    for seed in range(20):
+        few = drop_positions(10, 1e-3, torch.Generator().manual_seed(seed))
+        assert few.numel() <= 1 and bool((few < 10).all())
+
+
+@pytest.mark.parametrize("rate", [0.01, 0.03, SPARSE_RATE])
+def test_dropped_positions_are_a_bernoulli_process_at_the_rate(rate: float) -> None:
+    n = 1 << 21
+    pos = drop_positions(n, rate, torch.Generator().manual_seed(11))
+    assert pos.dtype == torch.int64 and int(pos[0]) >= 0 and int(pos[-1]) < n
+    assert bool((pos[1:] > pos[:-1]).all())  # Sorted, each unit at most once.
+    count = pos.numel()
+    sd = (n * rate * (1 - rate)) ** 0.5
+    assert abs(count - n * rate) < 5 * sd
+    # Gaps between drops are geometric: P(gap = k) = rate·(1 − rate)^(k − 1).
+    gaps = torch.diff(pos)
+    for k in (1, 2, 3, 10):
+        p = rate * (1 - rate) ** (k - 1)
+        frac = (gaps == k).double().mean().item()
+        assert abs(frac - p) < 5 * (p * (1 - p) / gaps.numel()) ** 0.5, (k, frac, p)
+    # Drops per block of 4096 units: binomial, so their variance is 4096·rate·(1 − rate).
+    blocks = torch.bincount(pos // 4096, minlength=n // 4096).double()
+    assert blocks.var().item() == pytest.approx(4096 * rate * (1 - rate), rel=0.35)
 
 
 @pytest.mark.parametrize("rate", [0.3, 0.01, 2**-16, 1 - 2**-16])
