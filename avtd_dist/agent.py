@@ -188,7 +188,8 @@ class SACGroup:
             self.critic.power_iteration()
             # DroQ: dropout stays on in the target computation.
             target = self._target(batch, dropout, self.generators)
-            grads, info = self.critic_grads(batch, target, dropout)
+            # The gradients go straight into the optimizers' flat buffers (`out`).
+            grads, info = self.critic_grads(batch, target, dropout, out=self.critic_opt.grads)
             self.critic_opt.step(grads)
             losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
             if self.critic.sn_mode != "none":
@@ -201,22 +202,25 @@ class SACGroup:
 
     @torch.no_grad()
     def critic_grads(self, batch: Batch, target: torch.Tensor, dropout: Sequence[torch.Generator] | None,
-                     ) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+                     out: Sequence[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
         """d J_Q / d(critic parameters) against `target` ([K, B]), and the loss's info.
 
         dJ_Q/dQ is closed-form (losses.critic_loss_grad; losses.critic_loss is the loss it
-        differentiates), then back-propagated by the critic's hand-written backward.
+        differentiates), then back-propagated by the critic's hand-written backward. `out`: where
+        to write the gradients (shaped as the parameters), else new tensors.
         """
         q, tape = self.critic.run(self._pairs(batch.obs), self._pairs(batch.action), dropout)
         grad_q, info = losses.critic_loss_grad(q.view(self.k, NUM_CRITICS, -1), target)
-        return self.critic.grads(tape, grad_q.view(q.shape)), info
+        return self.critic.grads(tape, grad_q.view(q.shape), out=out), info
 
     @torch.no_grad()
     def actor_grads(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None,
+                    out: Sequence[torch.Tensor] | None = None,
                     ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
         """d J_π / d(actor parameters) (losses.actor_loss), log π of the sampled actions, and the info.
 
         Draws the actions' noise, then (DroQ) the critics' dropout masks, from the agents' streams.
+        `out`: where to write the gradients (shaped as the parameters), else new tensors.
         """
         mean, log_std, actor_tape = self.actor.run(obs)
         noise = self._noise(tuple(mean.shape[1:]), self.generators)
@@ -229,10 +233,10 @@ class SACGroup:
         grad_act = self.critic.action_grad(critic_tape, grad_q.view(q.shape))
         grad_act = grad_act.view(self.k, NUM_CRITICS, *grad_act.shape[1:]).sum(1)
         grad_mean, grad_log_std = losses.tanh_gaussian_backward(sample_tape, grad_act, grad_logp)
-        return self.actor.grads(actor_tape, grad_mean, grad_log_std), logp, info
+        return self.actor.grads(actor_tape, grad_mean, grad_log_std, out=out), logp, info
 
     def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
-        grads, logp, info = self.actor_grads(obs, dropout)
+        grads, logp, info = self.actor_grads(obs, dropout, out=self.actor_opt.grads)
         self.actor_opt.step(grads)
         _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
         # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.

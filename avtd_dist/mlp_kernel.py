@@ -158,19 +158,29 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
 
 
 def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: slice | None = None,
-             ) -> tuple[torch.Tensor | None, list[torch.Tensor] | None]:
+             out: Sequence[torch.Tensor] | None = None) -> tuple[torch.Tensor | None, list[torch.Tensor] | None]:
     """d/dx and d/d(params) (in `forward`'s order) from dL/d(output) [M, B, out].
 
     Args:
         params: compute the parameters' gradients (else None).
         x_cols: compute d/dx for these input columns (else None): the actor step needs the
             critic's gradient with respect to the action alone.
+        out: contiguous tensors shaped as the parameters (forward's order) to write their
+            gradients into, e.g. views of an optimizer's flat gradient buffer; the returned list
+            holds these same tensors. None: new tensors.
     """
     plan = tape.plan
     layers = plan.layers
     inputs, feature, weights, scales, w_out = tape.inputs, tape.feature, tape.weights, tape.scales, tape.w_out
-    grad_w_out = torch.bmm(feature.transpose(1, 2), grad_out) if params else None
-    grad_b_out = grad_out.sum(1, keepdim=True) if params else None
+    n_params = 2 * layers * (2 if plan.has_ln else 1) + 2
+    if out is not None and len(out) != n_params:
+        raise ValueError(f"backward: {len(out)} output tensors for {n_params} parameters")
+
+    def dest(j: int) -> torch.Tensor | None:
+        return None if out is None else out[j]
+
+    grad_w_out = torch.bmm(feature.transpose(1, 2), grad_out, out=dest(-2)) if params else None
+    grad_b_out = torch.sum(grad_out, 1, keepdim=True, out=dest(-1)) if params else None
     # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
     if w_out.shape[-1] == 1:
         grad = grad_out * w_out.transpose(1, 2)
@@ -191,8 +201,9 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
         # In place: `grad` is this pass's own (a fresh product), and writing into it spares a cold buffer.
         dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
         if plan.has_ln and params:
-            grads_scale[i] = torch.zeros_like(scales[i])
-            grads_shift[i] = torch.zeros_like(scales[i])
+            # Members without LayerNorm have a zero gradient for its (unused) parameters.
+            grads_scale[i] = torch.zeros_like(scales[i]) if out is None else out[2 * layers + i].zero_()
+            grads_shift[i] = torch.zeros_like(scales[i]) if out is None else out[3 * layers + i].zero_()
         scale_parts = plan.cut(scales[i]) if plan.has_ln else None
         for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
             if run.layer_norm:
@@ -210,8 +221,8 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
             if mask is not None:
                 dpart.mul_(mask)
         if params:
-            grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz)
-            grads_b[i] = dz.sum(1, keepdim=True)
+            grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
+            grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
         if i > 0:
             grad = torch.bmm(dz, weights[i].transpose(1, 2))
         elif x_cols is not None:

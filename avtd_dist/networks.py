@@ -161,11 +161,15 @@ class TanhGaussianActor(nn.Module):
         return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), ActorTape(tape, raw)
 
     @torch.no_grad()
-    def grads(self, tape: ActorTape, grad_mean: torch.Tensor, grad_log_std: torch.Tensor) -> list[torch.Tensor]:
-        """d/d(parameters), in `parameters()` order, from dL/dμ and dL/d log σ of a `run`."""
+    def grads(self, tape: ActorTape, grad_mean: torch.Tensor, grad_log_std: torch.Tensor,
+              out: Sequence[torch.Tensor] | None = None) -> list[torch.Tensor]:
+        """d/d(parameters), in `parameters()` order, from dL/dμ and dL/d log σ of a `run`.
+
+        out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
+        """
         # The clip passes the gradient where min ≤ log σ ≤ max (torch.clamp's backward).
         inside = (tape.log_std >= LOG_STD_MIN) & (tape.log_std <= LOG_STD_MAX)
-        _, grads = mlp_kernel.backward(tape.kernel, torch.cat([grad_mean, grad_log_std * inside], dim=-1))
+        _, grads = mlp_kernel.backward(tape.kernel, torch.cat([grad_mean, grad_log_std * inside], dim=-1), out=out)
         return grads  # type: ignore[return-value]  # stack_params' order is the registration order.
 
     def reference_forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -425,9 +429,18 @@ class EnsembleCritic(nn.Module):
         return q.squeeze(-1), CriticTape(tape, sigma, obs.shape[-1])
 
     @torch.no_grad()
-    def grads(self, tape: CriticTape, grad_q: torch.Tensor) -> list[torch.Tensor]:
-        """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`."""
-        _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1))
+    def grads(self, tape: CriticTape, grad_q: torch.Tensor, out: Sequence[torch.Tensor] | None = None,
+              ) -> list[torch.Tensor]:
+        """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`.
+
+        out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
+        """
+        kernel_out: list[torch.Tensor] | None = None
+        if out is not None:
+            kernel_out = [None] * len(self._order)  # type: ignore[list-item]
+            for k, j in enumerate(self._order):
+                kernel_out[j] = out[k]  # type: ignore[index]
+        _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), out=kernel_out)
         assert grads is not None
         if self.fn_mode != "none":
             grads[-1].mul_(self.out_bias_keep)  # d/d(out.bias) through its keep mask.
@@ -440,7 +453,7 @@ class EnsembleCritic(nn.Module):
             if self.sn_mode == "some":
                 d_sigma.mul_(mask)
             outer = d_sigma.view(-1, 1, 1) * u.unsqueeze(-1) * v.unsqueeze(1)
-            grads[i] = (grads[i] / tape.sigma.view(-1, 1, 1)).add_(outer)
+            grads[i].div_(tape.sigma.view(-1, 1, 1)).add_(outer)
         return [grads[i] for i in self._order]
 
     @torch.no_grad()

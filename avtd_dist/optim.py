@@ -75,6 +75,9 @@ class EnsembleAdam:
         self._last = self.flat[self.flat.numel() - self.params[-1].numel():]  # Where the last parameter lives.
         self.exp_avg = views(self._exp_avg, self.params)
         self.exp_avg_sq = views(self._exp_avg_sq, self.params)
+        # Where `step` reads the gradients from: a backward pass that writes into these views
+        # (mlp_kernel.backward's `out`) spares the step its copy into the flat buffer.
+        self.grads = views(self._grad, self.params)
         self.steps = torch.zeros(members, dtype=torch.float64)
         self._common: int | None = 0  # Every member's step count while they are equal, else None.
         self._member: torch.Tensor | None = None  # Each flat element's member; built at the first reset.
@@ -83,7 +86,10 @@ class EnsembleAdam:
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor] | None = None) -> None:
-        """One step with `grads` (one per parameter, in order), or with the parameters' `.grad`."""
+        """One step with `grads` (one per parameter, in order), or with the parameters' `.grad`.
+
+        Gradients that already are `self.grads` (written in place) are not copied.
+        """
         if grads is None:
             if any(p.grad is None for p in self.params):
                 raise RuntimeError("EnsembleAdam.step: every parameter needs a gradient")
@@ -96,7 +102,9 @@ class EnsembleAdam:
                                "(deepcopy, pickling, .to() or load_state_dict(assign=True) gave it new storage); "
                                "build the optimizer again")
         g = self._grad
-        if len(grads) == 1:
+        if all(x is v for x, v in zip(grads, self.grads)):
+            pass  # Already in the flat buffer.
+        elif len(grads) == 1:
             g.copy_(grads[0].reshape(-1))
         else:
             torch.cat([x.reshape(-1) for x in grads], out=g)

@@ -364,15 +364,27 @@ def _trained_mixed(make_batch, specs: list[str]) -> SACGroup:  # noqa: ANN001
     return group
 
 
+def _stale(views: list[torch.Tensor]) -> list[torch.Tensor]:
+    """An optimizer's gradient views, filled with NaN: what a backward pass writing into them leaves alone shows."""
+    for v in views:
+        v.fill_(float("nan"))
+    return views
+
+
+@pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
 @pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], make_batch) -> None:  # noqa: ANN001
+def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool,
+                                                                  make_batch) -> None:  # noqa: ANN001
     group = _trained_mixed(make_batch, specs)
     batch = Batch.stack([make_batch(8, seed=70 + m) for m in range(group.k)]).grouped()
     dropout = group.generators if group.dropout_on else None
     group.critic.power_iteration()
     target = group._target(batch, dropout, group.generators)
     states = [g.get_state() for g in group.generators]
-    grads, info = group.critic_grads(batch, target, dropout)
+    out = _stale(group.critic_opt.grads) if into_optimizer else None
+    grads, info = group.critic_grads(batch, target, dropout, out=out)
+    if into_optimizer:  # The update's path: every gradient is the optimizer's own view, which its step reads.
+        assert all(g is v for g, v in zip(grads, group.critic_opt.grads, strict=True))
     for g, s in zip(group.generators, states, strict=True):
         g.set_state(s)  # The reference draws the same dropout masks.
     q = group.critic.reference_forward(group._pairs(batch.obs), group._pairs(batch.action), dropout)
@@ -387,8 +399,10 @@ def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[st
         assert torch.allclose(info[k], v, atol=1e-6), k
 
 
+@pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
 @pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], make_batch) -> None:  # noqa: ANN001
+def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool,
+                                                                 make_batch) -> None:  # noqa: ANN001
     group = _trained_mixed(make_batch, specs)
     with torch.no_grad():  # A log σ head that clips some units at both bounds exercises the clip's backward.
         group.actor.head.bias[:, :, ACT_DIM:] = torch.tensor([3.0, -12.0])
@@ -396,7 +410,10 @@ def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str
     obs = torch.stack([make_batch(8, seed=90 + m).obs for m in range(group.k)])
     dropout = group.generators if group.dropout_on else None
     states = [g.get_state() for g in group.generators]
-    grads, logp, info = group.actor_grads(obs, dropout)
+    out = _stale(group.actor_opt.grads) if into_optimizer else None
+    grads, logp, info = group.actor_grads(obs, dropout, out=out)
+    if into_optimizer:
+        assert all(g is v for g, v in zip(grads, group.actor_opt.grads, strict=True))
     for g, s in zip(group.generators, states, strict=True):
         g.set_state(s)  # Same action noise, then the same critic dropout masks.
     mean, log_std = group.actor.reference_forward(obs)

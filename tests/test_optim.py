@@ -42,7 +42,9 @@ def test_matches_torch_adamw_per_member(wd: float) -> None:
     assert opt.steps.tolist() == [5.0] * members
 
 
-def test_matches_torch_adam_over_several_parameters() -> None:
+@pytest.mark.parametrize("given", ["grad", "list", "in-place"])
+def test_matches_torch_adam_over_several_parameters(given: str) -> None:
+    """However the gradients come: as .grad, as a list of tensors, or written into `opt.grads` (no copy)."""
     shapes = [(2, 3, 4), (2, 1, 4), (2,)]
     params = [torch.nn.Parameter(torch.randn(s, generator=torch.Generator().manual_seed(i)))
               for i, s in enumerate(shapes)]
@@ -50,10 +52,19 @@ def test_matches_torch_adam_over_several_parameters() -> None:
     opt = EnsembleAdam(params, 2, 3e-4)
     ref = torch.optim.Adam(refs, lr=3e-4)
     for step in range(4):
-        for i, (p, r) in enumerate(zip(params, refs, strict=True)):
-            g = torch.randn(p.shape, generator=torch.Generator().manual_seed(100 * step + i))
-            p.grad, r.grad = g.clone(), g.clone()
-        opt.step()
+        grads = [torch.randn(p.shape, generator=torch.Generator().manual_seed(100 * step + i))
+                 for i, p in enumerate(params)]
+        for p, r, g in zip(params, refs, grads, strict=True):
+            p.grad, r.grad = (g.clone() if given == "grad" else None), g.clone()
+        if given == "in-place":
+            for v, g in zip(opt.grads, grads, strict=True):
+                v.copy_(g)
+            opt.step(opt.grads)
+        else:
+            # A list of other tensors is copied in: the buffer's stale contents must not count.
+            for v in opt.grads:
+                v.fill_(float("nan"))
+            opt.step(grads if given == "list" else None)
         ref.step()
     for p, r in zip(params, refs, strict=True):
         assert torch.allclose(p, r, atol=1e-7)
