@@ -29,6 +29,7 @@ RPC_ERRORS = (RayActorError, GetTimeoutError)
 DOWN_RETRY_S = 2.0  # A learner that did not answer is asked again after this long.
 LEARNER_TIMEOUT_S = 30.0  # A learner this long silent is taken as down (restarting) for now.
 SCORES_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 120.0  # How long `stop` waits for the stepping thread to end.
 
 
 class EnvWorker:
@@ -183,12 +184,22 @@ class EnvWorker:
                 "wait_s": self.wait_time, "lockstep": self.lockstep, "error": self.error,
                 "weight_versions": list(self.core.bank.versions)}
 
-    def stop(self) -> dict[str, Any]:
-        """Stops stepping; everything taken so far is in the replay when this returns."""
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> dict[str, Any]:
+        """Stops stepping; everything taken so far is in the replay when this returns.
+
+        Raises RuntimeError if the stepping thread is still running after `timeout_s` (an env step
+        or a replay insert that does not return): flushing beside it could send its records twice or
+        out of order, so nothing is flushed, and a later `stop` can try again.
+        """
         self.stopping = True
         with self.cond:
             self.cond.notify_all()
-        self.thread.join(timeout=120)
+        self.thread.join(timeout=timeout_s)
+        if self.thread.is_alive():
+            raise RuntimeError(
+                f"env worker: the stepping thread did not stop within {timeout_s:g} s (an env step or a replay "
+                f"insert does not return); the replay has acknowledged {self.core.resend.acked} records of "
+                f"{self.core.env_steps} steps taken, and the rest stay unflushed until a later stop")
         self._flush()
         return self.status()
 

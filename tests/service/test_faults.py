@@ -1,4 +1,5 @@
-"""Fault tolerance on a real local Ray instance: SIGKILL of a learner, the replay, the selector and the env worker.
+"""Fault tolerance on a real local Ray instance: SIGKILL of a learner, the replay, the selector and the env worker;
+a replay that stops answering (SIGSTOP) while the env worker is asked to stop.
 
 One run, each actor's worker process killed in turn mid-run: the run still finishes its exact
 step budget, the replay holds every step exactly once, and every learner's update count is
@@ -124,3 +125,36 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
     assert [r["env_steps"] for r in records] == [750, 1500, 2250, 3000]
     assert result["record"]["env_steps"] == config.steps
     assert records[-1]["train_transitions"] == check["train"]
+
+
+def test_a_stop_that_cannot_end_the_stepping_thread_says_so_and_a_later_stop_loses_nothing(ray_local, tmp_path,
+                                                                                           make_config):
+    """A replay that stops answering (SIGSTOP) holds the env worker's insert. `stop` then raises, naming
+    the stuck thread, rather than flushing beside it; once the replay answers again, a second `stop`
+    ends the thread and every step taken is in the replay."""
+    import ray
+    from ray.exceptions import RayTaskError
+
+    # No rate limiting and no weight syncs to wait on: the thread steps until a flush meets the replay.
+    config = make_config(backend="ray", steps=1_000_000, warmup=100, eval_every=1_000_000,
+                         service=ServiceConfig(tolerance=10**9, weight_sync_every=10**9, chunk_size=16,
+                                               learner_checkpoint_every=0))
+    service = Service(config, rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "stuck"))))
+    service.start()
+    try:
+        wait_for_steps(service, 200)
+        pid = service.pids()["replay"]
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            time.sleep(1.0)  # Well past the next 16 steps: the thread is waiting in its insert.
+            with pytest.raises(RayTaskError, match=r"stepping thread did not stop within 3 s") as stuck:
+                ray.get(service.env_worker.stop.remote(timeout_s=3), timeout=60)
+            assert "acknowledged" in str(stuck.value)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        status = call(lambda: service.env_worker.stop.remote(), "env worker")
+        replay = call(lambda: service.replay.status.remote(), "replay")
+    finally:
+        service.kill()
+    assert status["env_steps"] > 200 and status["acked"] == status["env_steps"]
+    assert replay["env_steps"] == status["env_steps"]
