@@ -238,6 +238,8 @@ class EnsembleCritic(nn.Module):
         # Where each of `parameters()` sits in MLPStack's parameter order.
         stacked = {id(p): i for i, p in enumerate(self._stacked([layer.weight for layer in self.hidden]))}
         self._order = [stacked[id(p)] for p in self.parameters()]
+        # Its inverse: which of `parameters()` each MLPStack parameter is (for `grads`' `out`).
+        self._stack_order = sorted(range(len(self._order)), key=self._order.__getitem__)
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -435,11 +437,7 @@ class EnsembleCritic(nn.Module):
 
         out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
         """
-        kernel_out: list[torch.Tensor] | None = None
-        if out is not None:
-            kernel_out = [None] * len(self._order)  # type: ignore[list-item]
-            for k, j in enumerate(self._order):
-                kernel_out[j] = out[k]  # type: ignore[index]
+        kernel_out = None if out is None else [out[k] for k in self._stack_order]
         _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), out=kernel_out)
         assert grads is not None
         if self.fn_mode != "none":
