@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
+from avtd_dist import native
+
 LN_EPS = 1e-5  # torch.nn.functional.layer_norm's default, as in the reference.
 FN_EPS = 1e-6  # The feature-norm floor of EnsembleCritic.
 
@@ -74,6 +76,28 @@ def _ln_rows(like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean 0 and inverse deviation 1, shaped as native_layer_norm's statistics for `like`."""
     shape = (*like.shape[:-1], 1)
     return like.new_zeros(shape), like.new_ones(shape)
+
+
+NARROW = 8  # Products with at most this many output columns are computed transposed (`_narrow`).
+
+
+def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x [M, B, K] @ w [M, K, N] (+ bias [M, 1, N]) for a narrow N, as (wᵀ xᵀ)ᵀ: a [M, B, N] view.
+
+    MKL's batched product with few output columns (the critic's Q head, N = 1; the actor's mean
+    and log-std head; d/da) runs at a fraction of its rate; the transposed problem, N rows of
+    output against the B-column activation, runs about 4x faster on the same numbers.
+    """
+    wt, xt = w.transpose(1, 2), x.transpose(1, 2)
+    y = torch.bmm(wt, xt) if bias is None else torch.baddbmm(bias.transpose(1, 2), wt, xt)
+    return y.transpose(1, 2)
+
+
+def _product(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x @ w (+ bias), batched over members: `_narrow` where w has at most NARROW columns."""
+    if w.shape[-1] <= NARROW:
+        return _narrow(x, w, bias)
+    return torch.bmm(x, w) if bias is None else torch.baddbmm(bias, x, w)
 
 
 @dataclass
@@ -126,8 +150,16 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
         shift_parts = plan.cut(shifts[i]) if plan.has_ln else None
         layer_n: list[torch.Tensor | None] = []
         layer_r: list[torch.Tensor | None] = []
-        for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
+        parts = plan.cut(h)
+        in_c = [run.layer_norm and native.usable(part, masks[i][r], scale_parts[r], shift_parts[r])  # type: ignore[index]
+                for r, (run, part) in enumerate(zip(plan.runs, parts))]
+        for r, (run, part) in enumerate(zip(plan.runs, parts)):
             mask = masks[i][r]
+            if in_c[r]:  # Mask, LayerNorm, affine and ReLU in one pass.
+                n, rstd = native.ln_relu_forward(part, mask, scale_parts[r], shift_parts[r], LN_EPS)  # type: ignore[index]
+                layer_n.append(n)
+                layer_r.append(rstd)
+                continue
             if mask is not None:
                 part.mul_(mask)
             if run.layer_norm:
@@ -139,7 +171,10 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
             else:
                 layer_n.append(None)
                 layer_r.append(None)
-        h.relu_()
+            if any(in_c):
+                part.relu_()
+        if not any(in_c):
+            h.relu_()
         inputs.append(h_in)
         normed.append(layer_n)
         rstds.append(layer_r)
@@ -153,7 +188,7 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
             norms.append(norm)
         else:
             norms.append(None)
-    out = torch.baddbmm(b_out, h_in, w_out)
+    out = _product(h_in, w_out, b_out)
     return out, Tape(plan, masks, inputs, h_in, weights, scales, w_out, normed, rstds, norms)
 
 
@@ -179,7 +214,7 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     def dest(j: int) -> torch.Tensor | None:
         return None if out is None else out[j]
 
-    grad_w_out = torch.bmm(feature.transpose(1, 2), grad_out, out=dest(-2)) if params else None
+    grad_w_out = _grad_w_out(feature, grad_out, dest(-2)) if params else None
     grad_b_out = torch.sum(grad_out, 1, keepdim=True, out=dest(-1)) if params else None
     # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
     if w_out.shape[-1] == 1:
@@ -198,18 +233,35 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     grad_x = None
     outputs = [*inputs[1:], feature]
     for i in reversed(range(layers)):
+        scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+        out_parts, grad_parts = plan.cut(outputs[i]), plan.cut(grad)
+        in_c = [run.layer_norm and native.usable(grad_parts[r], out_parts[r], tape.normed[i][r], tape.rstds[i][r],
+                                                 scale_parts[r], tape.masks[i][r])  # type: ignore[index]
+                for r, run in enumerate(plan.runs)]
         # In place: `grad` is this pass's own (a fresh product), and writing into it spares a cold buffer.
-        dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
+        if not any(in_c):
+            dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
+        else:  # The C kernel applies ReLU's threshold in its own pass.
+            dz = grad
+            for r, (gpart, opart) in enumerate(zip(grad_parts, out_parts)):
+                if not in_c[r]:
+                    torch.ops.aten.threshold_backward.grad_input(gpart, opart, 0, grad_input=gpart)
         if plan.has_ln and params:
             # Members without LayerNorm have a zero gradient for its (unused) parameters.
             grads_scale[i] = torch.zeros_like(scales[i]) if out is None else out[2 * layers + i].zero_()
             grads_shift[i] = torch.zeros_like(scales[i]) if out is None else out[3 * layers + i].zero_()
-        scale_parts = plan.cut(scales[i]) if plan.has_ln else None
+        if params and any(in_c):
+            grads_b[i] = dz.new_empty((dz.shape[0], 1, dz.shape[2])) if out is None else out[2 * i + 1]
         for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
+            sl = slice(run.start, run.stop)
+            if in_c[r]:
+                sums = (grads_scale[i][sl], grads_shift[i][sl], grads_b[i][sl]) if params else None
+                native.ln_relu_backward(dpart, out_parts[r], tape.normed[i][r], tape.rstds[i][r],  # type: ignore[arg-type]
+                                        scale_parts[r], tape.masks[i][r], sums)  # type: ignore[index]
+                continue
             if run.layer_norm:
                 n, rstd = tape.normed[i][r], tape.rstds[i][r]
                 if params:
-                    sl = slice(run.start, run.stop)
                     torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
                     torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
                 zero, one = _ln_rows(n)  # type: ignore[arg-type]
@@ -220,13 +272,16 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
             mask = tape.masks[i][r]
             if mask is not None:
                 dpart.mul_(mask)
+            if params and any(in_c):
+                torch.sum(dpart, 1, keepdim=True, out=grads_b[i][sl])
         if params:
             grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
-            grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
+            if not any(in_c):
+                grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
         if i > 0:
             grad = torch.bmm(dz, weights[i].transpose(1, 2))
         elif x_cols is not None:
-            grad_x = torch.bmm(dz, weights[0][:, x_cols].transpose(1, 2))
+            grad_x = _product(dz, weights[0][:, x_cols].transpose(1, 2))
     if not params:
         return grad_x, None
     param_grads: list[torch.Tensor] = []
@@ -236,6 +291,19 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
         param_grads += [*grads_scale, *grads_shift]
     param_grads += [grad_w_out, grad_b_out]  # type: ignore[list-item]
     return grad_x, param_grads
+
+
+def _grad_w_out(feature: torch.Tensor, grad_out: torch.Tensor, dest: torch.Tensor | None) -> torch.Tensor:
+    """featureᵀ @ grad_out [M, H, N], into `dest` if given; for a narrow N as (grad_outᵀ feature)ᵀ."""
+    m, h, n = feature.shape[0], feature.shape[-1], grad_out.shape[-1]
+    if n > NARROW:
+        return torch.bmm(feature.transpose(1, 2), grad_out, out=dest)
+    if n == 1:  # [M, H, 1] and [M, 1, H] share one contiguous layout: write the product in place.
+        into = torch.empty((m, h, 1), dtype=feature.dtype, device=feature.device) if dest is None else dest
+        torch.bmm(grad_out.transpose(1, 2), feature, out=into.view(m, 1, h))
+        return into
+    y = torch.bmm(grad_out.transpose(1, 2), feature).transpose(1, 2)
+    return y.contiguous() if dest is None else dest.copy_(y)
 
 
 class MLPStack(torch.autograd.Function):

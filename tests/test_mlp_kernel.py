@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+
 import pytest
 import torch
 
+from avtd_dist import native
 from avtd_dist.networks import SPARSE_RATE, EnsembleCritic, drop_positions, keep_mask
 from avtd_dist.specs import parse_agent_spec
 
@@ -49,10 +53,24 @@ def gens(c: EnsembleCritic, seed: int) -> list[torch.Generator]:
 SHAPES = {"16-16 x2": ((16, 16), 2), "16-8-12 x1": ((16, 8, 12), 1)}
 
 
+@pytest.fixture(params=["c", "torch"])
+def row_ops(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The LayerNorm layers' row operations: the C kernel, or torch's (native.disabled())."""
+    if request.param == "torch":
+        with native.disabled():
+            yield "torch"
+    else:
+        if os.environ.get("AVTD_NATIVE") == "0":
+            pytest.skip("AVTD_NATIVE=0 turns the C row kernel off")
+        assert native.unavailable_reason() is None, f"the C row kernel did not build: {native.unavailable_reason()}"
+        yield "c"
+
+
 @pytest.mark.parametrize("shape", list(SHAPES))
 @pytest.mark.parametrize("case", list(CASES))
 @pytest.mark.parametrize("dropout", [False, True])
-def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, dropout: bool, shape: str) -> None:
+def test_values_and_every_gradient_match_autograd_over_the_reference(case: str, dropout: bool, shape: str,
+                                                                    row_ops: str) -> None:
     hidden, per_spec = SHAPES[shape]
     c = critic(CASES[case], hidden=hidden, per_spec=per_spec)
     obs, act = inputs(c)

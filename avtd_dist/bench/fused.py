@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 
+from avtd_dist import native
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 from avtd_dist.specs import PAPER_AGENTS
 
@@ -37,8 +38,14 @@ def main(argv: list[str]) -> int:
         for s in separate_steps:
             s()
 
-    t = interleaved({"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic},
-                    args.reps, args.iters)
+    def fused_torch_rows() -> None:  # The same group with LayerNorm's row operations as torch kernels.
+        with native.disabled():
+            fused_step()
+
+    cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
+    if native.unavailable_reason() is None:
+        cases["fused, torch rows"] = fused_torch_rows
+    t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]
     rows = [
         ["fused group", f"{t['fused'] * 1e3:.2f}", f"{per_fused * 1e3:.2f}", f"{per_sb3 / per_fused:.2f}x"],
@@ -50,6 +57,11 @@ def main(argv: list[str]) -> int:
           f"dims {args.obs_dim}/{args.act_dim}, sampling included, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["case", f"ms per update of all {k}", "ms per agent-update", "speed-up vs sb3"], rows))
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")
+    if "fused, torch rows" in t:
+        print(f"C row kernel vs torch row operations (the fused group, LayerNorm layers): "
+              f"{t['fused, torch rows'] / t['fused']:.2f}x ({t['fused, torch rows'] * 1e3:.2f} ms with torch's)")
+    else:
+        print(f"C row kernel not in use ({native.unavailable_reason()}): the fused group ran torch row operations")
     return 0
 
 

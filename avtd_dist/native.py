@@ -1,0 +1,282 @@
+"""A row kernel in C for the critic's LayerNorm layers on the CPU: one pass instead of five.
+
+A LayerNorm member's hidden layer, after its matmul, is a chain of row-wise operations that
+torch runs as separate kernels, each one a pass over the whole activation: the dropout mask,
+the normalization, the per-member affine, ReLU; and in the backward pass ReLU's threshold, the
+affine's gradients (column sums), the affine's scale, LayerNorm's backward, the 1/σ, the mask and
+the bias gradient (another column sum). With a 256-wide row held in L1 cache, one C loop does each
+direction's chain per row; the matmuls stay torch's.
+
+The source below is compiled on first use with the system C compiler (`$CC`, else `gcc`) and
+OpenMP, into a cache keyed by the source, the flags and the CPU's features, and loaded with
+ctypes (which releases the GIL for the call). The OpenMP runtime is the one torch already loaded
+(both are libgomp.so.1), and each call uses torch's thread count, so the learner's thread budget
+holds. Without a compiler, on other dtypes or devices, under torch.compile, with
+`AVTD_NATIVE=0`, or inside `disabled()`, `mlp_kernel` runs its torch operations instead: the same
+arithmetic (the tests hold the two to 1e-5), summed in a different order.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = r"""
+#include <math.h>
+#include <omp.h>
+#include <string.h>
+
+/* One LayerNorm run's layer, in place: h [m, B, H] <- relu(n * scale + shift) with
+   n = (x - mean) / sqrt(var + eps) and x = h * mask (mask [m, B, H] or NULL); scale and shift
+   [m, H]; saves n [m, B, H] and 1/sqrt(var + eps) [m, B] for the backward pass. */
+void ln_relu_forward(float *h, const float *mask, const float *scale, const float *shift,
+                     float *n_out, float *rstd_out, long m, long B, long H, float eps, int threads) {
+    long rows = m * B;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (long r = 0; r < rows; r++) {
+        float *x = h + r * H, *n = n_out + r * H;
+        const float *sc = scale + (r / B) * H, *sh = shift + (r / B) * H;
+        if (mask) {
+            const float *mk = mask + r * H;
+            #pragma omp simd
+            for (long j = 0; j < H; j++) x[j] *= mk[j];
+        }
+        float s = 0.f;
+        #pragma omp simd reduction(+:s)
+        for (long j = 0; j < H; j++) s += x[j];
+        float mean = s / (float)H, v = 0.f;
+        #pragma omp simd reduction(+:v)
+        for (long j = 0; j < H; j++) { float d = x[j] - mean; v += d * d; }
+        float rs = 1.f / sqrtf(v / (float)H + eps);
+        rstd_out[r] = rs;
+        #pragma omp simd
+        for (long j = 0; j < H; j++) {
+            float y = (x[j] - mean) * rs;
+            n[j] = y;
+            y = y * sc[j] + sh[j];
+            x[j] = y > 0.f ? y : 0.f;
+        }
+    }
+}
+
+/* One row of the backward pass: g (in: dL/d(layer output); out: dL/d(matmul output)). */
+static inline void row_backward(float *g, const float *o, const float *n, float rs, const float *sc,
+                                const float *mk, float *acc_scale, float *acc_shift, float *acc_bias,
+                                long H, const int sums) {
+    float s1 = 0.f, s2 = 0.f;
+    #pragma omp simd reduction(+:s1, s2)
+    for (long j = 0; j < H; j++) {
+        float gj = o[j] > 0.f ? g[j] : 0.f;
+        if (sums) { acc_scale[j] += gj * n[j]; acc_shift[j] += gj; }
+        float d = gj * sc[j];
+        g[j] = d;
+        s1 += d;
+        s2 += d * n[j];
+    }
+    float a = s1 / (float)H, b = s2 / (float)H;
+    if (mk) {
+        #pragma omp simd
+        for (long j = 0; j < H; j++) {
+            float d = (g[j] - a - n[j] * b) * rs * mk[j];
+            g[j] = d;
+            if (sums) acc_bias[j] += d;
+        }
+    } else {
+        #pragma omp simd
+        for (long j = 0; j < H; j++) {
+            float d = (g[j] - a - n[j] * b) * rs;
+            g[j] = d;
+            if (sums) acc_bias[j] += d;
+        }
+    }
+}
+
+/* The backward pass of ln_relu_forward, in place on grad [m, B, H]; `out` is the layer's output.
+   With grad_scale, grad_shift and grad_bias ([m, H] each, or all NULL) it also writes the column
+   sums that are the affine's and the matmul bias's gradients; scratch holds threads * m * 3 * H
+   floats for the per-thread partial sums. */
+void ln_relu_backward(float *grad, const float *out, const float *n, const float *rstd,
+                      const float *scale, const float *mask, float *grad_scale, float *grad_shift,
+                      float *grad_bias, float *scratch, long m, long B, long H, int threads) {
+    const int sums = grad_scale != NULL;
+    const long per = m * 3 * H;
+    #pragma omp parallel num_threads(threads)
+    {
+        int T = omp_get_num_threads(), t = omp_get_thread_num();
+        float *acc = sums ? scratch + t * per : NULL;
+        if (sums) memset(acc, 0, sizeof(float) * per);
+        long lo = B * t / T, hi = B * (t + 1) / T;
+        for (long k = 0; k < m; k++) {
+            float *as = sums ? acc + k * 3 * H : NULL, *ah = sums ? as + H : NULL, *ab = sums ? ah + H : NULL;
+            for (long b = lo; b < hi; b++) {
+                long r = k * B + b;
+                const float *mk = mask ? mask + r * H : NULL, *sc = scale + k * H;
+                if (sums)
+                    row_backward(grad + r * H, out + r * H, n + r * H, rstd[r], sc, mk, as, ah, ab, H, 1);
+                else
+                    row_backward(grad + r * H, out + r * H, n + r * H, rstd[r], sc, mk, NULL, NULL, NULL, H, 0);
+            }
+        }
+        if (sums) {
+            #pragma omp barrier
+            #pragma omp for schedule(static)
+            for (long i = 0; i < per; i++) {
+                float s = 0.f;
+                for (int u = 0; u < T; u++) s += scratch[u * per + i];
+                long k = i / (3 * H), which = (i / H) % 3, j = i % H;
+                float *dst = which == 0 ? grad_scale : which == 1 ? grad_shift : grad_bias;
+                dst[k * H + j] = s;
+            }
+        }
+    }
+}
+"""
+
+FLAGS = ("-O3", "-march=native", "-fopenmp", "-shared", "-fPIC")
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_load_error: str | None = None
+_disabled_depth = 0
+
+
+def _cpu_features() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return ""
+
+
+def cache_dir() -> Path:
+    """Where the compiled kernel is kept: $AVTD_NATIVE_CACHE, else $XDG_CACHE_HOME/avtd_dist."""
+    if os.environ.get("AVTD_NATIVE_CACHE"):
+        return Path(os.environ["AVTD_NATIVE_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "avtd_dist"
+
+
+def _build() -> ctypes.CDLL:
+    cc = shutil.which(os.environ.get("CC", "gcc"))
+    if cc is None:
+        raise RuntimeError(f"no C compiler ({os.environ.get('CC', 'gcc')!r} is not on PATH)")
+    key = hashlib.sha256("\0".join([SOURCE, cc, *FLAGS, _cpu_features()]).encode()).hexdigest()[:16]
+    target = cache_dir() / f"rowkernel-{key}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+            src = Path(tmp) / "rowkernel.c"
+            src.write_text(SOURCE)
+            built = Path(tmp) / target.name
+            done = subprocess.run([cc, *FLAGS, str(src), "-o", str(built), "-lm"], capture_output=True,
+                                  text=True, timeout=120, check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-500:]}")
+            os.replace(built, target)  # Atomic: processes building at once each install a whole file.
+    lib = ctypes.CDLL(str(target))
+    p, i64 = ctypes.c_void_p, ctypes.c_long
+    lib.ln_relu_forward.argtypes = [p, p, p, p, p, p, i64, i64, i64, ctypes.c_float, ctypes.c_int]
+    lib.ln_relu_forward.restype = None
+    lib.ln_relu_backward.argtypes = [p, p, p, p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_int]
+    lib.ln_relu_backward.restype = None
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, building it on first use; None (and one warning) where it cannot be built."""
+    global _lib, _load_error
+    if _lib is not None or _load_error is not None:
+        return _lib
+    with _lock:
+        if _lib is None and _load_error is None:
+            if os.environ.get("AVTD_NATIVE", "1") == "0":
+                _load_error = "AVTD_NATIVE=0"
+            else:
+                try:
+                    _lib = _build()
+                except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+                    _load_error = str(e)
+                    log.warning("the C row kernel is unavailable (%s); using torch operations", e)
+    return _lib
+
+
+def unavailable_reason() -> str | None:
+    """Why the kernel is not in use, or None when it is."""
+    library()
+    return _load_error
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Within this block mlp_kernel uses torch operations (for A/B benchmarks and tests)."""
+    global _disabled_depth
+    _disabled_depth += 1
+    try:
+        yield
+    finally:
+        _disabled_depth -= 1
+
+
+def usable(*tensors: torch.Tensor | None) -> bool:
+    """Whether the kernel can run on these (None entries aside): contiguous float32 CPU tensors."""
+    if _disabled_depth or torch.compiler.is_compiling() or library() is None:
+        return False
+    return all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous())
+               for t in tensors)
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def ln_relu_forward(h: torch.Tensor, mask: torch.Tensor | None, scale: torch.Tensor, shift: torch.Tensor,
+                    eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """h [m, B, H] <- relu(LN(h·mask)·scale + shift) in place; returns n̂ [m, B, H] and 1/σ [m, B, 1]."""
+    m, b, w = h.shape
+    if scale.numel() != m * w or shift.numel() != m * w or (mask is not None and mask.shape != h.shape):
+        raise ValueError(f"ln_relu_forward: h {tuple(h.shape)}, scale {tuple(scale.shape)}, "
+                         f"shift {tuple(shift.shape)}, mask {None if mask is None else tuple(mask.shape)}")
+    n = torch.empty_like(h)
+    rstd = h.new_empty((m, b, 1))
+    library().ln_relu_forward(h.data_ptr(), _ptr(mask), scale.data_ptr(), shift.data_ptr(),  # type: ignore[union-attr]
+                              n.data_ptr(), rstd.data_ptr(), m, b, w, eps, torch.get_num_threads())
+    return n, rstd
+
+
+def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rstd: torch.Tensor,
+                     scale: torch.Tensor, mask: torch.Tensor | None,
+                     sums: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
+    """ln_relu_forward's backward pass, in place on grad [m, B, H] (returned).
+
+    `sums`: contiguous [m, 1, H] tensors to write the gradients of the LN scale, the LN shift and
+    the matmul bias into, or None to skip them.
+    """
+    m, b, w = grad.shape
+    if out.shape != grad.shape or n.shape != grad.shape or rstd.numel() != m * b or scale.numel() != m * w:
+        raise ValueError(f"ln_relu_backward: grad {tuple(grad.shape)}, out {tuple(out.shape)}, "
+                         f"n {tuple(n.shape)}, rstd {tuple(rstd.shape)}, scale {tuple(scale.shape)}")
+    threads = torch.get_num_threads()
+    if sums is not None:
+        if any(s.numel() != m * w or not s.is_contiguous() for s in sums):
+            raise ValueError(f"ln_relu_backward: sums {[tuple(s.shape) for s in sums]} for {m} members of width {w}")
+        scratch = grad.new_empty(threads * m * 3 * w)
+        ptrs: list[int | None] = [s.data_ptr() for s in sums] + [scratch.data_ptr()]
+    else:
+        ptrs = [None] * 4
+    library().ln_relu_backward(grad.data_ptr(), out.data_ptr(), n.data_ptr(), rstd.data_ptr(),  # type: ignore[union-attr]
+                               scale.data_ptr(), _ptr(mask), *ptrs, m, b, w, threads)
+    return grad

@@ -1,0 +1,162 @@
+"""The C row kernel for LayerNorm layers computes what torch's operations compute, and falls back to them."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import torch
+
+from avtd_dist import native
+from avtd_dist.agent import SACGroup
+from avtd_dist.config import SACConfig
+from avtd_dist.networks import EnsembleCritic
+from avtd_dist.specs import PAPER_AGENTS, parse_agent_spec
+from avtd_dist.types import Batch
+
+pytestmark = pytest.mark.skipif(os.environ.get("AVTD_NATIVE") == "0", reason="AVTD_NATIVE=0 turns the kernel off")
+OBS, ACT = 11, 3
+
+
+def test_the_kernel_builds_on_this_machine() -> None:
+    assert native.unavailable_reason() is None, native.unavailable_reason()
+
+
+def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
+    """Counts the kernel's calls (the real functions still run)."""
+    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0}
+    for name in calls:
+        real: Callable[..., object] = getattr(native, name)
+
+        def counted(*args: object, _real: Callable[..., object] = real, _name: str = name) -> object:
+            calls[_name] += 1
+            return _real(*args)
+
+        monkeypatch.setattr(native, name, counted)
+    return calls
+
+
+def _critic_pass(c: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor, seed: int) -> list[torch.Tensor]:
+    gens = [torch.Generator().manual_seed(seed + i) for i in range(len(c.specs) // c.members_per_spec)]
+    a = act.clone().requires_grad_(True)
+    q = c(obs, a, gens)
+    w = torch.randn(q.shape, generator=torch.Generator().manual_seed(seed))
+    grads = torch.autograd.grad((q * w).sum(), [a, *c.parameters()])
+    return [q.detach(), *grads]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_paper_critics_at_full_width_match_torch_operations(threads: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The paper's five agents (LN alone, LN with dropout, none), 256 wide, a 256 batch: Q, d/da and
+    every parameter's gradient agree with the torch path to 1e-5, and the kernel ran for every LN layer."""
+    torch.set_num_threads(threads)
+    c = EnsembleCritic([parse_agent_spec(n) for n in PAPER_AGENTS], OBS, ACT, (256, 256), 2)
+    g = torch.Generator().manual_seed(0)
+    for m in range(c.members):
+        c.init_member(m, g)
+    with torch.no_grad():
+        for p in c.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=g))
+    obs = torch.randn(c.members, 256, OBS, generator=g)
+    act = torch.rand(c.members, 256, ACT, generator=g) * 2 - 1
+    calls = _counting(monkeypatch)
+    fast = _critic_pass(c, obs, act, 5)
+    # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way.
+    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4}
+    with native.disabled():
+        slow = _critic_pass(c, obs, act, 5)
+    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4}
+    names = ["q", "act"] + [n for n, _ in c.named_parameters()]
+    for name, a, b in zip(names, fast, slow, strict=True):
+        scale = b.abs().max().item()
+        assert scale > 0, name
+        assert (a - b).abs().max().item() <= 1e-5 * max(1.0, scale), f"{name}: {(a - b).abs().max()} (scale {scale})"
+
+
+def test_a_fused_paper_group_trains_to_the_same_parameters_either_way() -> None:
+    """Ten updates (full and critic-only) of the five paper agents, kernel on and off: same parameters."""
+    torch.set_num_threads(2)
+    config = SACConfig(hidden_dims=(64, 64), batch_size=32)
+    g = torch.Generator().manual_seed(3)
+    data = [Batch(torch.randn(5, 32, OBS, generator=g), torch.rand(5, 32, ACT, generator=g) * 2 - 1,
+                  torch.randn(5, 32, generator=g), torch.randn(5, 32, OBS, generator=g),
+                  (torch.rand(5, 32, generator=g) < 0.1).float()) for _ in range(10)]
+
+    def trained() -> dict[str, torch.Tensor]:
+        group = SACGroup([parse_agent_spec(n) for n in PAPER_AGENTS], OBS, ACT, config, [1, 2, 3, 4, 5])
+        for t, b in enumerate(data):
+            group.update(b, t % 2 == 0)
+        out = {"log_alpha": group.log_alpha.detach().clone()}
+        for prefix, net in (("actor", group.actor), ("critic", group.critic), ("target", group.target_critic)):
+            for name, t in [*net.named_parameters(), *net.named_buffers()]:
+                if t.is_floating_point():
+                    out[f"{prefix}.{name}"] = t.detach().clone()
+        return out
+
+    fast = trained()
+    with native.disabled():
+        slow = trained()
+    assert fast.keys() == slow.keys()
+    for name in fast:
+        diff = (fast[name] - slow[name]).abs().max()
+        assert torch.allclose(fast[name], slow[name], atol=1e-5, rtol=1e-5), f"{name}: {diff}"
+
+
+def test_without_a_compiler_the_torch_path_runs_and_says_why(tmp_path: Path) -> None:
+    script = (
+        "import torch\n"
+        "from avtd_dist import native\n"
+        "from avtd_dist.networks import EnsembleCritic\n"
+        "from avtd_dist.specs import parse_agent_spec\n"
+        "c = EnsembleCritic([parse_agent_spec('droq0.1')], 3, 2, (8, 8), 2)\n"
+        "g = torch.Generator().manual_seed(1)\n"
+        "for m in range(c.members):\n"
+        "    c.init_member(m, g)\n"
+        "obs, act = torch.randn(2, 4, 3), torch.rand(2, 4, 2).requires_grad_(True)\n"
+        "gens = [torch.Generator().manual_seed(0)]\n"
+        "q = c(obs, act, gens)\n"
+        "q.sum().backward()\n"
+        "ref = c.reference_forward(obs, act, [torch.Generator().manual_seed(0)])\n"
+        "assert torch.allclose(q, ref, atol=1e-6), (q, ref)\n"
+        "print('REASON', native.unavailable_reason())\n"
+    )
+    env = {**os.environ, "CC": "no-such-cc", "AVTD_NATIVE_CACHE": str(tmp_path)}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "REASON no C compiler ('no-such-cc' is not on PATH)" in done.stdout
+    assert "the C row kernel is unavailable" in done.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_fresh_cache_builds_the_kernel_once(tmp_path: Path) -> None:
+    script = "from avtd_dist import native\nprint('REASON', native.unavailable_reason())\n"
+    env = {**os.environ, "AVTD_NATIVE_CACHE": str(tmp_path)}
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and "REASON None" in done.stdout, done.stderr
+    built = list(tmp_path.iterdir())
+    assert len(built) == 1 and built[0].suffix == ".so", built
+
+
+def test_shapes_that_do_not_fit_are_named() -> None:
+    h = torch.randn(2, 4, 8)
+    with pytest.raises(ValueError, match=r"scale \(3, 1, 8\)"):
+        native.ln_relu_forward(h, None, torch.ones(3, 1, 8), torch.zeros(2, 1, 8), 1e-5)
+    n, rstd = native.ln_relu_forward(h, None, torch.ones(2, 1, 8), torch.zeros(2, 1, 8), 1e-5)
+    with pytest.raises(ValueError, match=r"out \(2, 4, 7\)"):
+        native.ln_relu_backward(torch.randn(2, 4, 8), torch.randn(2, 4, 7), n, rstd, torch.ones(2, 1, 8), None, None)
+    with pytest.raises(ValueError, match="sums"):
+        native.ln_relu_backward(torch.randn(2, 4, 8), h, n, rstd, torch.ones(2, 1, 8), None,
+                                (torch.empty(2, 1, 8), torch.empty(2, 1, 8), torch.empty(1, 1, 8)))
+
+
+def test_float64_and_strided_tensors_are_not_the_kernels() -> None:
+    assert native.usable(torch.zeros(2, 3))
+    assert not native.usable(torch.zeros(2, 3, dtype=torch.float64))
+    assert not native.usable(torch.zeros(3, 2).t())
+    with native.disabled():
+        assert not native.usable(torch.zeros(2, 3))
