@@ -145,36 +145,16 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
     inputs, normed, rstds = [], [], []
     h_in = x
     for i in range(layers):
-        h = torch.baddbmm(biases[i], h_in, weights[i])
         scale_parts = plan.cut(scales[i]) if plan.has_ln else None
         shift_parts = plan.cut(shifts[i]) if plan.has_ln else None
-        layer_n: list[torch.Tensor | None] = []
-        layer_r: list[torch.Tensor | None] = []
-        parts = plan.cut(h)
-        in_c = [run.layer_norm and native.usable(part, masks[i][r], scale_parts[r], shift_parts[r])  # type: ignore[index]
-                for r, (run, part) in enumerate(zip(plan.runs, parts))]
-        for r, (run, part) in enumerate(zip(plan.runs, parts)):
-            mask = masks[i][r]
-            if in_c[r]:  # Mask, LayerNorm, affine and ReLU in one pass.
-                n, rstd = native.ln_relu_forward(part, mask, scale_parts[r], shift_parts[r], LN_EPS)  # type: ignore[index]
-                layer_n.append(n)
-                layer_r.append(rstd)
-                continue
-            if mask is not None:
-                part.mul_(mask)
-            if run.layer_norm:
-                one, zero = _identity_affine(part)
-                n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], one, zero, LN_EPS)
-                torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
-                layer_n.append(n)
-                layer_r.append(rstd)
-            else:
-                layer_n.append(None)
-                layer_r.append(None)
-            if any(in_c):
-                part.relu_()
-        if not any(in_c):
-            h.relu_()
+        affine = [*scale_parts, *shift_parts] if plan.has_ln else []  # type: ignore[misc]
+        if native.usable(biases[i], *masks[i], *affine):
+            # The bias add joins the C kernel's pass (baddbmm would first copy it into every row).
+            h = torch.bmm(h_in, weights[i])
+            layer_n, layer_r = _c_rows(plan, h, plan.cut(biases[i]), masks[i], scale_parts, shift_parts)
+        else:
+            h = torch.baddbmm(biases[i], h_in, weights[i])
+            layer_n, layer_r = _torch_rows(plan, h, masks[i], scale_parts, shift_parts)
         inputs.append(h_in)
         normed.append(layer_n)
         rstds.append(layer_r)
@@ -190,6 +170,51 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
             norms.append(None)
     out = _product(h_in, w_out, b_out)
     return out, Tape(plan, masks, inputs, h_in, weights, scales, w_out, normed, rstds, norms)
+
+
+Parts = Sequence[torch.Tensor] | None
+Saved = tuple[list[torch.Tensor | None], list[torch.Tensor | None]]
+
+
+def _c_rows(plan: Plan, h: torch.Tensor, bias_parts: Sequence[torch.Tensor], masks: Sequence[torch.Tensor | None],
+            scale_parts: Parts, shift_parts: Parts) -> Saved:
+    """A hidden layer's row work after its bias-free matmul, in the C kernel, run by run: the bias,
+    the mask, LayerNorm and its affine where the run has it, ReLU. Returns n̂ and 1/σ per run."""
+    layer_n: list[torch.Tensor | None] = []
+    layer_r: list[torch.Tensor | None] = []
+    for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
+        if run.layer_norm:
+            n, rstd = native.ln_relu_forward(part, bias_parts[r], masks[r], scale_parts[r],  # type: ignore[index]
+                                             shift_parts[r], LN_EPS)  # type: ignore[index]
+            layer_n.append(n)
+            layer_r.append(rstd)
+        else:
+            native.bias_mask_relu(part, bias_parts[r], masks[r])
+            layer_n.append(None)
+            layer_r.append(None)
+    return layer_n, layer_r
+
+
+def _torch_rows(plan: Plan, h: torch.Tensor, masks: Sequence[torch.Tensor | None], scale_parts: Parts,
+                shift_parts: Parts) -> Saved:
+    """`_c_rows` in torch operations, on h with its bias already added."""
+    layer_n: list[torch.Tensor | None] = []
+    layer_r: list[torch.Tensor | None] = []
+    for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
+        mask = masks[r]
+        if mask is not None:
+            part.mul_(mask)
+        if run.layer_norm:
+            one, zero = _identity_affine(part)
+            n, _, rstd = torch.native_layer_norm(part, part.shape[-1:], one, zero, LN_EPS)
+            torch.addcmul(shift_parts[r], n, scale_parts[r], out=part)  # type: ignore[index]
+            layer_n.append(n)
+            layer_r.append(rstd)
+        else:
+            layer_n.append(None)
+            layer_r.append(None)
+    h.relu_()
+    return layer_n, layer_r
 
 
 def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: slice | None = None,

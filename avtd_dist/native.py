@@ -39,21 +39,45 @@ SOURCE = r"""
 #include <omp.h>
 #include <string.h>
 
+/* x <- (x + bias) * mask over one row; either may be NULL. */
+static inline void bias_mask(float *x, const float *bias, const float *mk, long H) {
+    if (bias && mk) {
+        #pragma omp simd
+        for (long j = 0; j < H; j++) x[j] = (x[j] + bias[j]) * mk[j];
+    } else if (bias) {
+        #pragma omp simd
+        for (long j = 0; j < H; j++) x[j] += bias[j];
+    } else if (mk) {
+        #pragma omp simd
+        for (long j = 0; j < H; j++) x[j] *= mk[j];
+    }
+}
+
+/* A layer without LayerNorm, in place: h [m, B, H] <- relu((h + bias) * mask); bias [m, H] or
+   NULL, mask [m, B, H] or NULL. */
+void bias_mask_relu(float *h, const float *bias, const float *mask, long m, long B, long H, int threads) {
+    long rows = m * B;
+    #pragma omp parallel for num_threads(threads) schedule(static)
+    for (long r = 0; r < rows; r++) {
+        float *x = h + r * H;
+        bias_mask(x, bias ? bias + (r / B) * H : NULL, mask ? mask + r * H : NULL, H);
+        #pragma omp simd
+        for (long j = 0; j < H; j++) x[j] = x[j] > 0.f ? x[j] : 0.f;
+    }
+}
+
 /* One LayerNorm run's layer, in place: h [m, B, H] <- relu(n * scale + shift) with
-   n = (x - mean) / sqrt(var + eps) and x = h * mask (mask [m, B, H] or NULL); scale and shift
-   [m, H]; saves n [m, B, H] and 1/sqrt(var + eps) [m, B] for the backward pass. */
-void ln_relu_forward(float *h, const float *mask, const float *scale, const float *shift,
+   n = (x - mean) / sqrt(var + eps) and x = (h + bias) * mask (bias [m, H], mask [m, B, H], each
+   or NULL); scale and shift [m, H]; saves n [m, B, H] and 1/sqrt(var + eps) [m, B] for the
+   backward pass. */
+void ln_relu_forward(float *h, const float *bias, const float *mask, const float *scale, const float *shift,
                      float *n_out, float *rstd_out, long m, long B, long H, float eps, int threads) {
     long rows = m * B;
     #pragma omp parallel for num_threads(threads) schedule(static)
     for (long r = 0; r < rows; r++) {
         float *x = h + r * H, *n = n_out + r * H;
         const float *sc = scale + (r / B) * H, *sh = shift + (r / B) * H;
-        if (mask) {
-            const float *mk = mask + r * H;
-            #pragma omp simd
-            for (long j = 0; j < H; j++) x[j] *= mk[j];
-        }
+        bias_mask(x, bias ? bias + (r / B) * H : NULL, mask ? mask + r * H : NULL, H);
         float s = 0.f;
         #pragma omp simd reduction(+:s)
         for (long j = 0; j < H; j++) s += x[j];
@@ -189,8 +213,10 @@ def _build() -> ctypes.CDLL:
             os.replace(built, target)  # Atomic: processes building at once each install a whole file.
     lib = ctypes.CDLL(str(target))
     p, i64 = ctypes.c_void_p, ctypes.c_long
-    lib.ln_relu_forward.argtypes = [p, p, p, p, p, p, i64, i64, i64, ctypes.c_float, ctypes.c_int]
+    lib.ln_relu_forward.argtypes = [p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_float, ctypes.c_int]
     lib.ln_relu_forward.restype = None
+    lib.bias_mask_relu.argtypes = [p, p, p, i64, i64, i64, ctypes.c_int]
+    lib.bias_mask_relu.restype = None
     lib.ln_relu_backward.argtypes = [p, p, p, p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_int]
     lib.ln_relu_backward.restype = None
     return lib
@@ -243,17 +269,36 @@ def _ptr(t: torch.Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
 
 
-def ln_relu_forward(h: torch.Tensor, mask: torch.Tensor | None, scale: torch.Tensor, shift: torch.Tensor,
-                    eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """h [m, B, H] <- relu(LN(h·mask)·scale + shift) in place; returns n̂ [m, B, H] and 1/σ [m, B, 1]."""
+def _shape(t: torch.Tensor | None) -> tuple[int, ...] | None:
+    return None if t is None else tuple(t.shape)
+
+
+def _check_rows(name: str, h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tensor | None,
+                *per_member: torch.Tensor) -> None:
+    m, _, w = h.shape
+    if (bias is not None and bias.numel() != m * w) or (mask is not None and mask.shape != h.shape) or \
+            any(t.numel() != m * w for t in per_member):
+        raise ValueError(f"{name}: h {tuple(h.shape)}, bias {_shape(bias)}, mask {_shape(mask)}, "
+                         f"scale/shift {[tuple(t.shape) for t in per_member]}")
+
+
+def bias_mask_relu(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tensor | None) -> None:
+    """h [m, B, H] <- relu((h + bias)·mask) in place; bias [m, 1, H] and mask [m, B, H] may be None."""
+    _check_rows("bias_mask_relu", h, bias, mask)
     m, b, w = h.shape
-    if scale.numel() != m * w or shift.numel() != m * w or (mask is not None and mask.shape != h.shape):
-        raise ValueError(f"ln_relu_forward: h {tuple(h.shape)}, scale {tuple(scale.shape)}, "
-                         f"shift {tuple(shift.shape)}, mask {None if mask is None else tuple(mask.shape)}")
+    library().bias_mask_relu(h.data_ptr(), _ptr(bias), _ptr(mask), m, b, w,  # type: ignore[union-attr]
+                             torch.get_num_threads())
+
+
+def ln_relu_forward(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tensor | None, scale: torch.Tensor,
+                    shift: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """h [m, B, H] <- relu(LN((h + bias)·mask)·scale + shift) in place; returns n̂ [m, B, H] and 1/σ [m, B, 1]."""
+    _check_rows("ln_relu_forward", h, bias, mask, scale, shift)
+    m, b, w = h.shape
     n = torch.empty_like(h)
     rstd = h.new_empty((m, b, 1))
-    library().ln_relu_forward(h.data_ptr(), _ptr(mask), scale.data_ptr(), shift.data_ptr(),  # type: ignore[union-attr]
-                              n.data_ptr(), rstd.data_ptr(), m, b, w, eps, torch.get_num_threads())
+    library().ln_relu_forward(h.data_ptr(), _ptr(bias), _ptr(mask), scale.data_ptr(),  # type: ignore[union-attr]
+                              shift.data_ptr(), n.data_ptr(), rstd.data_ptr(), m, b, w, eps, torch.get_num_threads())
     return n, rstd
 
 
@@ -274,7 +319,7 @@ def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rst
         if any(s.numel() != m * w or not s.is_contiguous() for s in sums):
             raise ValueError(f"ln_relu_backward: sums {[tuple(s.shape) for s in sums]} for {m} members of width {w}")
         scratch = grad.new_empty(threads * m * 3 * w)
-        ptrs: list[int | None] = [s.data_ptr() for s in sums] + [scratch.data_ptr()]
+        ptrs: list[int | None] = [sums[0].data_ptr(), sums[1].data_ptr(), sums[2].data_ptr(), scratch.data_ptr()]
     else:
         ptrs = [None] * 4
     library().ln_relu_backward(grad.data_ptr(), out.data_ptr(), n.data_ptr(), rstd.data_ptr(),  # type: ignore[union-attr]

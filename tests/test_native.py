@@ -28,7 +28,7 @@ def test_the_kernel_builds_on_this_machine() -> None:
 
 def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
     """Counts the kernel's calls (the real functions still run)."""
-    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0}
+    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0, "bias_mask_relu": 0}
     for name in calls:
         real: Callable[..., object] = getattr(native, name)
 
@@ -66,10 +66,10 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, monkey
     calls = _counting(monkeypatch)
     fast = _critic_pass(c, obs, act, 5)
     # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way.
-    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4}
+    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
     with native.disabled():
         slow = _critic_pass(c, obs, act, 5)
-    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4}
+    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
     names = ["q", "act"] + [n for n, _ in c.named_parameters()]
     for name, a, b in zip(names, fast, slow, strict=True):
         scale = b.abs().max().item()
@@ -144,9 +144,9 @@ def test_a_fresh_cache_builds_the_kernel_once(tmp_path: Path) -> None:
 
 def test_shapes_that_do_not_fit_are_named() -> None:
     h = torch.randn(2, 4, 8)
-    with pytest.raises(ValueError, match=r"scale \(3, 1, 8\)"):
-        native.ln_relu_forward(h, None, torch.ones(3, 1, 8), torch.zeros(2, 1, 8), 1e-5)
-    n, rstd = native.ln_relu_forward(h, None, torch.ones(2, 1, 8), torch.zeros(2, 1, 8), 1e-5)
+    with pytest.raises(ValueError, match=r"scale/shift \[\(3, 1, 8\)"):
+        native.ln_relu_forward(h, None, None, torch.ones(3, 1, 8), torch.zeros(2, 1, 8), 1e-5)
+    n, rstd = native.ln_relu_forward(h, None, None, torch.ones(2, 1, 8), torch.zeros(2, 1, 8), 1e-5)
     with pytest.raises(ValueError, match=r"out \(2, 4, 7\)"):
         native.ln_relu_backward(torch.randn(2, 4, 8), torch.randn(2, 4, 7), n, rstd, torch.ones(2, 1, 8), None, None)
     with pytest.raises(ValueError, match="sums"):
