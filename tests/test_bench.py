@@ -38,6 +38,8 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert code == 0, out
     assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
+    assert re.search(r"narrow products transposed vs plain bmm \(the fused group\): \d+\.\d+x", out), out
+    assert re.search(r"C row kernel vs torch row operations \(the fused group's hidden layers\): \d+\.\d+x", out), out
 
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from avtd_dist import native
+from avtd_dist import mlp_kernel, native
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 from avtd_dist.specs import PAPER_AGENTS
 
@@ -38,11 +38,19 @@ def main(argv: list[str]) -> int:
         for s in separate_steps:
             s()
 
-    def fused_torch_rows() -> None:  # The same group with LayerNorm's row operations as torch kernels.
+    def fused_torch_rows() -> None:  # The same group with its hidden layers' row work as torch kernels.
         with native.disabled():
             fused_step()
 
-    cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
+    def fused_plain_heads() -> None:  # The same group with its narrow products (heads, d/da) as plain bmm.
+        narrow, mlp_kernel.NARROW = mlp_kernel.NARROW, 0
+        try:
+            fused_step()
+        finally:
+            mlp_kernel.NARROW = narrow
+
+    cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic,
+             "fused, plain heads": fused_plain_heads}
     if native.unavailable_reason() is None:
         cases["fused, torch rows"] = fused_torch_rows
     t = interleaved(cases, args.reps, args.iters)
@@ -57,8 +65,10 @@ def main(argv: list[str]) -> int:
           f"dims {args.obs_dim}/{args.act_dim}, sampling included, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["case", f"ms per update of all {k}", "ms per agent-update", "speed-up vs sb3"], rows))
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")
+    print(f"narrow products transposed vs plain bmm (the fused group): {t['fused, plain heads'] / t['fused']:.2f}x "
+          f"({t['fused, plain heads'] * 1e3:.2f} ms with plain bmm)")
     if "fused, torch rows" in t:
-        print(f"C row kernel vs torch row operations (the fused group, LayerNorm layers): "
+        print(f"C row kernel vs torch row operations (the fused group's hidden layers): "
               f"{t['fused, torch rows'] / t['fused']:.2f}x ({t['fused, torch rows'] * 1e3:.2f} ms with torch's)")
     else:
         print(f"C row kernel not in use ({native.unavailable_reason()}): the fused group ran torch row operations")
