@@ -107,6 +107,37 @@ def test_a_timed_out_act_is_answered_on_retry_with_the_same_choice(serve, tmp_pa
     assert bridge.batcher.requests == 1  # One forward pass: the retry waited on the first one.
 
 
+def test_an_act_whose_forward_pass_failed_is_computed_again_on_retry(serve, tmp_path):
+    """The first forward pass for step 5 raises (an injected fault in the policy call); the client
+    gets an error, and its retry gets a fresh pass for the same ε-rule choice, not the stored error."""
+    served = serve(small_config(str(tmp_path / "run"), warmup=5, steps=200, eval_every=1000))
+    bridge = served.bridge
+    real, failures = bridge.batcher.forward, []
+
+    def fails_once(agent: int, obs: np.ndarray, deterministic: bool) -> np.ndarray:
+        if not failures:
+            failures.append(agent)
+            raise RuntimeError("injected: the policy's forward pass failed")
+        return real(agent, obs, deterministic)
+
+    bridge.batcher.forward = fails_once
+    with served.client() as c:
+        ep = c.begin_episode().episode_id
+        c.send(steps(ep, 0, 5))
+        until(lambda: c.status().learner.pending_steps == 0)  # Past the warm-up: Act needs a forward pass.
+        err = refused(lambda: c.act(ep, 5, OBS))
+        # gRPC's status for an exception the handler did not map; the details carry its message.
+        assert err.code() == grpc.StatusCode.UNKNOWN and "injected" in (err.details() or ""), err
+        action, r = c.act(ep, 5, OBS)
+        assert not r.random and action.shape == (1,) and np.all(np.abs(action) <= 1)
+        assert r.agent_index == failures[0]  # The same agent as the failed pass.
+        assert bridge.runner.selector.counts.sum() == 1  # The ε-rule chose once for step 5.
+        assert bridge.batcher.requests == 2  # The failed pass and the retry's.
+        # The server keeps serving the episode: the next step and its transition go through.
+        c.send(steps(ep, 5, 1))
+        c.act(ep, 6, OBS)
+
+
 def test_a_batch_that_outlives_its_deadline_goes_in_whole(serve, tmp_path):
     served = serve(small_config(str(tmp_path / "run"), warmup=1000, steps=200, eval_every=1000))
     with served.client() as c, served.client(timeout=0.5) as short:
