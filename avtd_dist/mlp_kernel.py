@@ -3,9 +3,11 @@
 Used for the critics (with their regularizers) and the actor (plain ReLU layers). Autograd over
 the critic's layer-by-layer code records a node per operation and, where members of
 a fused group use different regularizers, splits every activation into runs and joins them again
-with a copy. Here a layer computes x·W + b for all members with one batched matmul and then works
-in place on contiguous member slices: the dropout mask, LayerNorm and its per-member affine, ReLU;
-the backward pass is written out in the same slices. The arithmetic is the layer-by-layer code's
+with a copy. Here a layer computes x·W for all members with one batched matmul and then works
+in place on contiguous member slices: the bias, the dropout mask, LayerNorm and its per-member
+affine, ReLU; the backward pass is written out in the same slices. On the CPU that row work runs in
+the C kernel of `native` (a pass per row); elsewhere, or without it, as torch operations (with
+the bias in the matmul, `baddbmm`). The arithmetic is the layer-by-layer code's
 (`EnsembleCritic.features` is the reference the tests hold it to).
 
 `forward` returns a `Tape` and `backward` takes it: the SAC update chains them by hand (its
@@ -260,9 +262,10 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     for i in reversed(range(layers)):
         scale_parts = plan.cut(scales[i]) if plan.has_ln else None
         out_parts, grad_parts = plan.cut(outputs[i]), plan.cut(grad)
-        in_c = [run.layer_norm and native.usable(grad_parts[r], out_parts[r], tape.normed[i][r], tape.rstds[i][r],
-                                                 scale_parts[r], tape.masks[i][r])  # type: ignore[index]
-                for r, run in enumerate(plan.runs)]
+        # One decision per layer, as in `forward`; the C kernel takes the LayerNorm runs.
+        c_layer = plan.has_ln and native.usable(grad, outputs[i], scales[i], *tape.normed[i], *tape.rstds[i],
+                                                *tape.masks[i])
+        in_c = [c_layer and run.layer_norm for run in plan.runs]
         # In place: `grad` is this pass's own (a fresh product), and writing into it spares a cold buffer.
         if not any(in_c):
             dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)

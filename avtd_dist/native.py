@@ -1,11 +1,12 @@
-"""A row kernel in C for the critic's LayerNorm layers on the CPU: one pass instead of five.
+"""A row kernel in C for the networks' hidden layers on the CPU: one pass where torch makes several.
 
-A LayerNorm member's hidden layer, after its matmul, is a chain of row-wise operations that
-torch runs as separate kernels, each one a pass over the whole activation: the dropout mask,
-the normalization, the per-member affine, ReLU; and in the backward pass ReLU's threshold, the
-affine's gradients (column sums), the affine's scale, LayerNorm's backward, the 1/σ, the mask and
-the bias gradient (another column sum). With a 256-wide row held in L1 cache, one C loop does each
-direction's chain per row; the matmuls stay torch's.
+A hidden layer, after its bias-free matmul, is a chain of row-wise operations that torch runs as
+separate kernels, each one a pass over the whole activation: the bias, the dropout mask, the
+normalization and the per-member affine (LayerNorm members), ReLU; and in a LayerNorm member's
+backward pass ReLU's threshold, the affine's gradients (column sums), the affine's scale,
+LayerNorm's backward, the 1/σ, the mask and the bias gradient (another column sum). With a
+256-wide row held in L1 cache, one C loop does the forward chain per row and two the backward
+one; the matmuls stay torch's.
 
 The source below is compiled on first use with the system C compiler (`$CC`, else `gcc`) and
 OpenMP, into a cache keyed by the source, the flags and the CPU's features, and loaded with
@@ -275,6 +276,7 @@ def _shape(t: torch.Tensor | None) -> tuple[int, ...] | None:
 
 def _check_rows(name: str, h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tensor | None,
                 *per_member: torch.Tensor) -> None:
+    """Shapes that keep the kernel within every buffer; layout (`usable`) is the caller's check."""
     m, _, w = h.shape
     if (bias is not None and bias.numel() != m * w) or (mask is not None and mask.shape != h.shape) or \
             any(t.numel() != m * w for t in per_member):
@@ -305,15 +307,16 @@ def ln_relu_forward(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tens
 def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rstd: torch.Tensor,
                      scale: torch.Tensor, mask: torch.Tensor | None,
                      sums: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None) -> torch.Tensor:
-    """ln_relu_forward's backward pass, in place on grad [m, B, H] (returned).
+    """ln_relu_forward's backward pass, in place on grad [m, B, H] (returned); every tensor as `usable` takes.
 
     `sums`: contiguous [m, 1, H] tensors to write the gradients of the LN scale, the LN shift and
     the matmul bias into, or None to skip them.
     """
     m, b, w = grad.shape
-    if out.shape != grad.shape or n.shape != grad.shape or rstd.numel() != m * b or scale.numel() != m * w:
+    _check_rows("ln_relu_backward", grad, None, mask, scale)
+    if out.shape != grad.shape or n.shape != grad.shape or rstd.numel() != m * b:
         raise ValueError(f"ln_relu_backward: grad {tuple(grad.shape)}, out {tuple(out.shape)}, "
-                         f"n {tuple(n.shape)}, rstd {tuple(rstd.shape)}, scale {tuple(scale.shape)}")
+                         f"n {tuple(n.shape)}, rstd {tuple(rstd.shape)}")
     threads = torch.get_num_threads()
     if sums is not None:
         if any(s.numel() != m * w or not s.is_contiguous() for s in sums):

@@ -55,7 +55,7 @@ SHAPES = {"16-16 x2": ((16, 16), 2), "16-8-12 x1": ((16, 8, 12), 1)}
 
 @pytest.fixture(params=["c", "torch"])
 def row_ops(request: pytest.FixtureRequest) -> Iterator[str]:
-    """The LayerNorm layers' row operations: the C kernel, or torch's (native.disabled())."""
+    """The hidden layers' row operations: the C kernel, or torch's (native.disabled())."""
     if request.param == "torch":
         with native.disabled():
             yield "torch"

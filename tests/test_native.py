@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -20,6 +20,14 @@ from avtd_dist.types import Batch
 
 pytestmark = pytest.mark.skipif(os.environ.get("AVTD_NATIVE") == "0", reason="AVTD_NATIVE=0 turns the kernel off")
 OBS, ACT = 11, 3
+
+
+@pytest.fixture(autouse=True)
+def _restore_threads() -> Iterator[None]:
+    """The tests below set torch's thread count; later tests get the count they had."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
 
 
 def test_the_kernel_builds_on_this_machine() -> None:
@@ -149,6 +157,8 @@ def test_shapes_that_do_not_fit_are_named() -> None:
     n, rstd = native.ln_relu_forward(h, None, None, torch.ones(2, 1, 8), torch.zeros(2, 1, 8), 1e-5)
     with pytest.raises(ValueError, match=r"out \(2, 4, 7\)"):
         native.ln_relu_backward(torch.randn(2, 4, 8), torch.randn(2, 4, 7), n, rstd, torch.ones(2, 1, 8), None, None)
+    with pytest.raises(ValueError, match=r"mask \(2, 4, 7\)"):
+        native.ln_relu_backward(torch.randn(2, 4, 8), h, n, rstd, torch.ones(2, 1, 8), torch.ones(2, 4, 7), None)
     with pytest.raises(ValueError, match="sums"):
         native.ln_relu_backward(torch.randn(2, 4, 8), h, n, rstd, torch.ones(2, 1, 8), None,
                                 (torch.empty(2, 1, 8), torch.empty(2, 1, 8), torch.empty(1, 1, 8)))
