@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -18,6 +19,7 @@ from avtd_dist.rpc.gen import avtd_pb2_grpc as pb_grpc
 
 SPLITS = {"train": pb.SPLIT_TRAIN, "heldout": pb.SPLIT_HELDOUT}
 MAX_WAIT_S = 60.0  # The longest a call waits on lagging learners, whatever the client's deadline.
+log = logging.getLogger(__name__)
 
 
 class Undecodable:
@@ -45,8 +47,22 @@ def _timeout(context: grpc.ServicerContext) -> float:
     return MAX_WAIT_S if remaining is None else max(0.0, min(MAX_WAIT_S, remaining))
 
 
+def _internal(context: grpc.ServicerContext, e: Exception, method: str) -> None:
+    """An exception no refusal maps: INTERNAL with its type and message (the traceback goes to the log).
+
+    Re-raises when the call was already aborted (context.abort raises to end the handler).
+    """
+    if context.code() is not None:
+        raise e
+    log.exception("%s failed", method)
+    context.abort(grpc.StatusCode.INTERNAL, f"{method}: {type(e).__name__}: {e}")
+
+
 def _errors(fn: Callable) -> Callable:
-    """Every refusal leaves state untouched and ends only this call: the server keeps serving."""
+    """Every refusal leaves state untouched and ends only this call: the server keeps serving.
+
+    A failure that is no refusal (a bug, a policy call that raised) ends the call with INTERNAL.
+    """
 
     @functools.wraps(fn)
     def wrapper(self: AvtdServicer, request: object, context: grpc.ServicerContext) -> Any:
@@ -62,6 +78,8 @@ def _errors(fn: Callable) -> Callable:
             context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
         except TimeoutError:
             context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "the policy did not answer before the deadline")
+        except Exception as e:  # noqa: BLE001 - mapped to INTERNAL, not gRPC's bare UNKNOWN.
+            _internal(context, e, fn.__name__)
         return None  # context.abort raised: not reached.
 
     return wrapper
@@ -153,6 +171,8 @@ class AvtdServicer(pb_grpc.AvtdServicer):
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
         except Unavailable as e:
             context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
+        except Exception as e:  # noqa: BLE001 - mapped to INTERNAL, not gRPC's bare UNKNOWN.
+            _internal(context, e, "SendTransitions")
 
     @_errors
     def Status(self, request: pb.StatusRequest, context: grpc.ServicerContext) -> pb.StatusResponse:

@@ -126,8 +126,9 @@ def test_an_act_whose_forward_pass_failed_is_computed_again_on_retry(serve, tmp_
         c.send(steps(ep, 0, 5))
         until(lambda: c.status().learner.pending_steps == 0)  # Past the warm-up: Act needs a forward pass.
         err = refused(lambda: c.act(ep, 5, OBS))
-        # gRPC's status for an exception the handler did not map; the details carry its message.
-        assert err.code() == grpc.StatusCode.UNKNOWN and "injected" in (err.details() or ""), err
+        # A failure that is no refusal: INTERNAL, the details naming the method, the type and the message.
+        assert err.code() == grpc.StatusCode.INTERNAL, err
+        assert err.details() == "Act: RuntimeError: injected: the policy's forward pass failed", err
         action, r = c.act(ep, 5, OBS)
         assert not r.random and action.shape == (1,) and np.all(np.abs(action) <= 1)
         assert r.agent_index == failures[0]  # The same agent as the failed pass.
@@ -136,6 +137,30 @@ def test_an_act_whose_forward_pass_failed_is_computed_again_on_retry(serve, tmp_
         # The server keeps serving the episode: the next step and its transition go through.
         c.send(steps(ep, 5, 1))
         c.act(ep, 6, OBS)
+
+
+def test_a_transition_batch_whose_insert_raised_gets_internal_and_is_sent_again(serve, tmp_path):
+    """An exception that is no refusal (an injected fault in the bridge's insert) ends the stream with
+    INTERNAL naming the method and the error; nothing of the batch went in, and sending it again works."""
+    served = serve(small_config(str(tmp_path / "run"), warmup=5, steps=200, eval_every=1000))
+    bridge = served.bridge
+    real, failures = bridge.add, []
+
+    def fails_once(batch, timeout=None):  # noqa: ANN001, ANN202
+        if not failures:
+            failures.append(len(batch))
+            raise KeyError("injected")
+        return real(batch, timeout)
+
+    bridge.add = fails_once
+    with served.client() as c:
+        ep = c.begin_episode().episode_id
+        err = refused(lambda: c.send(steps(ep, 0, 3)))
+        assert err.code() == grpc.StatusCode.INTERNAL, err
+        assert err.details() == "SendTransitions: KeyError: 'injected'", err
+        assert failures == [3] and bridge.runner.train.inserted + bridge.runner.heldout.inserted == 0
+        c.send(steps(ep, 0, 3))
+        until(lambda: c.status().env_steps == 3)
 
 
 def test_a_batch_that_outlives_its_deadline_goes_in_whole(serve, tmp_path):
