@@ -168,6 +168,43 @@ void ln_relu_backward(float *grad, const float *out, const float *n, const float
         }
     }
 }
+
+/* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
+   vectors this build targets (VW floats) for `rounds` rounds, 2 FLOPs per lane. Returns a sum of
+   the chains so that none is optimized away; fma_width() is VW. */
+#if defined(__AVX512F__)
+#define VW 16
+#elif defined(__AVX__)
+#define VW 8
+#else
+#define VW 4
+#endif
+typedef float vf __attribute__((vector_size(VW * sizeof(float))));
+
+int fma_width(void) { return VW; }
+
+float fma_peak(long rounds, int threads, float b_in, float c_in) {
+    float total = 0.f;
+    #pragma omp parallel num_threads(threads) reduction(+:total)
+    {
+        vf b = (vf){0} + b_in, c = (vf){0} + c_in;
+        vf a0 = b * 0.f, a1 = a0 + 1.f, a2 = a0 + 2.f, a3 = a0 + 3.f, a4 = a0 + 4.f, a5 = a0 + 5.f,
+           a6 = a0 + 6.f, a7 = a0 + 7.f, a8 = a0 + 8.f, a9 = a0 + 9.f, a10 = a0 + 10.f, a11 = a0 + 11.f;
+        for (long k = 0; k < rounds; k++) {
+            a0 = a0 * b + c; a1 = a1 * b + c; a2 = a2 * b + c; a3 = a3 * b + c;
+            a4 = a4 * b + c; a5 = a5 * b + c; a6 = a6 * b + c; a7 = a7 * b + c;
+            a8 = a8 * b + c; a9 = a9 * b + c; a10 = a10 * b + c; a11 = a11 * b + c;
+#if defined(__x86_64__)
+            /* The chains stay in registers, each one a dependent FMA per round. */
+            __asm__ volatile("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5),
+                             "+x"(a6), "+x"(a7), "+x"(a8), "+x"(a9), "+x"(a10), "+x"(a11));
+#endif
+        }
+        vf s = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)) + ((a8 + a9) + (a10 + a11));
+        for (int j = 0; j < VW; j++) total += s[j];
+    }
+    return total;
+}
 """
 
 FLAGS = ("-O3", "-march=native", "-fopenmp", "-shared", "-fPIC")
@@ -220,6 +257,9 @@ def _build() -> ctypes.CDLL:
     lib.bias_mask_relu.restype = None
     lib.ln_relu_backward.argtypes = [p, p, p, p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_int]
     lib.ln_relu_backward.restype = None
+    lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
+    lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float]
+    lib.fma_peak.restype = ctypes.c_float
     return lib
 
 
@@ -328,3 +368,20 @@ def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rst
     library().ln_relu_backward(grad.data_ptr(), out.data_ptr(), n.data_ptr(), rstd.data_ptr(),  # type: ignore[union-attr]
                                scale.data_ptr(), _ptr(mask), *ptrs, m, b, w, threads)
     return grad
+
+
+FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to cover the FMA latency).
+
+
+def fma_peak(rounds: int, threads: int) -> float:
+    """Runs `rounds` rounds of the FMA loop on `threads` threads; returns the FLOPs it did.
+
+    Time the call to get the machine's fused multiply-add peak at that thread count: the rate no
+    float32 matrix product on it can beat. Raises RuntimeError if the kernel is unavailable.
+    """
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"the C kernel is unavailable ({_load_error})")
+    # b < 1 and c > 0 keep every chain finite (it converges to c / (1 - b)).
+    lib.fma_peak(rounds, threads, 0.999999, 1e-6)
+    return 2.0 * FMA_CHAINS * lib.fma_width() * rounds * threads

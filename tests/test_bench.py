@@ -73,8 +73,13 @@ def test_flops_reports_a_utilization_and_the_matmul_floor_for_both_updates(capsy
     code, out = run(capsys, "flops", *TINY)
     assert code == 0, out
     rows = [line for line in out.splitlines() if line.startswith(("| critic update", "| full update"))]
-    assert len(rows) == 2 and all(len(re.findall(r"\| (\d+)% ", r)) == 2 for r in rows), out
-    assert re.search(r"matmul rate .*: \d+\.\d GFLOP/s", out)
+    assert len(rows) == 2 and all(len(re.findall(r"\| (\d+)% ", r)) == 3 for r in rows), out
+    rate = float(re.search(r"matmul rate .*: (\d+\.\d) GFLOP/s", out).group(1))  # type: ignore[union-attr]
+    peak = re.search(r"FMA peak \(12 chains of (\d+)-wide fp32 FMAs per thread, (\d) threads?, .*\): "
+                     r"(\d+\.\d) GFLOP/s; the matmul rate is (\d+)% of it", out)
+    assert peak, out
+    # The FMA loop is the hardware's limit: torch's matmul cannot run much above it (timing noise aside).
+    assert int(peak.group(1)) in (4, 8, 16) and 0 < rate < 1.5 * float(peak.group(3)), out
 
 
 @pytest.mark.parametrize("agents", [["none"], ["ln+wd0.01", "droq0.01", "fn"]])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -131,12 +132,17 @@ def test_without_a_compiler_the_torch_path_runs_and_says_why(tmp_path: Path) -> 
         "ref = c.reference_forward(obs, act, [torch.Generator().manual_seed(0)])\n"
         "assert torch.allclose(q, ref, atol=1e-6), (q, ref)\n"
         "print('REASON', native.unavailable_reason())\n"
+        "try:\n"
+        "    native.fma_peak(10, 1)\n"
+        "except RuntimeError as e:\n"
+        "    print('FMA', e)\n"
     )
     env = {**os.environ, "CC": "no-such-cc", "AVTD_NATIVE_CACHE": str(tmp_path)}
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "REASON no C compiler ('no-such-cc' is not on PATH)" in done.stdout
     assert "the C row kernel is unavailable" in done.stderr
+    assert "FMA the C kernel is unavailable (no C compiler" in done.stdout
     assert not list(tmp_path.iterdir())
 
 
@@ -148,6 +154,27 @@ def test_a_fresh_cache_builds_the_kernel_once(tmp_path: Path) -> None:
         assert done.returncode == 0 and "REASON None" in done.stdout, done.stderr
     built = list(tmp_path.iterdir())
     assert len(built) == 1 and built[0].suffix == ".so", built
+
+
+def test_the_fma_loop_counts_its_flops_and_runs_at_a_rate_that_bounds_a_matmul() -> None:
+    """fma_peak's FLOPs are 2 per lane of each chain per round per thread; its rate is a peak, so a
+    matrix product on one thread does not beat it (by more than timing noise)."""
+    width = native.library().fma_width()  # type: ignore[union-attr]
+    assert width in (4, 8, 16)
+    assert native.fma_peak(1000, 2) == 2 * native.FMA_CHAINS * width * 1000 * 2
+    t = time.perf_counter()
+    flops = native.fma_peak(2_000_000, 1)
+    peak = flops / (time.perf_counter() - t)
+    a, b, out = torch.randn(256, 256), torch.randn(256, 256), torch.empty(256, 256)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # The fixture restores it.
+    torch.mm(a, b, out=out)
+    t = time.perf_counter()
+    for _ in range(20):
+        torch.mm(a, b, out=out)
+    mm_rate = 20 * 2 * 256**3 / (time.perf_counter() - t)
+    torch.set_num_threads(threads)
+    assert 0 < mm_rate < 1.5 * peak, (mm_rate, peak)
 
 
 def test_shapes_that_do_not_fit_are_named() -> None:

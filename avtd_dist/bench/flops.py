@@ -5,6 +5,9 @@ cannot avoid; elementwise work (ReLU, LayerNorm, Adam) is the overhead the utili
 The bench also records every matrix product one update really runs (shapes, from the dispatcher),
 checks their FLOPs against the analytic count, and times those products alone, interleaved with
 the updates: the matmul floor, and so how much of the update's time is not matmul work.
+Beside the matmul rate it times the machine's fused multiply-add peak (`native.fma_peak`, a C
+loop of independent FMA chains on the same threads), the rate no float32 product can beat: how far
+the matmul rate itself is from the hardware's limit.
 """
 
 from __future__ import annotations
@@ -14,9 +17,11 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from avtd_dist import native
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 
 MM_PER_ITER = 10
+FMA_ROUNDS = 1_000_000  # Rounds of `native.fma_peak` per timed call (a few ms).
 MATMUL_OPS = ("bmm", "baddbmm", "mm", "addmm")
 
 
@@ -106,8 +111,17 @@ def main(argv: list[str]) -> int:
     recorded = {name: record_matmuls(work.step(actor)) for name, actor in (("critic", False), ("full", True))}
     cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
+    threads = torch.get_num_threads()
+    fma_flops = 0.0
+    if native.library() is not None:
+        def fma() -> None:
+            nonlocal fma_flops
+            fma_flops = native.fma_peak(FMA_ROUNDS, threads)
+
+        cases["fma"] = fma
     times = interleaved(cases, args.reps, args.iters)
     rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
+    peak = fma_flops / times["fma"] if "fma" in times else None
     rows = []
     for name, actor in (("critic", False), ("full", True)):
         flops = update_flops(args.obs_dim, args.act_dim, args.hidden, args.batch, actor, agents=k)
@@ -115,13 +129,20 @@ def main(argv: list[str]) -> int:
         floor = times[f"{name} matmuls"]
         rows.append([f"{name} update ({k} agent{'s' if k > 1 else ''})", f"{flops / 1e6:.0f}",
                      f"{matmul_flops(recorded[name]) / 1e6:.0f}", f"{times[name] * 1e3:.2f}", f"{floor * 1e3:.2f}",
-                     f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
+                     f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}",
+                     "-" if peak is None else f"{achieved / peak:.0%}"])
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
           f"{machine()}")
     kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
     print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
+    if peak is None:
+        print(f"FMA peak: not measured (the C kernel is unavailable: {native.unavailable_reason()})")
+    else:
+        print(f"FMA peak ({native.FMA_CHAINS} chains of {native.library().fma_width()}-wide fp32 FMAs per "  # type: ignore[union-attr]
+              f"thread, {threads} thread{'s' if threads > 1 else ''}, median, interleaved): {peak / 1e9:.1f} "
+              f"GFLOP/s; the matmul rate is {rate / peak:.0%} of it")
     print(table(["case", "MFLOP", "MFLOP run", "ms", "matmuls alone ms", "matmul share", "GFLOP/s",
-                 "utilization"], rows))
+                 "utilization", "of FMA peak"], rows))
     print("MFLOP run: the products the update dispatched (recorded); matmuls alone: those products replayed "
           "on their own, the floor the update's other work adds to")
     return 0
