@@ -95,6 +95,13 @@ def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) 
     return y.transpose(1, 2)
 
 
+def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """a @ b batched over members (into `out`): the C product kernel where `native.gemm_usable`, else bmm."""
+    if native.gemm_usable(a, b, out):
+        return native.bmm(a, b, out)
+    return torch.bmm(a, b, out=out)
+
+
 def _product(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """x @ w (+ bias), batched over members: `_narrow` where w has at most NARROW columns."""
     if w.shape[-1] <= NARROW:
@@ -152,7 +159,7 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
         affine = [*scale_parts, *shift_parts] if plan.has_ln else []  # type: ignore[misc]
         if native.usable(biases[i], *masks[i], *affine):
             # The bias add joins the C kernel's pass (baddbmm would first copy it into every row).
-            h = torch.bmm(h_in, weights[i])
+            h = _mm(h_in, weights[i])
             layer_n, layer_r = _c_rows(plan, h, plan.cut(biases[i]), masks[i], scale_parts, shift_parts)
         else:
             h = torch.baddbmm(biases[i], h_in, weights[i])
@@ -247,7 +254,7 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     if w_out.shape[-1] == 1:
         grad = grad_out * w_out.transpose(1, 2)
     else:
-        grad = torch.bmm(grad_out, w_out.transpose(1, 2))
+        grad = _mm(grad_out, w_out.transpose(1, 2))
     for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), tape.norms):
         if norm is not None:
             # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
@@ -303,11 +310,11 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
             if params and any(in_c):
                 torch.sum(dpart, 1, keepdim=True, out=grads_b[i][sl])
         if params:
-            grads_w[i] = torch.bmm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
+            grads_w[i] = _mm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
             if not any(in_c):
                 grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
         if i > 0:
-            grad = torch.bmm(dz, weights[i].transpose(1, 2))
+            grad = _mm(dz, weights[i].transpose(1, 2))
         elif x_cols is not None:
             grad_x = _product(dz, weights[0][:, x_cols].transpose(1, 2))
     if not params:
@@ -325,7 +332,7 @@ def _grad_w_out(feature: torch.Tensor, grad_out: torch.Tensor, dest: torch.Tenso
     """featureᵀ @ grad_out [M, H, N], into `dest` if given; for a narrow N as (grad_outᵀ feature)ᵀ."""
     m, h, n = feature.shape[0], feature.shape[-1], grad_out.shape[-1]
     if n > NARROW:
-        return torch.bmm(feature.transpose(1, 2), grad_out, out=dest)
+        return _mm(feature.transpose(1, 2), grad_out, out=dest)
     if n == 1:  # [M, H, 1] and [M, 1, H] share one contiguous layout: write the product in place.
         into = torch.empty((m, h, 1), dtype=feature.dtype, device=feature.device) if dest is None else dest
         torch.bmm(grad_out.transpose(1, 2), feature, out=into.view(m, 1, h))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import hashlib
 import logging
 import os
@@ -169,6 +170,94 @@ void ln_relu_backward(float *grad, const float *out, const float *n, const float
     }
 }
 
+/* Batched matrix products, C[m] = A[m] @ B[m] for m < nb, for x86 with AVX2 and FMA. A [M, K] has
+   element (i, k) at A + i*ars + k*acs, B [K, N] element (k, j) at B + k*brs + j*bcs, C [M, N] is
+   row-major with row stride ldc; as, bs, cs are the batch strides. N is a multiple of 16. Each
+   6x16 tile of C is summed over K in order by one thread (K in blocks of 256, each block's sum
+   added to the tile), so a member's result depends neither on the batch size nor on the thread
+   count. B's 16-column panel is packed into a contiguous buffer per K block; A is read in place. */
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define GEMM_MR 6
+#define GEMM_NR 16
+#define GEMM_KC 256
+
+int gemm_available(void) { return 1; }
+
+static void gemm_pack(const float *B, long brs, long bcs, long k0, long kc, long j0, float *bp) {
+    if (bcs == 1) {
+        for (long k = 0; k < kc; k++) memcpy(bp + k * GEMM_NR, B + (k0 + k) * brs + j0, GEMM_NR * sizeof(float));
+    } else {
+        for (long k = 0; k < kc; k++) {
+            const float *src = B + (k0 + k) * brs + j0 * bcs;
+            for (int j = 0; j < GEMM_NR; j++) bp[k * GEMM_NR + j] = src[j * bcs];
+        }
+    }
+}
+
+/* One tile of `rows` <= 6 rows (rows past it repeat the last one and are not stored). */
+static inline void gemm_tile(const float *const *ap, long acs, const float *bp, long kc, float *c, long ldc,
+                             int rows, int add) {
+    const float *a0p = ap[0], *a1p = ap[1], *a2p = ap[2], *a3p = ap[3], *a4p = ap[4], *a5p = ap[5];
+    __m256 c00 = _mm256_setzero_ps(), c01 = c00, c10 = c00, c11 = c00, c20 = c00, c21 = c00,
+           c30 = c00, c31 = c00, c40 = c00, c41 = c00, c50 = c00, c51 = c00;
+    for (long k = 0; k < kc; k++) {
+        __m256 b0 = _mm256_load_ps(bp + k * GEMM_NR), b1 = _mm256_load_ps(bp + k * GEMM_NR + 8), a;
+        long o = k * acs;
+        a = _mm256_broadcast_ss(a0p + o); c00 = _mm256_fmadd_ps(a, b0, c00); c01 = _mm256_fmadd_ps(a, b1, c01);
+        a = _mm256_broadcast_ss(a1p + o); c10 = _mm256_fmadd_ps(a, b0, c10); c11 = _mm256_fmadd_ps(a, b1, c11);
+        a = _mm256_broadcast_ss(a2p + o); c20 = _mm256_fmadd_ps(a, b0, c20); c21 = _mm256_fmadd_ps(a, b1, c21);
+        a = _mm256_broadcast_ss(a3p + o); c30 = _mm256_fmadd_ps(a, b0, c30); c31 = _mm256_fmadd_ps(a, b1, c31);
+        a = _mm256_broadcast_ss(a4p + o); c40 = _mm256_fmadd_ps(a, b0, c40); c41 = _mm256_fmadd_ps(a, b1, c41);
+        a = _mm256_broadcast_ss(a5p + o); c50 = _mm256_fmadd_ps(a, b0, c50); c51 = _mm256_fmadd_ps(a, b1, c51);
+    }
+    __m256 acc[12] = {c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51};
+    for (int r = 0; r < rows; r++) {
+        float *cr = c + r * ldc;
+        if (add) {
+            _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
+            _mm256_storeu_ps(cr + 8, _mm256_add_ps(_mm256_loadu_ps(cr + 8), acc[2 * r + 1]));
+        } else {
+            _mm256_storeu_ps(cr, acc[2 * r]);
+            _mm256_storeu_ps(cr + 8, acc[2 * r + 1]);
+        }
+    }
+}
+
+void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
+                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads) {
+    long panels = N / GEMM_NR, tasks = nb * panels;
+    #pragma omp parallel num_threads(threads)
+    {
+        float bp[GEMM_KC * GEMM_NR] __attribute__((aligned(64)));
+        const float *ap[GEMM_MR];
+        #pragma omp for schedule(static)
+        for (long t = 0; t < tasks; t++) {
+            long m = t / panels, j0 = (t % panels) * GEMM_NR;
+            const float *Am = A + m * as, *Bm = B + m * bs;
+            float *Cm = C + m * cs;
+            for (long k0 = 0; k0 < K; k0 += GEMM_KC) {
+                long kc = K - k0 < GEMM_KC ? K - k0 : GEMM_KC;
+                gemm_pack(Bm, brs, bcs, k0, kc, j0, bp);
+                for (long i0 = 0; i0 < M; i0 += GEMM_MR) {
+                    int rows = M - i0 < GEMM_MR ? (int)(M - i0) : GEMM_MR;
+                    for (int r = 0; r < GEMM_MR; r++) ap[r] = Am + (i0 + (r < rows ? r : rows - 1)) * ars + k0 * acs;
+                    gemm_tile(ap, acs, bp, kc, Cm + i0 * ldc + j0, ldc, rows, k0 > 0);
+                }
+            }
+        }
+    }
+}
+#else
+int gemm_available(void) { return 0; }
+
+void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
+                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads) {
+    (void)A; (void)B; (void)C; (void)nb; (void)M; (void)K; (void)N; (void)as; (void)ars; (void)acs;
+    (void)bs; (void)brs; (void)bcs; (void)cs; (void)ldc; (void)threads;
+}
+#endif
+
 /* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
    vectors this build targets (VW floats) for `rounds` rounds, 2 FLOPs per lane. Returns a sum of
    the chains so that none is optimized away; fma_width() is VW. */
@@ -258,6 +347,9 @@ def _build() -> ctypes.CDLL:
     lib.ln_relu_backward.argtypes = [p, p, p, p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_int]
     lib.ln_relu_backward.restype = None
     lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
+    lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
+    lib.gemm_batched.argtypes = [p, p, p, *[i64] * 12, ctypes.c_int]
+    lib.gemm_batched.restype = None
     lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float]
     lib.fma_peak.restype = ctypes.c_float
     return lib
@@ -304,6 +396,116 @@ def usable(*tensors: torch.Tensor | None) -> bool:
         return False
     return all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous())
                for t in tensors)
+
+
+# ----------------------------------------------------------------- the matrix products
+GEMM_NR = 16  # The product kernel's tile width: B's column count must be a multiple of it.
+_gemm_override: bool | None = None
+_recorders: list[list[tuple[tuple[int, ...], tuple[int, ...]]]] = []
+
+
+def _vendor() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
+@functools.cache
+def gemm_choice() -> tuple[bool, str]:
+    """Whether the wide products run in the C kernel by default, and why (`AVTD_GEMM`).
+
+    AVTD_GEMM=native or torch picks one; auto (the default) takes the C kernel on AMD CPUs, where
+    MKL, the BLAS of torch's x86 builds, runs its generic code path ("Intel(R) Architecture
+    processors" in MKL_VERBOSE) rather than its AVX2 one, and torch's products everywhere else.
+    Raises ValueError for any other value.
+    """
+    mode = os.environ.get("AVTD_GEMM", "auto")
+    if mode not in ("auto", "native", "torch"):
+        raise ValueError(f"AVTD_GEMM must be auto, native or torch; got {mode!r}")
+    if mode == "torch":
+        return False, "AVTD_GEMM=torch"
+    lib = library()
+    if lib is None:
+        return False, f"the C kernel is unavailable ({_load_error})"
+    if not lib.gemm_available():
+        return False, "the C kernel was built without AVX2 and FMA"
+    if mode == "native":
+        return True, "AVTD_GEMM=native"
+    vendor = _vendor()
+    if vendor == "AuthenticAMD":
+        return True, "an AMD CPU (MKL's generic path)"
+    return False, f"a {vendor or 'non-AMD'} CPU (torch's BLAS)"
+
+
+@contextlib.contextmanager
+def gemm_override(on: bool) -> Iterator[None]:
+    """Within: the wide products run in the C kernel (on=True, where it was built) or torch's."""
+    global _gemm_override
+    old, _gemm_override = _gemm_override, on
+    try:
+        yield
+    finally:
+        _gemm_override = old
+
+
+def gemm_on() -> bool:
+    """Whether `mlp_kernel` sends its wide products to `bmm` now."""
+    if _disabled_depth or torch.compiler.is_compiling():
+        return False
+    if _gemm_override is not None:
+        lib = library()
+        return _gemm_override and lib is not None and bool(lib.gemm_available())
+    return gemm_choice()[0]
+
+
+def gemm_usable(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> bool:
+    """Whether `bmm` runs a @ b (into out) now: float32 CPU operands of any strides, a contiguous out,
+    B's columns a multiple of GEMM_NR, and the C products on (`gemm_on`)."""
+    return (b.shape[-1] % GEMM_NR == 0 and gemm_on()
+            and all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32) for t in (a, b, out))
+            and (out is None or out.is_contiguous()))
+
+
+@contextlib.contextmanager
+def recording() -> Iterator[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
+    """Within: the shapes (a, b) of every `bmm` call are appended to the list this yields."""
+    calls: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+    _recorders.append(calls)
+    try:
+        yield calls
+    finally:
+        _recorders.remove(calls)
+
+
+def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """a [n, M, K] @ b [n, K, N] in the C kernel, into `out` (contiguous [n, M, N]) or a new tensor.
+
+    The operands may have any strides (transposed views are read in place); N must be a multiple
+    of GEMM_NR; `out` must not overlap them. Layout and dtype are `gemm_usable`'s check.
+    """
+    if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[1] or \
+            b.shape[2] % GEMM_NR:
+        raise ValueError(f"bmm: a {tuple(a.shape)} @ b {tuple(b.shape)}: need [n, M, K] @ [n, K, N] with N a "
+                         f"multiple of {GEMM_NR}")
+    nb, m, k = a.shape
+    n = b.shape[2]
+    if out is None:
+        out = a.new_empty((nb, m, n))
+    elif tuple(out.shape) != (nb, m, n) or not out.is_contiguous():
+        raise ValueError(f"bmm: out {tuple(out.shape)} (contiguous: {out.is_contiguous()}) for a contiguous "
+                         f"{(nb, m, n)} product")
+    if k == 0:
+        out.zero_()
+    elif nb and m:
+        library().gemm_batched(a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n,  # type: ignore[union-attr]
+                               *a.stride(), *b.stride(), m * n, n, torch.get_num_threads())
+    for calls in _recorders:
+        calls.append((tuple(a.shape), tuple(b.shape)))
+    return out
 
 
 def _ptr(t: torch.Tensor | None) -> int | None:

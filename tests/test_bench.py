@@ -31,6 +31,16 @@ def test_update_prints_critic_and_full_ratios_vs_sb3(capsys: pytest.CaptureFixtu
     assert code == 0, out
     rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
     assert len(rows) == 2 and all(RATIO.search(r) for r in rows), out
+    assert _products_line("the full update's wide products", "the update ran torch's bmm").search(out), out
+
+
+def _products_line(what: str, otherwise: str) -> re.Pattern[str]:
+    """The product kernel's ablation line where it is in use, else the line saying why it is not."""
+    from avtd_dist import native
+
+    if native.gemm_on():
+        return re.compile(rf"C product kernel vs torch bmm \({re.escape(what)}\): \d+\.\d+x \(\d+\.\d+ ms")
+    return re.compile(rf"C product kernel not in use \({re.escape(native.gemm_choice()[1])}\): {re.escape(otherwise)}")
 
 
 def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[str]) -> None:
@@ -40,6 +50,7 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
     assert re.search(r"narrow products transposed vs plain bmm \(the fused group\): \d+\.\d+x", out), out
     assert re.search(r"C row kernel vs torch row operations \(the fused group's hidden layers\): \d+\.\d+x", out), out
+    assert _products_line("the fused group's wide products", "the fused group ran torch's bmm").search(out), out
 
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(

@@ -53,17 +53,23 @@ def gens(c: EnsembleCritic, seed: int) -> list[torch.Generator]:
 SHAPES = {"16-16 x2": ((16, 16), 2), "16-8-12 x1": ((16, 8, 12), 1)}
 
 
-@pytest.fixture(params=["c", "torch"])
+@pytest.fixture(params=["c", "c rows, torch products", "torch"])
 def row_ops(request: pytest.FixtureRequest) -> Iterator[str]:
-    """The hidden layers' row operations: the C kernel, or torch's (native.disabled())."""
+    """The hidden layers' row operations and wide products: both in the C kernels, C rows with torch's
+    bmm, or all torch's (native.disabled())."""
     if request.param == "torch":
         with native.disabled():
             yield "torch"
-    else:
-        if os.environ.get("AVTD_NATIVE") == "0":
-            pytest.skip("AVTD_NATIVE=0 turns the C row kernel off")
-        assert native.unavailable_reason() is None, f"the C row kernel did not build: {native.unavailable_reason()}"
-        yield "c"
+        return
+    if os.environ.get("AVTD_NATIVE") == "0":
+        pytest.skip("AVTD_NATIVE=0 turns the C kernels off")
+    assert native.unavailable_reason() is None, f"the C row kernel did not build: {native.unavailable_reason()}"
+    products = request.param == "c"
+    if products and not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    with native.gemm_override(products):
+        assert native.gemm_on() == products
+        yield request.param
 
 
 @pytest.mark.parametrize("shape", list(SHAPES))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -58,8 +59,17 @@ def _critic_pass(c: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor, seed: 
     return [q.detach(), *grads]
 
 
+def _products(on: bool) -> contextlib.AbstractContextManager[None]:
+    """The C product kernel forced on or off (skips where it was not built)."""
+    if on and not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    return native.gemm_override(on)
+
+
+@pytest.mark.parametrize("products", [True, False], ids=["c products", "torch products"])
 @pytest.mark.parametrize("threads", [1, 2])
-def test_paper_critics_at_full_width_match_torch_operations(threads: int, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_paper_critics_at_full_width_match_torch_operations(threads: int, products: bool,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     """The paper's five agents (LN alone, LN with dropout, none), 256 wide, a 256 batch: Q, d/da and
     every parameter's gradient agree with the torch path to 1e-5, and the kernel ran for every LN layer."""
     torch.set_num_threads(threads)
@@ -73,7 +83,8 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, monkey
     obs = torch.randn(c.members, 256, OBS, generator=g)
     act = torch.rand(c.members, 256, ACT, generator=g) * 2 - 1
     calls = _counting(monkeypatch)
-    fast = _critic_pass(c, obs, act, 5)
+    with _products(products):
+        fast = _critic_pass(c, obs, act, 5)
     # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way.
     assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
     with native.disabled():
@@ -86,8 +97,9 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, monkey
         assert (a - b).abs().max().item() <= 1e-5 * max(1.0, scale), f"{name}: {(a - b).abs().max()} (scale {scale})"
 
 
-def test_a_fused_paper_group_trains_to_the_same_parameters_either_way() -> None:
-    """Ten updates (full and critic-only) of the five paper agents, kernel on and off: same parameters."""
+@pytest.mark.parametrize("products", [True, False], ids=["c products", "torch products"])
+def test_a_fused_paper_group_trains_to_the_same_parameters_either_way(products: bool) -> None:
+    """Ten updates (full and critic-only) of the five paper agents, kernels on and off: same parameters."""
     torch.set_num_threads(2)
     config = SACConfig(hidden_dims=(64, 64), batch_size=32)
     g = torch.Generator().manual_seed(3)
@@ -106,7 +118,8 @@ def test_a_fused_paper_group_trains_to_the_same_parameters_either_way() -> None:
                     out[f"{prefix}.{name}"] = t.detach().clone()
         return out
 
-    fast = trained()
+    with _products(products):
+        fast = trained()
     with native.disabled():
         slow = trained()
     assert fast.keys() == slow.keys()
@@ -197,3 +210,105 @@ def test_float64_and_strided_tensors_are_not_the_kernels() -> None:
     assert not native.usable(torch.zeros(3, 2).t())
     with native.disabled():
         assert not native.usable(torch.zeros(2, 3))
+
+
+# ----------------------------------------------------------------- the product kernel
+def _operand(shape: tuple[int, int, int], transposed: bool, g: torch.Generator) -> torch.Tensor:
+    """A [n, r, c] tensor, or a transposed view of a [n, c, r] one (strides as the backward pass has them)."""
+    n, r, c = shape
+    if transposed:
+        return torch.randn(n, c, r, generator=g).transpose(1, 2)
+    return torch.randn(n, r, c, generator=g)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dims", [(1, 1, 1, 16), (3, 7, 5, 16), (2, 256, 256, 256), (2, 14, 256, 256),
+                                  (10, 256, 14, 256), (2, 13, 600, 32), (1, 6, 256, 48)])
+@pytest.mark.parametrize("layout", ["nn", "nt", "tn", "tt"])
+def test_the_product_kernel_matches_a_float64_product(dims: tuple[int, int, int, int], layout: str,
+                                                      threads: int) -> None:
+    """a @ b for plain and transposed operands (the forward's x·W, the backward's dz·Wᵀ and xᵀ·dz), row
+    counts that are no multiple of the 6-row tile, K past one 256 block, batch 1 to 10."""
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    torch.set_num_threads(threads)
+    nb, m, k, n = dims
+    g = torch.Generator().manual_seed(sum(dims))
+    a = _operand((nb, m, k), layout[0] == "t", g)
+    b = _operand((nb, k, n), layout[1] == "t", g)
+    ref = torch.bmm(a.double(), b.double())
+    out = native.bmm(a, b)
+    assert out.shape == (nb, m, n) and out.is_contiguous()
+    assert (out.double() - ref).abs().max().item() <= 2e-6 * k**0.5 * max(1.0, ref.abs().max().item())
+    into = torch.full((nb, m, n), float("nan"))
+    assert native.bmm(a, b, into) is into and torch.equal(into, out)
+
+
+def test_a_members_product_depends_neither_on_the_batch_nor_on_the_threads() -> None:
+    """Each tile is summed in one order by one thread: member 3 of a batch of 5, alone, and on 1 or 2
+    threads give the same bits (so grouping agents never changes an agent's numbers)."""
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    g = torch.Generator().manual_seed(11)
+    a = torch.randn(5, 256, 300, generator=g)
+    b = torch.randn(5, 64, 300, generator=g).transpose(1, 2)  # [5, 300, 64] as a transposed view.
+    outs = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        outs += [native.bmm(a, b)[3], native.bmm(a[3:4], b[3:4])[0]]
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+
+
+def test_the_product_kernel_names_what_does_not_fit() -> None:
+    a, b = torch.randn(2, 4, 8), torch.randn(2, 8, 16)
+    with pytest.raises(ValueError, match=r"a \(2, 4, 8\) @ b \(2, 8, 12\)"):
+        native.bmm(a, torch.randn(2, 8, 12))
+    with pytest.raises(ValueError, match=r"a \(2, 4, 8\) @ b \(3, 8, 16\)"):
+        native.bmm(a, torch.randn(3, 8, 16))
+    with pytest.raises(ValueError, match=r"a \(2, 4, 8\) @ b \(2, 7, 16\)"):
+        native.bmm(a, torch.randn(2, 7, 16))
+    with pytest.raises(ValueError, match=r"out \(2, 4, 32\)"):
+        native.bmm(a, b, torch.empty(2, 4, 32))
+    with pytest.raises(ValueError, match=r"out \(2, 4, 16\) \(contiguous: False\)"):
+        native.bmm(a, b, torch.empty(2, 16, 4).transpose(1, 2))
+    assert torch.equal(native.bmm(torch.randn(2, 4, 0), torch.randn(2, 0, 16)), torch.zeros(2, 4, 16))
+
+
+def test_what_the_product_kernel_takes_and_who_turns_it_on() -> None:
+    a, b = torch.randn(2, 4, 8), torch.randn(2, 8, 16)
+    with native.gemm_override(True):
+        on = bool(native.library().gemm_available())  # type: ignore[union-attr]
+        assert native.gemm_usable(a, b) == on and native.gemm_usable(a, b.transpose(1, 2).contiguous().mT) == on
+        assert not native.gemm_usable(a, torch.randn(2, 8, 12))  # N not a multiple of 16: torch's bmm.
+        assert not native.gemm_usable(a.double(), b.double())
+        assert not native.gemm_usable(a, b, torch.empty(2, 16, 4).transpose(1, 2))
+        with native.disabled():
+            assert not native.gemm_on()
+    with native.gemm_override(False):
+        assert not native.gemm_on() and not native.gemm_usable(a, b)
+
+
+@pytest.mark.parametrize(("value", "expect"), [("torch", "False AVTD_GEMM=torch"), ("native", "True AVTD_GEMM=native"),
+                                               ("fast", "ValueError AVTD_GEMM must be auto, native or torch; "
+                                                        "got 'fast'")])
+def test_avtd_gemm_picks_the_products(value: str, expect: str) -> None:
+    script = ("from avtd_dist import native\n"
+              "try:\n"
+              "    on, why = native.gemm_choice()\n"
+              "    print('CHOICE', on and bool(native.library().gemm_available()), why)\n"
+              "except ValueError as e:\n"
+              "    print('CHOICE ValueError', e)\n")
+    done = subprocess.run([sys.executable, "-c", script], env={**os.environ, "AVTD_GEMM": value},
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    if value == "native" and "CHOICE False" in done.stdout:
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    assert f"CHOICE {expect}" in done.stdout, done.stdout
+
+
+def test_auto_takes_the_product_kernel_on_amd_cpus_only() -> None:
+    on, why = native.gemm_choice() if os.environ.get("AVTD_GEMM", "auto") == "auto" else (None, "")
+    if on is None:
+        pytest.skip("AVTD_GEMM is set")
+    amd = native._vendor() == "AuthenticAMD" and bool(native.library().gemm_available())  # type: ignore[union-attr]
+    assert on == amd, why

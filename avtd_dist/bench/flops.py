@@ -39,9 +39,10 @@ def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...],
                 calls.append((name, tuple(a.shape), tuple(b.shape)))
             return func(*args, **(kwargs or {}))
 
-    with Recorder():
+    with Recorder(), native.recording() as c_calls:
         fn()
-    return calls
+    # The C kernel's products (native.bmm) do not reach the dispatcher: they are recorded apart.
+    return calls + [("native", a, b) for a, b in c_calls]
 
 
 def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> float:
@@ -53,15 +54,21 @@ def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) 
 
 
 def matmul_replay(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> Callable[[], None]:
-    """The same products on contiguous random operands of the same shapes, outputs preallocated."""
+    """The same products on contiguous random operands of the same shapes, outputs preallocated,
+    each by the implementation that ran it (torch's, or the C kernel's)."""
     operands = []
     for _, a, b in calls:
         x, y = torch.randn(a), torch.randn(b)
         operands.append((x, y, torch.empty(*a[:-1], b[-1])))
 
+    kinds = [name for name, _, _ in calls]
+
     def run() -> None:
-        for x, y, out in operands:
-            (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
+        for kind, (x, y, out) in zip(kinds, operands):
+            if kind == "native":
+                native.bmm(x, y, out)
+            else:
+                (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
 
     return run
 
@@ -108,8 +115,17 @@ def main(argv: list[str]) -> int:
         for _ in range(MM_PER_ITER):
             torch.mm(a, b, out=out)
 
+    a3, b3, out3 = a.unsqueeze(0), b.unsqueeze(0), out.unsqueeze(0)
+
+    def c_mm() -> None:
+        for _ in range(MM_PER_ITER):
+            native.bmm(a3, b3, out3)
+
     recorded = {name: record_matmuls(work.step(actor)) for name, actor in (("critic", False), ("full", True))}
     cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
+    c_products = native.gemm_usable(a3, b3, out3)
+    if c_products:
+        cases["c mm"] = c_mm
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
     threads = torch.get_num_threads()
     fma_flops = 0.0
@@ -120,7 +136,9 @@ def main(argv: list[str]) -> int:
 
         cases["fma"] = fma
     times = interleaved(cases, args.reps, args.iters)
-    rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
+    torch_rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
+    c_rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["c mm"] if c_products else 0.0
+    rate = max(torch_rate, c_rate)  # The machine's matmul rate: the faster implementation's.
     peak = fma_flops / times["fma"] if "fma" in times else None
     rows = []
     for name, actor in (("critic", False), ("full", True)):
@@ -134,7 +152,14 @@ def main(argv: list[str]) -> int:
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
           f"{machine()}")
     kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
-    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, median, interleaved): {rate / 1e9:.1f} GFLOP/s")
+    shape = f"{args.batch}x{n} @ {n}x{n} {kind}, median, interleaved"
+    if c_products:
+        print(f"machine matmul rate ({shape}): {rate / 1e9:.1f} GFLOP/s, the faster of torch.mm "
+              f"({torch_rate / 1e9:.1f}) and the C product kernel ({c_rate / 1e9:.1f}, in use for "
+              f"{native.gemm_choice()[1]})")
+    else:
+        print(f"machine matmul rate ({shape}): {rate / 1e9:.1f} GFLOP/s (torch.mm; the C product kernel is "
+              f"not in use: {native.gemm_choice()[1]})")
     if peak is None:
         print(f"FMA peak: not measured (the C kernel is unavailable: {native.unavailable_reason()})")
     else:

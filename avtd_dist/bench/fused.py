@@ -49,10 +49,16 @@ def main(argv: list[str]) -> int:
         finally:
             mlp_kernel.NARROW = narrow
 
+    def fused_torch_products() -> None:  # The same group with its wide products in torch's bmm.
+        with native.gemm_override(False):
+            fused_step()
+
     cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic,
              "fused, plain heads": fused_plain_heads}
     if native.unavailable_reason() is None:
         cases["fused, torch rows"] = fused_torch_rows
+    if native.gemm_on():
+        cases["fused, torch products"] = fused_torch_products
     t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]
     rows = [
@@ -72,6 +78,12 @@ def main(argv: list[str]) -> int:
               f"{t['fused, torch rows'] / t['fused']:.2f}x ({t['fused, torch rows'] * 1e3:.2f} ms with torch's)")
     else:
         print(f"C row kernel not in use ({native.unavailable_reason()}): the fused group ran torch row operations")
+    if "fused, torch products" in t:
+        print(f"C product kernel vs torch bmm (the fused group's wide products): "
+              f"{t['fused, torch products'] / t['fused']:.2f}x "
+              f"({t['fused, torch products'] * 1e3:.2f} ms with torch's)")
+    else:
+        print(f"C product kernel not in use ({native.gemm_choice()[1]}): the fused group ran torch's bmm")
     return 0
 
 

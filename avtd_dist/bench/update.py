@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 
+from avtd_dist import native
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 
 
@@ -21,13 +22,27 @@ def main(argv: list[str]) -> int:
     set_threads(args.threads, args.matmul_precision)
     ours = AVTDWorkload(["none"], args.obs_dim, args.act_dim, args.hidden, args.batch)
     sb3 = SB3Workload(args.obs_dim, args.act_dim, args.hidden, args.batch)
-    t = interleaved({"avtd critic": ours.step(False), "sb3 critic": sb3.critic,
-                     "avtd full": ours.step(True), "sb3 full": sb3.full}, args.reps, args.iters)
+    full = ours.step(True)
+
+    def full_torch_products() -> None:  # The same update with its wide products in torch's bmm.
+        with native.gemm_override(False):
+            full()
+
+    cases = {"avtd critic": ours.step(False), "sb3 critic": sb3.critic, "avtd full": full, "sb3 full": sb3.full}
+    if native.gemm_on():
+        cases["avtd full, torch products"] = full_torch_products
+    t = interleaved(cases, args.reps, args.iters)
     rows = [[kind, f"{t['avtd ' + kind] * 1e3:.2f}", f"{t['sb3 ' + kind] * 1e3:.2f}",
              f"{t['sb3 ' + kind] / t['avtd ' + kind]:.2f}x"] for kind in ("critic", "full")]
     print(f"single-agent SAC update, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}, "
           f"replay sampling included on both sides, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["update", "avtd ms", "sb3 ms", "speed-up (sb3 / avtd)"], rows))
+    if "avtd full, torch products" in t:
+        print(f"C product kernel vs torch bmm (the full update's wide products): "
+              f"{t['avtd full, torch products'] / t['avtd full']:.2f}x "
+              f"({t['avtd full, torch products'] * 1e3:.2f} ms with torch's)")
+    else:
+        print(f"C product kernel not in use ({native.gemm_choice()[1]}): the update ran torch's bmm")
     return 0
 
 
