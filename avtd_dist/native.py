@@ -1,4 +1,4 @@
-"""A row kernel in C for the networks' hidden layers on the CPU: one pass where torch makes several.
+"""C kernels for the networks on the CPU: a row kernel for the hidden layers, batched products, an FMA loop.
 
 A hidden layer, after its bias-free matmul, is a chain of row-wise operations that torch runs as
 separate kernels, each one a pass over the whole activation: the bias, the dropout mask, the
@@ -6,7 +6,13 @@ normalization and the per-member affine (LayerNorm members), ReLU; and in a Laye
 backward pass ReLU's threshold, the affine's gradients (column sums), the affine's scale,
 LayerNorm's backward, the 1/σ, the mask and the bias gradient (another column sum). With a
 256-wide row held in L1 cache, one C loop does the forward chain per row and two the backward
-one; the matmuls stay torch's.
+one.
+
+The products (`bmm`): on x86 with AVX2 and FMA, the wide batched products of `mlp_kernel` (output
+widths that are multiples of 16) can run in a register-tiled kernel that reads transposed
+operands through their strides. `gemm_choice` says whether it does by default (`AVTD_GEMM`: on
+AMD CPUs, where MKL runs its generic code path). `fma_peak` is the loop `bench flops` times for
+the cores' fused multiply-add limit.
 
 The source below is compiled on first use with the system C compiler (`$CC`, else `gcc`) and
 OpenMP, into a cache keyed by the source, the flags and the CPU's features, and loaded with
@@ -33,6 +39,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+
+from avtd_dist import runtime
 
 log = logging.getLogger(__name__)
 
@@ -423,9 +431,7 @@ def gemm_choice() -> tuple[bool, str]:
     processors" in MKL_VERBOSE) rather than its AVX2 one, and torch's products everywhere else.
     Raises ValueError for any other value.
     """
-    mode = os.environ.get("AVTD_GEMM", "auto")
-    if mode not in ("auto", "native", "torch"):
-        raise ValueError(f"AVTD_GEMM must be auto, native or torch; got {mode!r}")
+    mode = runtime.gemm_mode()
     if mode == "torch":
         return False, "AVTD_GEMM=torch"
     lib = library()

@@ -8,6 +8,20 @@ worker is computed as the serial runner computes it.
 from __future__ import annotations
 
 MATMUL_PRECISIONS = ("highest", "high", "medium")
+GEMM_MODES = ("auto", "native", "torch")  # AVTD_GEMM: which implementation runs the wide CPU products.
+
+
+def gemm_mode() -> str:
+    """AVTD_GEMM's value (auto when unset); ValueError naming it for anything but auto, native, torch.
+
+    native.gemm_choice acts on it; the CLI checks it before anything starts.
+    """
+    import os
+
+    mode = os.environ.get("AVTD_GEMM", "auto")
+    if mode not in GEMM_MODES:
+        raise ValueError(f"AVTD_GEMM must be one of {', '.join(GEMM_MODES)}; got {mode!r}")
+    return mode
 
 
 def configure_torch(threads: int, matmul_precision: str = "highest") -> None:

@@ -289,7 +289,7 @@ def test_what_the_product_kernel_takes_and_who_turns_it_on() -> None:
 
 
 @pytest.mark.parametrize(("value", "expect"), [("torch", "False AVTD_GEMM=torch"), ("native", "True AVTD_GEMM=native"),
-                                               ("fast", "ValueError AVTD_GEMM must be auto, native or torch; "
+                                               ("fast", "ValueError AVTD_GEMM must be one of auto, native, torch; "
                                                         "got 'fast'")])
 def test_avtd_gemm_picks_the_products(value: str, expect: str) -> None:
     script = ("from avtd_dist import native\n"
