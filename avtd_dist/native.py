@@ -267,8 +267,9 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
 #endif
 
 /* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
-   vectors this build targets (VW floats) for `rounds` rounds, 2 FLOPs per lane. Returns a sum of
-   the chains so that none is optimized away; fma_width() is VW. */
+   vectors this build targets (VW floats) for `rounds` rounds, 2 FLOPs per lane. Writes the sum of
+   the chains to *sum (so that none is optimized away) and returns the threads the region really
+   had; fma_width() is VW. */
 #if defined(__AVX512F__)
 #define VW 16
 #elif defined(__AVX__)
@@ -280,10 +281,13 @@ typedef float vf __attribute__((vector_size(VW * sizeof(float))));
 
 int fma_width(void) { return VW; }
 
-float fma_peak(long rounds, int threads, float b_in, float c_in) {
+int fma_peak(long rounds, int threads, float b_in, float c_in, float *sum) {
     float total = 0.f;
+    int started = 0;
     #pragma omp parallel num_threads(threads) reduction(+:total)
     {
+        #pragma omp single
+        started = omp_get_num_threads();
         vf b = (vf){0} + b_in, c = (vf){0} + c_in;
         vf a0 = b * 0.f, a1 = a0 + 1.f, a2 = a0 + 2.f, a3 = a0 + 3.f, a4 = a0 + 4.f, a5 = a0 + 5.f,
            a6 = a0 + 6.f, a7 = a0 + 7.f, a8 = a0 + 8.f, a9 = a0 + 9.f, a10 = a0 + 10.f, a11 = a0 + 11.f;
@@ -300,7 +304,8 @@ float fma_peak(long rounds, int threads, float b_in, float c_in) {
         vf s = ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)) + ((a8 + a9) + (a10 + a11));
         for (int j = 0; j < VW; j++) total += s[j];
     }
-    return total;
+    *sum = total;
+    return started;
 }
 """
 
@@ -358,8 +363,8 @@ def _build() -> ctypes.CDLL:
     lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
     lib.gemm_batched.argtypes = [p, p, p, *[i64] * 12, ctypes.c_int]
     lib.gemm_batched.restype = None
-    lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float]
-    lib.fma_peak.restype = ctypes.c_float
+    lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
+    lib.fma_peak.restype = ctypes.c_int
     return lib
 
 
@@ -459,12 +464,16 @@ def gemm_override(on: bool) -> Iterator[None]:
 
 
 def gemm_on() -> bool:
-    """Whether `mlp_kernel` sends its wide products to `bmm` now."""
-    if _disabled_depth or torch.compiler.is_compiling():
+    """Whether `mlp_kernel` sends its wide products to `bmm` now: `gemm_override` where one is active
+    (so an A/B of the row kernel can keep the products as they were), else off inside `disabled()`,
+    else `gemm_choice`."""
+    if torch.compiler.is_compiling():
         return False
     if _gemm_override is not None:
         lib = library()
         return _gemm_override and lib is not None and bool(lib.gemm_available())
+    if _disabled_depth:
+        return False
     return gemm_choice()[0]
 
 
@@ -484,7 +493,8 @@ def recording() -> Iterator[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
     try:
         yield calls
     finally:
-        _recorders.remove(calls)
+        # By identity: two recordings can hold equal lists.
+        del _recorders[next(i for i, c in enumerate(_recorders) if c is calls)]
 
 
 def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -497,6 +507,10 @@ def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> to
             b.shape[2] % GEMM_NR:
         raise ValueError(f"bmm: a {tuple(a.shape)} @ b {tuple(b.shape)}: need [n, M, K] @ [n, K, N] with N a "
                          f"multiple of {GEMM_NR}")
+    for name, t in (("a", a), ("b", b), ("out", out)):
+        if t is not None and (t.dtype != torch.float32 or t.device.type != "cpu" or t.layout != torch.strided):
+            raise ValueError(f"bmm: {name} is {t.dtype} {t.layout} on {t.device}; the kernel takes strided float32 "
+                             f"CPU tensors")
     nb, m, k = a.shape
     n = b.shape[2]
     if out is None:
@@ -581,8 +595,12 @@ def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rst
 FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to cover the FMA latency).
 
 
-def fma_peak(rounds: int, threads: int) -> float:
-    """Runs `rounds` rounds of the FMA loop on `threads` threads; returns the FLOPs it did.
+FMA_B, FMA_C = 0.999999, 1e-6  # b < 1 and c > 0 keep every chain finite (it tends to c / (1 - b)).
+
+
+def fma_peak(rounds: int, threads: int) -> tuple[float, float]:
+    """Runs `rounds` rounds of the FMA loop on up to `threads` threads; returns the FLOPs it did
+    (counted over the threads the region really had) and the sum of its chains.
 
     Time the call to get the machine's fused multiply-add peak at that thread count: the rate no
     float32 matrix product on it can beat. Raises RuntimeError if the kernel is unavailable.
@@ -590,6 +608,6 @@ def fma_peak(rounds: int, threads: int) -> float:
     lib = library()
     if lib is None:
         raise RuntimeError(f"the C kernel is unavailable ({_load_error})")
-    # b < 1 and c > 0 keep every chain finite (it converges to c / (1 - b)).
-    lib.fma_peak(rounds, threads, 0.999999, 1e-6)
-    return 2.0 * FMA_CHAINS * lib.fma_width() * rounds * threads
+    total = ctypes.c_float()
+    started = lib.fma_peak(rounds, threads, FMA_B, FMA_C, ctypes.byref(total))
+    return 2.0 * FMA_CHAINS * lib.fma_width() * rounds * started, total.value

@@ -67,9 +67,10 @@ def row_ops(request: pytest.FixtureRequest) -> Iterator[str]:
     products = request.param == "c"
     if products and not native.library().gemm_available():  # type: ignore[union-attr]
         pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
-    with native.gemm_override(products):
+    with native.gemm_override(products), native.recording() as products_run:
         assert native.gemm_on() == products
         yield request.param
+    assert bool(products_run) == products  # Every case has 16-wide layers: the C products ran when on.
 
 
 @pytest.mark.parametrize("shape", list(SHAPES))

@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -83,8 +84,9 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, produc
     obs = torch.randn(c.members, 256, OBS, generator=g)
     act = torch.rand(c.members, 256, ACT, generator=g) * 2 - 1
     calls = _counting(monkeypatch)
-    with _products(products):
+    with _products(products), native.recording() as products_run:
         fast = _critic_pass(c, obs, act, 5)
+    assert bool(products_run) == products  # The C products ran exactly when forced on.
     # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way.
     assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
     with native.disabled():
@@ -118,8 +120,9 @@ def test_a_fused_paper_group_trains_to_the_same_parameters_either_way(products: 
                     out[f"{prefix}.{name}"] = t.detach().clone()
         return out
 
-    with _products(products):
+    with _products(products), native.recording() as products_run:
         fast = trained()
+    assert bool(products_run) == products
     with native.disabled():
         slow = trained()
     assert fast.keys() == slow.keys()
@@ -169,25 +172,42 @@ def test_a_fresh_cache_builds_the_kernel_once(tmp_path: Path) -> None:
     assert len(built) == 1 and built[0].suffix == ".so", built
 
 
-def test_the_fma_loop_counts_its_flops_and_runs_at_a_rate_that_bounds_a_matmul() -> None:
-    """fma_peak's FLOPs are 2 per lane of each chain per round per thread; its rate is a peak, so a
-    matrix product on one thread does not beat it (by more than timing noise)."""
+def test_the_fma_loop_computes_its_chains_and_runs_at_a_rate_that_bounds_a_matmul() -> None:
+    """fma_peak really runs its rounds (the chains' sum is the recurrence's closed form, which a loop
+    that skipped rounds would miss by percents), counts 2 FLOPs per lane of each chain per round
+    per thread, and its rate is a peak: a one-thread matrix product does not beat it (best of three
+    timings each, noise aside)."""
     width = native.library().fma_width()  # type: ignore[union-attr]
     assert width in (4, 8, 16)
-    assert native.fma_peak(1000, 2) == 2 * native.FMA_CHAINS * width * 1000 * 2
-    t = time.perf_counter()
-    flops = native.fma_peak(2_000_000, 1)
-    peak = flops / (time.perf_counter() - t)
-    a, b, out = torch.randn(256, 256), torch.randn(256, 256), torch.empty(256, 256)
-    threads = torch.get_num_threads()
+    rounds = 100_000
+    flops, total = native.fma_peak(rounds, 2)
+    threads_run = flops / (2 * native.FMA_CHAINS * width * rounds)  # 2, unless OpenMP is limited to 1.
+    assert threads_run in (1, 2), flops
+    b, c = float(np.float32(native.FMA_B)), float(np.float32(native.FMA_C))
+    limit = c / (1 - b)
+    per_lane = sum(b**rounds * (i - limit) + limit for i in range(native.FMA_CHAINS))
+    assert abs(total - threads_run * width * per_lane) <= 1e-2 * threads_run * width * per_lane, (total, per_lane)
+    assert abs(threads_run * width * native.FMA_CHAINS * (native.FMA_CHAINS - 1) / 2 - total) > 0.05 * total
+
+    def best_rate(fn: Callable[[], float]) -> float:
+        rates = []
+        for _ in range(3):
+            t = time.perf_counter()
+            work = fn()
+            rates.append(work / (time.perf_counter() - t))
+        return max(rates)
+
+    peak = best_rate(lambda: native.fma_peak(2_000_000, 1)[0])
+    a, b_, out = torch.randn(256, 256), torch.randn(256, 256), torch.empty(256, 256)
     torch.set_num_threads(1)  # The fixture restores it.
-    torch.mm(a, b, out=out)
-    t = time.perf_counter()
-    for _ in range(20):
-        torch.mm(a, b, out=out)
-    mm_rate = 20 * 2 * 256**3 / (time.perf_counter() - t)
-    torch.set_num_threads(threads)
-    assert 0 < mm_rate < 1.5 * peak, (mm_rate, peak)
+    torch.mm(a, b_, out=out)
+
+    def mm() -> float:
+        for _ in range(10):
+            torch.mm(a, b_, out=out)
+        return 10 * 2 * 256**3
+
+    assert 0 < best_rate(mm) < 1.5 * peak, peak
 
 
 def test_shapes_that_do_not_fit_are_named() -> None:
@@ -282,8 +302,6 @@ def test_what_the_product_kernel_takes_and_who_turns_it_on() -> None:
         assert not native.gemm_usable(a, torch.randn(2, 8, 12))  # N not a multiple of 16: torch's bmm.
         assert not native.gemm_usable(a.double(), b.double())
         assert not native.gemm_usable(a, b, torch.empty(2, 16, 4).transpose(1, 2))
-        with native.disabled():
-            assert not native.gemm_on()
     with native.gemm_override(False):
         assert not native.gemm_on() and not native.gemm_usable(a, b)
 
@@ -312,3 +330,41 @@ def test_auto_takes_the_product_kernel_on_amd_cpus_only() -> None:
         pytest.skip("AVTD_GEMM is set")
     amd = native._vendor() == "AuthenticAMD" and bool(native.library().gemm_available())  # type: ignore[union-attr]
     assert on == amd, why
+
+
+def test_expanded_and_empty_operands() -> None:
+    """Stride-0 operands (an expand()ed batch, as a single agent's twin critics share their input)
+    are read as the values they repeat; empty batches and rows give empty results."""
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(1, 9, 14, generator=g).expand(2, -1, -1)
+    w = torch.randn(2, 14, 32, generator=g)
+    assert torch.allclose(native.bmm(x, w), torch.bmm(x.contiguous(), w), atol=1e-5)
+    row = torch.randn(1, 1, 14, generator=g).expand(2, 9, 14)  # Row and batch strides 0.
+    assert torch.allclose(native.bmm(row, w), torch.bmm(row.contiguous(), w), atol=1e-5)
+    assert native.bmm(torch.randn(0, 4, 8), torch.randn(0, 8, 16)).shape == (0, 4, 16)
+    assert native.bmm(torch.randn(2, 0, 8), torch.randn(2, 8, 16)).shape == (2, 0, 16)
+    with pytest.raises(ValueError, match=r"bmm: a is torch.float64 torch.strided on cpu"):
+        native.bmm(torch.randn(2, 4, 8, dtype=torch.float64), torch.randn(2, 8, 16))
+
+
+def test_recordings_nest_and_each_keeps_its_own_calls() -> None:
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+    a, b = torch.randn(1, 4, 8), torch.randn(1, 8, 16)
+    with native.recording() as outer:
+        native.bmm(a, b)
+        with native.recording() as inner:
+            native.bmm(a, b)
+        native.bmm(a, b)
+    assert inner == [((1, 4, 8), (1, 8, 16))] and len(outer) == 3 and not native._recorders
+
+
+def test_the_row_kernel_ablation_keeps_the_products_it_is_given() -> None:
+    """disabled() turns the row kernel off and, unless an override says otherwise, the products too."""
+    with native.disabled():
+        assert not native.gemm_on()
+        with native.gemm_override(True):
+            assert native.gemm_on() == bool(native.library().gemm_available())  # type: ignore[union-attr]
+            assert not native.usable(torch.zeros(2, 3))

@@ -124,6 +124,9 @@ def main(argv: list[str]) -> int:
     recorded = {name: record_matmuls(work.step(actor)) for name, actor in (("critic", False), ("full", True))}
     cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
     c_products = native.gemm_usable(a3, b3, out3)
+    if native.gemm_on() and not c_products:
+        print(f"note: the C product kernel is on ({native.gemm_choice()[1]}) but takes only widths that are "
+              f"multiples of {native.GEMM_NR}; the reference product ({n} wide) runs in torch")
     if c_products:
         cases["c mm"] = c_mm
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
@@ -132,7 +135,7 @@ def main(argv: list[str]) -> int:
     if native.library() is not None:
         def fma() -> None:
             nonlocal fma_flops
-            fma_flops = native.fma_peak(FMA_ROUNDS, threads)
+            fma_flops = native.fma_peak(FMA_ROUNDS, threads)[0]
 
         cases["fma"] = fma
     times = interleaved(cases, args.reps, args.iters)

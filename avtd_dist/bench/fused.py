@@ -38,8 +38,10 @@ def main(argv: list[str]) -> int:
         for s in separate_steps:
             s()
 
-    def fused_torch_rows() -> None:  # The same group with its hidden layers' row work as torch kernels.
-        with native.disabled():
+    products_on = native.gemm_on()
+
+    def fused_torch_rows() -> None:  # The same group with its hidden layers' row work as torch kernels
+        with native.disabled(), native.gemm_override(products_on):  # (and its products as they were).
             fused_step()
 
     def fused_plain_heads() -> None:  # The same group with its narrow products (heads, d/da) as plain bmm.
@@ -57,7 +59,7 @@ def main(argv: list[str]) -> int:
              "fused, plain heads": fused_plain_heads}
     if native.unavailable_reason() is None:
         cases["fused, torch rows"] = fused_torch_rows
-    if native.gemm_on():
+    if products_on:
         cases["fused, torch products"] = fused_torch_products
     t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]

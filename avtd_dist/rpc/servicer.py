@@ -50,9 +50,10 @@ def _timeout(context: grpc.ServicerContext) -> float:
 def _internal(context: grpc.ServicerContext, e: Exception, method: str) -> None:
     """An exception no refusal maps: INTERNAL with its type and message (the traceback goes to the log).
 
-    Re-raises when the call was already aborted (context.abort raises to end the handler).
+    Re-raises a gRPC error (a client that cancelled or whose deadline passed: gRPC ends the call
+    itself, without logging it) and anything raised once the call was aborted or is no longer active.
     """
-    if context.code() is not None:
+    if isinstance(e, grpc.RpcError) or context.code() is not None or not context.is_active():
         raise e
     log.exception("%s failed", method)
     context.abort(grpc.StatusCode.INTERNAL, f"{method}: {type(e).__name__}: {e}")
