@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rpc_helpers import small_config
 
+from avtd_dist.rpc.client import transition
 from avtd_dist.rpc.gen import avtd_pb2 as pb
 from avtd_dist.schedule import EpisodeSchedule
 
@@ -219,6 +220,18 @@ def test_fuzzed_messages_never_corrupt_the_replay(serve, tmp_path):
     one_message()
     print("fuzz:", sent)
     assert sent["messages"] >= 1_000 and sent["accepted"] > 50 and sent["refused"] > 300, sent
+    # The walk need not end a held-out episode (how often it begins and ends episodes varies from
+    # run to run): end one now with a valid message, beginning episodes until one is held out, so
+    # the checks below always cover a finished held-out episode beside the fuzzed ones.
+    while not (held := [e for e in oracle.open if oracle.schedule.split_of(e) == "heldout"]):
+        episode = client.begin_episode()
+        number, split = oracle.schedule.next_episode()
+        assert (episode.episode_id, episode.split) == (number, SPLITS[split])
+        oracle.open[episode.episode_id] = 0
+    obs, act = np.full(OBS_DIM, 0.5, np.float32), np.full(ACT_DIM, 0.25, np.float32)
+    client.send([transition(held[0], oracle.open[held[0]], obs, act, 1.0, obs, False, True)])
+    oracle.kept["heldout"].append((obs, act, 1.0, obs, False, True, held[0]))
+    del oracle.open[held[0]]
     # Still serving, and the replay holds exactly the accepted transitions, in order.
     status = client.status()
     assert status.train_transitions == len(oracle.kept["train"]) and status.open_episodes == len(oracle.open)
