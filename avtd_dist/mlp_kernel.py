@@ -98,7 +98,7 @@ def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) 
 def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """a @ b batched over members (into `out`): the C product kernel where `native.gemm_usable`, else bmm."""
     if native.gemm_usable(a, b, out):
-        return native.bmm(a, b, out)
+        return native._gemm(a, b, out)  # gemm_usable has checked what bmm would.
     return torch.bmm(a, b, out=out)
 
 

@@ -317,14 +317,19 @@ _load_error: str | None = None
 _disabled_depth = 0
 
 
-def _cpu_features() -> str:
+def _cpuinfo_line(*prefixes: str) -> str:
+    """The first /proc/cpuinfo line that starts with one of `prefixes`, or "" (no such file or line)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
+            if line.startswith(prefixes):
                 return line
     except OSError:
         pass
     return ""
+
+
+def _cpu_features() -> str:
+    return _cpuinfo_line("flags", "Features")
 
 
 def cache_dir() -> Path:
@@ -418,13 +423,7 @@ _recorders: list[list[tuple[tuple[int, ...], tuple[int, ...]]]] = []
 
 
 def _vendor() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
+    return _cpuinfo_line("vendor_id").partition(":")[2].strip()
 
 
 @functools.cache
@@ -478,11 +477,12 @@ def gemm_on() -> bool:
 
 
 def gemm_usable(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> bool:
-    """Whether `bmm` runs a @ b (into out) now: float32 CPU operands of any strides, a contiguous out,
-    B's columns a multiple of GEMM_NR, and the C products on (`gemm_on`)."""
-    return (b.shape[-1] % GEMM_NR == 0 and gemm_on()
+    """Whether `bmm` runs a @ b (into out) now: [n, M, K] @ [n, K, N] float32 CPU operands of any
+    strides, a contiguous [n, M, N] out, N a multiple of GEMM_NR, and the C products on (`gemm_on`)."""
+    return (a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0] and a.shape[2] == b.shape[1]
+            and b.shape[2] % GEMM_NR == 0 and gemm_on()
             and all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32) for t in (a, b, out))
-            and (out is None or out.is_contiguous()))
+            and (out is None or (out.is_contiguous() and out.shape == (a.shape[0], a.shape[1], b.shape[2]))))
 
 
 @contextlib.contextmanager
@@ -501,7 +501,8 @@ def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> to
     """a [n, M, K] @ b [n, K, N] in the C kernel, into `out` (contiguous [n, M, N]) or a new tensor.
 
     The operands may have any strides (transposed views are read in place); N must be a multiple
-    of GEMM_NR; `out` must not overlap them. Layout and dtype are `gemm_usable`'s check.
+    of GEMM_NR; `out` must not overlap them. Checks shapes, dtypes and devices (ValueError naming
+    them); `mlp_kernel` calls `_gemm` after `gemm_usable` instead, so the hot path checks once.
     """
     if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[1] or \
             b.shape[2] % GEMM_NR:
@@ -511,13 +512,20 @@ def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> to
         if t is not None and (t.dtype != torch.float32 or t.device.type != "cpu" or t.layout != torch.strided):
             raise ValueError(f"bmm: {name} is {t.dtype} {t.layout} on {t.device}; the kernel takes strided float32 "
                              f"CPU tensors")
+    nb, m = a.shape[:2]
+    n = b.shape[2]
+    if out is not None and (tuple(out.shape) != (nb, m, n) or not out.is_contiguous()):
+        raise ValueError(f"bmm: out {tuple(out.shape)} (contiguous: {out.is_contiguous()}) for a contiguous "
+                         f"{(nb, m, n)} product")
+    return _gemm(a, b, out)
+
+
+def _gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
+    """`bmm` without its checks: for operands `gemm_usable` took, of shapes a product has."""
     nb, m, k = a.shape
     n = b.shape[2]
     if out is None:
         out = a.new_empty((nb, m, n))
-    elif tuple(out.shape) != (nb, m, n) or not out.is_contiguous():
-        raise ValueError(f"bmm: out {tuple(out.shape)} (contiguous: {out.is_contiguous()}) for a contiguous "
-                         f"{(nb, m, n)} product")
     if k == 0:
         out.zero_()
     elif nb and m:
