@@ -20,6 +20,7 @@ import torch
 from avtd_dist import losses, mlp_kernel
 from avtd_dist.config import SACConfig
 from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
+from avtd_dist.nograd import no_grad
 from avtd_dist.optim import EnsembleAdam, flatten_
 from avtd_dist.specs import RegularizerSpec
 from avtd_dist.types import Batch
@@ -155,19 +156,19 @@ class SACGroup:
         q = critic(self._pairs(obs), self._pairs(act), generators)
         return q.view(self.k, NUM_CRITICS, -1)
 
+    @no_grad
     def _target(self, batch: Batch, dropout: Sequence[torch.Generator] | None,
                 noise: Sequence[torch.Generator]) -> torch.Tensor:
         """The critic target y, [K, B] (no gradient); a′ noise drawn from `noise`."""
-        with torch.no_grad():
-            mean, log_std = self.actor(batch.next_obs)
-            alpha = self.log_alpha.exp().unsqueeze(-1)
-            if self.config.backup == "deterministic":
-                next_act, next_logp = torch.tanh(mean), None
-            else:
-                eps = self._noise(tuple(mean.shape[1:]), noise)
-                next_act, next_logp = losses.tanh_gaussian_sample(mean, log_std, eps)
-            next_q = self._q(self.target_critic, batch.next_obs, next_act, dropout)
-            return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha, self.config.gamma)
+        mean, log_std = self.actor(batch.next_obs)
+        alpha = self.log_alpha.exp().unsqueeze(-1)
+        if self.config.backup == "deterministic":
+            next_act, next_logp = torch.tanh(mean), None
+        else:
+            eps = self._noise(tuple(mean.shape[1:]), noise)
+            next_act, next_logp = losses.tanh_gaussian_sample(mean, log_std, eps)
+        next_q = self._q(self.target_critic, batch.next_obs, next_act, dropout)
+        return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha, self.config.gamma)
 
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, torch.Tensor]:
         """One critic update (and, every `actor_update_period`, one actor and temperature update).
@@ -200,7 +201,7 @@ class SACGroup:
                 info.update(self._update_actor(batch.obs, dropout))
         return info
 
-    @torch.no_grad()
+    @no_grad
     def critic_grads(self, batch: Batch, target: torch.Tensor, dropout: Sequence[torch.Generator] | None,
                      out: Sequence[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
         """d J_Q / d(critic parameters) against `target` ([K, B]), and the loss's info.
@@ -213,7 +214,7 @@ class SACGroup:
         grad_q, info = losses.critic_loss_grad(q.view(self.k, NUM_CRITICS, -1), target)
         return self.critic.grads(tape, grad_q.view(q.shape), out=out), info
 
-    @torch.no_grad()
+    @no_grad
     def actor_grads(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None,
                     out: Sequence[torch.Tensor] | None = None,
                     ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
@@ -246,7 +247,7 @@ class SACGroup:
         return info
 
     # ----------------------------------------------------------------- acting and diagnostics
-    @torch.no_grad()
+    @no_grad
     def act(self, m: int, obs: np.ndarray, deterministic: bool, generator: torch.Generator | None = None) -> np.ndarray:
         """Agent m's action for one observation or a batch [B, obs_dim]."""
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
@@ -262,7 +263,7 @@ class SACGroup:
         out = a.cpu().numpy()
         return out[0] if single else out
 
-    @torch.no_grad()
+    @no_grad
     def td_error(self, batch: Batch, dropout: bool = False) -> torch.Tensor:
         """Mean squared TD error of each agent's critics against its own target, [K].
 
@@ -275,14 +276,14 @@ class SACGroup:
         q = self._q(self.critic, batch.obs, batch.action, gens)
         return (q - target.unsqueeze(1)).pow(2).mean(dim=(1, 2))
 
-    @torch.no_grad()
+    @no_grad
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Mean of the twin critics (dropout off), [K, B], for one shared set of (s, a)."""
         o = obs.unsqueeze(0).expand(self.k, -1, -1)
         a = act.unsqueeze(0).expand(self.k, -1, -1) if act.dim() == 2 else act
         return self._q(self.critic, o, a, None).mean(dim=1)
 
-    @torch.no_grad()
+    @no_grad
     def q_gap(self, batch: Batch) -> torch.Tensor:
         """ΔQ = E_{s~D, a~π}[Q(s, a)] − E_{(s,a)~D}[Q(s, a)] per agent, [K] (paper, Section 3.1)."""
         mean, log_std = self.actor(self.broadcast(batch).obs)

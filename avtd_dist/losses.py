@@ -7,6 +7,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from avtd_dist.nograd import no_grad
+
 LOG_2 = math.log(2.0)
 
 
@@ -103,11 +105,11 @@ def critic_loss(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, di
     return per_agent.sum(), _critic_info(q, sq)
 
 
+@no_grad
 def _critic_info(q: torch.Tensor, sq: torch.Tensor) -> dict[str, torch.Tensor]:
-    with torch.no_grad():
-        per_critic = sq.mean(dim=-1)  # The loss sums it over the critics, the TD error averages it.
-        return {"critic/loss": per_critic.sum(dim=-1), "critic/td_error": per_critic.mean(dim=-1),
-                "critic/q": q.mean(dim=(-1, -2))}
+    per_critic = sq.mean(dim=-1)  # The loss sums it over the critics, the TD error averages it.
+    return {"critic/loss": per_critic.sum(dim=-1), "critic/td_error": per_critic.mean(dim=-1),
+            "critic/q": q.mean(dim=(-1, -2))}
 
 
 def actor_loss(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
@@ -125,30 +127,30 @@ def _actor_info(per_agent: torch.Tensor, log_prob: torch.Tensor) -> dict[str, to
     return {"actor/loss": per_agent.detach(), "actor/entropy": -log_prob.detach().mean(dim=-1)}
 
 
+@no_grad
 def critic_loss_grad(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """dJ_Q/dQ in closed form, 2·(Q − y)/B, with `critic_loss`'s info (no autograd graph for the loss).
 
     The update back-propagates this through the critics directly; the tests hold it to autograd
     over `critic_loss`.
     """
-    with torch.no_grad():
-        diff = q - target.unsqueeze(-2)
-        info = _critic_info(q, diff.pow(2))
-        return diff.mul_(2.0 / q.shape[-1]), info
+    diff = q - target.unsqueeze(-2)
+    info = _critic_info(q, diff.pow(2))
+    return diff.mul_(2.0 / q.shape[-1]), info
 
 
+@no_grad
 def actor_loss_grads(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tensor,
                      ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
     """dJ_π/dQ and dJ_π/d log π in closed form, with `actor_loss`'s info.
 
     J_π = mean_b(α·log π − min_j Q_j): −1/B on the smaller critic, 0 on the other; α/B on log π.
     """
-    with torch.no_grad():
-        low = q.min(dim=-2, keepdim=True)
-        b = q.shape[-1]
-        grad_q = torch.zeros_like(q).scatter_(-2, low.indices, -1.0 / b)
-        per_agent = (alpha * log_prob - low.values.squeeze(-2)).mean(dim=-1)
-        return grad_q, (alpha / b).expand_as(log_prob), _actor_info(per_agent, log_prob)
+    low = q.min(dim=-2, keepdim=True)
+    b = q.shape[-1]
+    grad_q = torch.zeros_like(q).scatter_(-2, low.indices, -1.0 / b)
+    per_agent = (alpha * log_prob - low.values.squeeze(-2)).mean(dim=-1)
+    return grad_q, (alpha / b).expand_as(log_prob), _actor_info(per_agent, log_prob)
 
 
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float,
@@ -159,7 +161,7 @@ def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_ent
     return per_agent.sum(), {"alpha/value": log_alpha.detach().exp(), "alpha/loss": per_agent.detach()}
 
 
-@torch.no_grad()
+@no_grad
 def polyak_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
     """θ̄ ← (1 − τ)·θ̄ + τ·θ."""
     torch._foreach_lerp_(target, online, tau)

@@ -32,6 +32,7 @@ import hashlib
 import logging
 import os
 import shutil
+import struct
 import subprocess
 import tempfile
 import threading
@@ -266,6 +267,22 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
 }
 #endif
 
+/* The entry points above with their arguments in one array of longs (pointers as addresses, 0 for
+   NULL): one argument for ctypes to convert instead of up to sixteen. */
+#define P(i) ((float *)a[i])
+void bias_mask_relu_v(const long *a) { bias_mask_relu(P(0), P(1), P(2), a[3], a[4], a[5], (int)a[6]); }
+void ln_relu_forward_v(const long *a, float eps) {
+    ln_relu_forward(P(0), P(1), P(2), P(3), P(4), P(5), P(6), a[7], a[8], a[9], eps, (int)a[10]);
+}
+void ln_relu_backward_v(const long *a) {
+    ln_relu_backward(P(0), P(1), P(2), P(3), P(4), P(5), P(6), P(7), P(8), P(9), a[10], a[11], a[12], (int)a[13]);
+}
+void gemm_batched_v(const long *a) {
+    gemm_batched(P(0), P(1), P(2), a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
+                 (int)a[15]);
+}
+#undef P
+
 /* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
    vectors this build targets (VW floats) for `rounds` rounds, 2 FLOPs per lane. Writes the sum of
    the chains to *sum (so that none is optimized away) and returns the threads the region really
@@ -357,17 +374,13 @@ def _build() -> ctypes.CDLL:
                 raise RuntimeError(f"{cc} failed: {done.stderr.strip()[-500:]}")
             os.replace(built, target)  # Atomic: processes building at once each install a whole file.
     lib = ctypes.CDLL(str(target))
-    p, i64 = ctypes.c_void_p, ctypes.c_long
-    lib.ln_relu_forward.argtypes = [p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_float, ctypes.c_int]
-    lib.ln_relu_forward.restype = None
-    lib.bias_mask_relu.argtypes = [p, p, p, i64, i64, i64, ctypes.c_int]
-    lib.bias_mask_relu.restype = None
-    lib.ln_relu_backward.argtypes = [p, p, p, p, p, p, p, p, p, p, i64, i64, i64, ctypes.c_int]
-    lib.ln_relu_backward.restype = None
+    i64 = ctypes.c_long
     lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
     lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
-    lib.gemm_batched.argtypes = [p, p, p, *[i64] * 12, ctypes.c_int]
-    lib.gemm_batched.restype = None
+    args = ctypes.c_char_p  # A `_ARGS` bytes object: the array of longs.
+    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "gemm_batched_v"):
+        getattr(lib, name).argtypes, getattr(lib, name).restype = [args], None
+    lib.ln_relu_forward_v.argtypes, lib.ln_relu_forward_v.restype = [args, ctypes.c_float], None
     lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
     lib.fma_peak.restype = ctypes.c_int
     return lib
@@ -408,12 +421,21 @@ def disabled() -> Iterator[None]:
         _disabled_depth -= 1
 
 
+_F32 = torch.float32
+# The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
+# pointer to its contents, without a copy; packing is several times faster than a ctypes array).
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 11, 14, 16)}
+
+
 def usable(*tensors: torch.Tensor | None) -> bool:
     """Whether the kernel can run on these (None entries aside): contiguous float32 CPU tensors."""
-    if _disabled_depth or torch.compiler.is_compiling() or library() is None:
+    # On the update's hot path: plain attribute checks (t.device builds an object per call).
+    if _disabled_depth or (_lib is None and library() is None) or torch.compiler.is_compiling():
         return False
-    return all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous())
-               for t in tensors)
+    for t in tensors:
+        if t is not None and not (t.is_cpu and t.dtype is _F32 and t.is_contiguous()):
+            return False
+    return True
 
 
 # ----------------------------------------------------------------- the matrix products
@@ -479,10 +501,13 @@ def gemm_on() -> bool:
 def gemm_usable(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> bool:
     """Whether `bmm` runs a @ b (into out) now: [n, M, K] @ [n, K, N] float32 CPU operands of any
     strides, a contiguous [n, M, N] out, N a multiple of GEMM_NR, and the C products on (`gemm_on`)."""
-    return (a.dim() == 3 and b.dim() == 3 and a.shape[0] == b.shape[0] and a.shape[2] == b.shape[1]
-            and b.shape[2] % GEMM_NR == 0 and gemm_on()
-            and all(t is None or (t.device.type == "cpu" and t.dtype == torch.float32) for t in (a, b, out))
-            and (out is None or (out.is_contiguous() and out.shape == (a.shape[0], a.shape[1], b.shape[2]))))
+    sa, sb = a.shape, b.shape
+    if len(sa) != 3 or len(sb) != 3 or sa[0] != sb[0] or sa[2] != sb[1] or sb[2] % GEMM_NR:
+        return False
+    if not (a.is_cpu and b.is_cpu and a.dtype is _F32 and b.dtype is _F32) or not gemm_on():
+        return False
+    return out is None or (out.is_cpu and out.dtype is _F32 and out.is_contiguous()
+                           and out.shape == (sa[0], sa[1], sb[2]))
 
 
 @contextlib.contextmanager
@@ -529,15 +554,15 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None) -> torch.T
     if k == 0:
         out.zero_()
     elif nb and m:
-        library().gemm_batched(a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n,  # type: ignore[union-attr]
-                               *a.stride(), *b.stride(), m * n, n, torch.get_num_threads())
+        library().gemm_batched_v(_ARGS[16](a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n,  # type: ignore[union-attr]
+                                           *a.stride(), *b.stride(), m * n, n, torch.get_num_threads()))
     for calls in _recorders:
         calls.append((tuple(a.shape), tuple(b.shape)))
     return out
 
 
-def _ptr(t: torch.Tensor | None) -> int | None:
-    return None if t is None else t.data_ptr()
+def _ptr(t: torch.Tensor | None) -> int:
+    return 0 if t is None else t.data_ptr()
 
 
 def _shape(t: torch.Tensor | None) -> tuple[int, ...] | None:
@@ -548,8 +573,10 @@ def _check_rows(name: str, h: torch.Tensor, bias: torch.Tensor | None, mask: tor
                 *per_member: torch.Tensor) -> None:
     """Shapes that keep the kernel within every buffer; layout (`usable`) is the caller's check."""
     m, _, w = h.shape
-    if (bias is not None and bias.numel() != m * w) or (mask is not None and mask.shape != h.shape) or \
-            any(t.numel() != m * w for t in per_member):
+    bad = (bias is not None and bias.numel() != m * w) or (mask is not None and mask.shape != h.shape)
+    for t in per_member:
+        bad = bad or t.numel() != m * w
+    if bad:
         raise ValueError(f"{name}: h {tuple(h.shape)}, bias {_shape(bias)}, mask {_shape(mask)}, "
                          f"scale/shift {[tuple(t.shape) for t in per_member]}")
 
@@ -558,8 +585,8 @@ def bias_mask_relu(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tenso
     """h [m, B, H] <- relu((h + bias)·mask) in place; bias [m, 1, H] and mask [m, B, H] may be None."""
     _check_rows("bias_mask_relu", h, bias, mask)
     m, b, w = h.shape
-    library().bias_mask_relu(h.data_ptr(), _ptr(bias), _ptr(mask), m, b, w,  # type: ignore[union-attr]
-                             torch.get_num_threads())
+    library().bias_mask_relu_v(_ARGS[7](h.data_ptr(), _ptr(bias), _ptr(mask), m, b, w,  # type: ignore[union-attr]
+                                        torch.get_num_threads()))
 
 
 def ln_relu_forward(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tensor | None, scale: torch.Tensor,
@@ -569,8 +596,9 @@ def ln_relu_forward(h: torch.Tensor, bias: torch.Tensor | None, mask: torch.Tens
     m, b, w = h.shape
     n = torch.empty_like(h)
     rstd = h.new_empty((m, b, 1))
-    library().ln_relu_forward(h.data_ptr(), _ptr(bias), _ptr(mask), scale.data_ptr(),  # type: ignore[union-attr]
-                              shift.data_ptr(), n.data_ptr(), rstd.data_ptr(), m, b, w, eps, torch.get_num_threads())
+    library().ln_relu_forward_v(_ARGS[11](h.data_ptr(), _ptr(bias), _ptr(mask),  # type: ignore[union-attr]
+                                          scale.data_ptr(), shift.data_ptr(), n.data_ptr(), rstd.data_ptr(), m, b, w,
+                                          torch.get_num_threads()), eps)
     return n, rstd
 
 
@@ -592,11 +620,11 @@ def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rst
         if any(s.numel() != m * w or not s.is_contiguous() for s in sums):
             raise ValueError(f"ln_relu_backward: sums {[tuple(s.shape) for s in sums]} for {m} members of width {w}")
         scratch = grad.new_empty(threads * m * 3 * w)
-        ptrs: list[int | None] = [sums[0].data_ptr(), sums[1].data_ptr(), sums[2].data_ptr(), scratch.data_ptr()]
+        ptrs = [sums[0].data_ptr(), sums[1].data_ptr(), sums[2].data_ptr(), scratch.data_ptr()]
     else:
-        ptrs = [None] * 4
-    library().ln_relu_backward(grad.data_ptr(), out.data_ptr(), n.data_ptr(), rstd.data_ptr(),  # type: ignore[union-attr]
-                               scale.data_ptr(), _ptr(mask), *ptrs, m, b, w, threads)
+        ptrs = [0] * 4
+    library().ln_relu_backward_v(_ARGS[14](grad.data_ptr(), out.data_ptr(), n.data_ptr(),  # type: ignore[union-attr]
+                                           rstd.data_ptr(), scale.data_ptr(), _ptr(mask), *ptrs, m, b, w, threads))
     return grad
 
 

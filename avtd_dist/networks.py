@@ -20,6 +20,7 @@ from torch import nn
 
 from avtd_dist import mlp_kernel
 from avtd_dist.mlp_kernel import FN_EPS, LN_EPS, MLPStack, Plan, Run
+from avtd_dist.nograd import no_grad
 from avtd_dist.specs import RegularizerSpec
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
@@ -153,14 +154,14 @@ class TanhGaussianActor(nn.Module):
     def _no_masks(self) -> list[list[None]]:
         return [[None]] * len(self.hidden)
 
-    @torch.no_grad()
+    @no_grad
     def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, ActorTape]:
         """`forward` without autograd, and the tape that `grads` differentiates it with."""
         out, tape = self.kernel_forward(self.plan, self._no_masks(), obs, self._params())
         mean, raw = out.chunk(2, dim=-1)
         return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), ActorTape(tape, raw)
 
-    @torch.no_grad()
+    @no_grad
     def grads(self, tape: ActorTape, grad_mean: torch.Tensor, grad_log_std: torch.Tensor,
               out: Sequence[torch.Tensor] | None = None) -> list[torch.Tensor]:
         """d/d(parameters), in `parameters()` order, from dL/dμ and dL/d log σ of a `run`.
@@ -254,7 +255,7 @@ class EnsembleCritic(nn.Module):
             self.sn_u[m] = F.normalize(u, dim=0)
             self.sn_v[m] = F.normalize(v, dim=0)
 
-    @torch.no_grad()
+    @no_grad
     def power_iteration(self) -> None:
         """One power-iteration step of the running singular vectors (Gogianu et al., 2021)."""
         if self.sn_mode == "none" or self.sn_layer is None:
@@ -420,7 +421,7 @@ class EnsembleCritic(nn.Module):
             params = [p.detach() for p in params]
         return MLPStack.apply(self.plan, masks, x, *params).squeeze(-1)
 
-    @torch.no_grad()
+    @no_grad
     def run(self, obs: torch.Tensor, act: torch.Tensor, dropout: Sequence[torch.Generator] | None = None,
             ) -> tuple[torch.Tensor, CriticTape]:
         """`forward` without autograd, and the tape that `grads` and `action_grad` differentiate it with."""
@@ -430,7 +431,7 @@ class EnsembleCritic(nn.Module):
         q, tape = self.kernel_forward(self.plan, masks, x, self._params(weights))
         return q.squeeze(-1), CriticTape(tape, sigma, obs.shape[-1])
 
-    @torch.no_grad()
+    @no_grad
     def grads(self, tape: CriticTape, grad_q: torch.Tensor, out: Sequence[torch.Tensor] | None = None,
               ) -> list[torch.Tensor]:
         """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`.
@@ -454,7 +455,7 @@ class EnsembleCritic(nn.Module):
             grads[i].div_(tape.sigma.view(-1, 1, 1)).add_(outer)
         return [grads[i] for i in self._order]
 
-    @torch.no_grad()
+    @no_grad
     def action_grad(self, tape: CriticTape, grad_q: torch.Tensor) -> torch.Tensor:
         """dL/d(action) [M, B, act_dim] from dL/dQ [M, B] of a `run` (no weight gradients)."""
         grad, _ = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), params=False,

@@ -18,6 +18,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from avtd_dist.nograd import no_grad
+
 # torch's fused Adam kernel (CPU since torch 2.4, CUDA before); the explicit formula otherwise.
 FUSED = hasattr(torch, "_fused_adam_")
 
@@ -84,7 +86,7 @@ class EnsembleAdam:
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
 
-    @torch.no_grad()
+    @no_grad
     def step(self, grads: Sequence[torch.Tensor] | None = None) -> None:
         """One step with `grads` (one per parameter, in order), or with the parameters' `.grad`.
 
