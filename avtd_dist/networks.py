@@ -96,6 +96,29 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(self.bias, x, self.weight if weight is None else weight)
 
 
+class _HotParams(nn.Module):
+    """A network that keeps plain lists of the parameters its update reads (`_refresh`).
+
+    nn.Module resolves a submodule or parameter attribute through `__getattr__` (about 2 µs) and a
+    ModuleList index in about 4 µs; an update reads dozens. The lists are rebuilt wherever
+    nn.Module can put new parameter objects in place: `_apply` (`.to()`, `.cuda()`, …) and
+    `load_state_dict`; a deepcopy copies them along with the parameters they hold.
+    """
+
+    def _refresh(self) -> None:
+        raise NotImplementedError
+
+    def _apply(self, fn, recurse=True):  # noqa: ANN001, ANN202
+        out = super()._apply(fn, recurse)
+        self._refresh()
+        return out
+
+    def load_state_dict(self, state_dict, strict=True, assign=False):  # noqa: ANN001, ANN201
+        out = super().load_state_dict(state_dict, strict, assign)
+        self._refresh()
+        return out
+
+
 def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinear],
                  ln: Sequence[torch.Tensor], out: EnsembleLinear) -> list[torch.Tensor]:
     """MLPStack's parameter order: W_i, b_i per hidden layer, the LN scales and biases, the last layer."""
@@ -116,7 +139,7 @@ class CriticTape(NamedTuple):
     obs_dim: int
 
 
-class TanhGaussianActor(nn.Module):
+class TanhGaussianActor(_HotParams):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
     # The forward computation `run` calls: pure (no randomness, no input changed), so an instance
@@ -132,6 +155,10 @@ class TanhGaussianActor(nn.Module):
         self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)
         self.act_dim = act_dim
         self.plan = Plan((Run(0, members, False, False, False),), len(self.hidden), False, members)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.__dict__["_stack"] = stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -140,7 +167,7 @@ class TanhGaussianActor(nn.Module):
         self.head.init_member(m, 1.0, generator)
 
     def _params(self) -> list[torch.Tensor]:
-        return stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
+        return self._stack
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
@@ -152,7 +179,7 @@ class TanhGaussianActor(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def _no_masks(self) -> list[list[None]]:
-        return [[None]] * len(self.hidden)
+        return [[None]] * self.plan.layers
 
     @no_grad
     def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, ActorTape]:
@@ -190,7 +217,7 @@ class TanhGaussianActor(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
 
-class EnsembleCritic(nn.Module):
+class EnsembleCritic(_HotParams):
     """Critic members Q_m(s, a), each with its own regularizer.
 
     Layer order per hidden layer: Linear → Dropout → LayerNorm → ReLU (DroQ's order); SN on the
@@ -241,6 +268,11 @@ class EnsembleCritic(nn.Module):
         self._order = [stacked[id(p)] for p in self.parameters()]
         # Its inverse: which of `parameters()` each MLPStack parameter is (for `grads`' `out`).
         self._stack_order = sorted(range(len(self._order)), key=self._order.__getitem__)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.__dict__["_hidden_weights"] = [layer.weight for layer in self.hidden]
+        self.__dict__["_stack_fixed"] = self._stacked(self._hidden_weights)  # The weights as they are stored.
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -260,13 +292,13 @@ class EnsembleCritic(nn.Module):
         """One power-iteration step of the running singular vectors (Gogianu et al., 2021)."""
         if self.sn_mode == "none" or self.sn_layer is None:
             return
-        w = self.hidden[self.sn_layer].weight  # [M, in, out]
+        w = self._hidden_weights[self.sn_layer]  # [M, in, out]
         self.sn_u.copy_(F.normalize(torch.bmm(w, self.sn_v.unsqueeze(-1)).squeeze(-1), dim=-1))
         self.sn_v.copy_(F.normalize(torch.bmm(self.sn_u.unsqueeze(1), w).squeeze(1), dim=-1))
 
     def sigma(self) -> torch.Tensor:
         """σ_m = uᵀ W v per member, differentiable in W (the gradient flows through the norm)."""
-        w = self.hidden[self.sn_layer].weight  # type: ignore[index]
+        w = self._hidden_weights[self.sn_layer]  # type: ignore[index]
         return torch.einsum("mi,mio,mo->m", self.sn_u, w, self.sn_v)
 
     def _plan(self) -> Plan:
@@ -302,20 +334,19 @@ class EnsembleCritic(nn.Module):
         of that keep probability, so its mean is exactly 1; the probability is the spec's to
         within 2⁻¹⁷ (8·10⁻⁶).
         """
-        layers = len(self.hidden)
+        layers = len(self._hidden_weights)
         if generators is None or self.do_mode == "none":
             return [[None] * len(self.plan.runs) for _ in range(layers)]
         per = self.members_per_spec
         out: list[list[torch.Tensor | None]] = []
-        for layer in self.hidden:
-            width = layer.weight.shape[-1]
+        for weight in self._hidden_weights:
+            width = weight.shape[-1]
             row: list[torch.Tensor | None] = []
             for run in self.plan.runs:
                 if not run.dropout:
                     row.append(None)
                     continue
-                masks = torch.empty(run.stop - run.start, batch, width, dtype=layer.weight.dtype,
-                                    device=layer.weight.device)
+                masks = torch.empty(run.stop - run.start, batch, width, dtype=weight.dtype, device=weight.device)
                 for first in range(run.start, run.stop, per):
                     rate, generator = self.specs[first].dropout, generators[first // per]
                     into = masks[first - run.start : first - run.start + per]
@@ -327,7 +358,7 @@ class EnsembleCritic(nn.Module):
                     kept = round((1.0 - rate) * 65536)
                     if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
                         raise ValueError(f"dropout {rate} is below the masks' resolution")
-                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=layer.weight.device)
+                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=weight.device)
                     words.random_(-(2**63), None, generator=generator)  # All 64 bits.
                     bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
                     keep_mask(bits, kept, out=into)
@@ -337,7 +368,7 @@ class EnsembleCritic(nn.Module):
 
     def _weights(self) -> tuple[list[torch.Tensor], torch.Tensor | None]:
         """The hidden weight matrices as used (the SN layer's divided by σ for SN members), and σ."""
-        weights = [layer.weight for layer in self.hidden]
+        weights = list(self._hidden_weights)
         if self.sn_layer is None or self.sn_mode == "none":
             return weights, None
         sigma = self.sigma()
@@ -351,15 +382,15 @@ class EnsembleCritic(nn.Module):
 
     def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         """MLPStack's parameters: `_stacked` with the output bias as it enters Q."""
-        params = self._stacked(weights)
+        params = list(self._stack_fixed)
+        params[0 : 2 * len(weights) : 2] = weights
         params[-1] = self._out_bias()
         return params
 
     def _out_bias(self) -> torch.Tensor:
         """The last layer's bias as it enters Q: zero for FN members."""
-        if self.fn_mode == "none":
-            return self.out.bias
-        return self.out.bias * self.out_bias_keep
+        bias = self._stack_fixed[-1]
+        return bias if self.fn_mode == "none" else bias * self.out_bias_keep
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
                  dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
@@ -446,7 +477,7 @@ class EnsembleCritic(nn.Module):
         if tape.sigma is not None:
             # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
             i = 2 * self.sn_layer  # type: ignore[operator]
-            w: torch.Tensor = self.hidden[self.sn_layer].weight  # type: ignore[index, assignment]
+            w = self._hidden_weights[self.sn_layer]  # type: ignore[index]
             u, v, mask = typing.cast("tuple[torch.Tensor, ...]", (self.sn_u, self.sn_v, self.sn_mask))
             d_sigma = (grads[i] * w).sum((1, 2)).div_(tape.sigma.square()).neg_()
             if self.sn_mode == "some":

@@ -192,3 +192,32 @@ def test_actor_node_matches_the_layer_by_layer_actor_with_gradients() -> None:
     for (name, _), x, y in zip(actor.named_parameters(), grads, grads_ref, strict=True):
         assert torch.allclose(x, y, atol=1e-5, rtol=1e-4), name
         assert torch.count_nonzero(x) > 0, name
+
+
+@pytest.mark.parametrize("spec", ["ln", "sn", "fn+do0.1"])
+def test_the_kept_parameter_lists_follow_deepcopy_assign_and_to(spec: str) -> None:
+    """The networks read their parameters from plain lists (`_refresh`): a copy must read its own,
+    and a network whose parameters were replaced must read the new ones."""
+    import copy
+
+    torch.manual_seed(0)
+    critic = make_critic([spec], obs_dim=5)
+    actor = TanhGaussianActor(1, 5, 2, [16, 16])
+    actor.init_member(0, torch.Generator().manual_seed(1))
+    obs, act = torch.randn(2, 8, 5), torch.randn(2, 8, 2)
+    target = copy.deepcopy(critic)
+    assert all(a is b for a, b in zip(target._hidden_weights, (layer.weight for layer in target.hidden)))
+    with torch.no_grad():
+        critic.hidden[0].weight.add_(torch.randn_like(critic.hidden[0].weight))  # Moves the online critic only.
+        assert torch.allclose(target.run(obs, act)[0], target.reference_forward(obs, act), atol=1e-5)
+        assert not torch.allclose(target.run(obs, act)[0], critic.run(obs, act)[0], atol=1e-3)
+        # assign=True puts new parameter objects in place.
+        fresh = {k: v + 0.1 * torch.randn_like(v) for k, v in critic.state_dict().items()}
+        critic.load_state_dict(fresh, strict=False, assign=True)
+        assert critic.hidden[0].weight is not target.hidden[0].weight
+        assert torch.allclose(critic.run(obs, act)[0], critic.reference_forward(obs, act), atol=1e-5)
+        actor.load_state_dict({k: torch.randn_like(v) for k, v in actor.state_dict().items()}, assign=True)
+        actor = actor.to(torch.float64).to(torch.float32)
+        mean, log_std, _ = actor.run(obs[:1])
+        ref_mean, ref_log_std = actor.reference_forward(obs[:1])
+        assert torch.allclose(mean, ref_mean, atol=1e-5) and torch.allclose(log_std, ref_log_std, atol=1e-5)
