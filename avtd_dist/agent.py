@@ -160,13 +160,13 @@ class SACGroup:
     def _target(self, batch: Batch, dropout: Sequence[torch.Generator] | None,
                 noise: Sequence[torch.Generator]) -> torch.Tensor:
         """The critic target y, [K, B] (no gradient); a′ noise drawn from `noise`."""
-        mean, log_std = self.actor(batch.next_obs)
+        head, _ = self.actor.run_head(batch.next_obs)
         alpha = self.log_alpha.exp().unsqueeze(-1)
         if self.config.backup == "deterministic":
-            next_act, next_logp = torch.tanh(mean), None
+            next_act, next_logp = torch.tanh(head[..., : self.act_dim]), None
         else:
-            eps = self._noise(tuple(mean.shape[1:]), noise)
-            next_act, next_logp = losses.tanh_gaussian_sample(mean, log_std, eps)
+            eps = self._noise((head.shape[1], self.act_dim), noise)
+            next_act, next_logp = self.actor.sample(head, eps)
         next_q = self._q(self.target_critic, batch.next_obs, next_act, dropout)
         return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha, self.config.gamma)
 
@@ -223,9 +223,9 @@ class SACGroup:
         Draws the actions' noise, then (DroQ) the critics' dropout masks, from the agents' streams.
         `out`: where to write the gradients (shaped as the parameters), else new tensors.
         """
-        mean, log_std, actor_tape = self.actor.run(obs)
-        noise = self._noise(tuple(mean.shape[1:]), self.generators)
-        act, logp, sample_tape = losses.tanh_gaussian_forward(mean, log_std, noise)
+        head, actor_tape = self.actor.run_head(obs)
+        noise = self._noise((head.shape[1], self.act_dim), self.generators)
+        act, logp = self.actor.sample(head, noise)
         # DroQ keeps dropout on in the critic pass of the actor loss too.
         q, critic_tape = self.critic.run(self._pairs(obs), self._pairs(act), dropout)
         alpha = self.log_alpha.exp().unsqueeze(-1)
@@ -233,8 +233,8 @@ class SACGroup:
         # Each agent's action feeds both of its critics: their gradients add up.
         grad_act = self.critic.action_grad(critic_tape, grad_q.view(q.shape))
         grad_act = grad_act.view(self.k, NUM_CRITICS, *grad_act.shape[1:]).sum(1)
-        grad_mean, grad_log_std = losses.tanh_gaussian_backward(sample_tape, grad_act, grad_logp)
-        return self.actor.grads(actor_tape, grad_mean, grad_log_std, out=out), logp, info
+        grad_head = self.actor.sample_grad(head, noise, act, grad_act, grad_logp)
+        return self.actor.grads(actor_tape, grad_head, out=out), logp, info
 
     def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
         grads, logp, info = self.actor_grads(obs, dropout, out=self.actor_opt.grads)

@@ -267,6 +267,51 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
 }
 #endif
 
+/* The tanh-Gaussian policy's sample (SAC, Haarnoja et al. 2018, eq. 21) from the actor head's
+   output. head is [M, B, 2A], element (m, b, c) at head + m*hm + b*hb + c*hc: μ in columns
+   [0, A), log σ before its clip to [lo, hi] in [A, 2A); noise ε and a are contiguous [M, B, A],
+   logp [M, B]. u = μ + σε, a = tanh u, log π = Σ_j −ε²/2 − log σ − log(2π)/2 − 2(log 2 − u −
+   softplus(−2u)), softplus(x) = x above 20 as torch's. One thread: M·B·A is a few thousand values. */
+static inline float clip(float x, float lo, float hi) { return x < lo ? lo : x > hi ? hi : x; }
+
+void tanh_gaussian_fwd(const float *head, long hm, long hb, long hc, const float *noise, float *a, float *logp,
+                       long M, long B, long A, float lo, float hi) {
+    const float half_log_2pi = 0.91893853320467274f, log_2 = 0.69314718055994531f;
+    for (long m = 0; m < M; m++)
+        for (long b = 0; b < B; b++) {
+            const float *h = head + m * hm + b * hb, *e = noise + (m * B + b) * A;
+            float *ar = a + (m * B + b) * A, s = 0.f;
+            for (long j = 0; j < A; j++) {
+                float ls = clip(h[(A + j) * hc], lo, hi);
+                float u = h[j * hc] + expf(ls) * e[j], x = -2.f * u;
+                float sp = x > 20.f ? x : log1pf(expf(x));
+                ar[j] = tanhf(u);
+                s += (-0.5f * e[j] * e[j] - ls - half_log_2pi) - 2.f * (log_2 - u - sp);
+            }
+            logp[m * B + b] = s;
+        }
+}
+
+/* Its backward pass: from dL/da [M, B, A] (contiguous) and dL/d log π (element (m, b) at
+   gl + m*gm + b*gb), dL/dhead into grad_head [M, B, 2A] (contiguous): dμ = du = da·(1 − a²) +
+   2·dlogπ·a, d log σ = (du·σ·ε − dlogπ) where lo ≤ log σ ≤ hi before the clip, else 0. */
+void tanh_gaussian_bwd(const float *head, long hm, long hb, long hc, const float *noise, const float *a,
+                       const float *ga, const float *gl, long gm, long gb, float *grad_head,
+                       long M, long B, long A, float lo, float hi) {
+    for (long m = 0; m < M; m++)
+        for (long b = 0; b < B; b++) {
+            const float *h = head + m * hm + b * hb;
+            long r = (m * B + b) * A;
+            float g = gl[m * gm + b * gb], *out = grad_head + 2 * r;
+            for (long j = 0; j < A; j++) {
+                float raw = h[(A + j) * hc], aj = a[r + j];
+                float du = ga[r + j] * (1.f - aj * aj) + 2.f * g * aj;
+                out[j] = du;
+                out[A + j] = (raw >= lo && raw <= hi) ? du * expf(raw) * noise[r + j] - g : 0.f;
+            }
+        }
+}
+
 /* The entry points above with their arguments in one array of longs (pointers as addresses, 0 for
    NULL): one argument for ctypes to convert instead of up to sixteen. */
 #define P(i) ((float *)a[i])
@@ -280,6 +325,12 @@ void ln_relu_backward_v(const long *a) {
 void gemm_batched_v(const long *a) {
     gemm_batched(P(0), P(1), P(2), a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
                  (int)a[15]);
+}
+void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
+    tanh_gaussian_fwd(P(0), a[1], a[2], a[3], P(4), P(5), P(6), a[7], a[8], a[9], lo, hi);
+}
+void tanh_gaussian_bwd_v(const long *a, float lo, float hi) {
+    tanh_gaussian_bwd(P(0), a[1], a[2], a[3], P(4), P(5), P(6), P(7), a[8], a[9], P(10), a[11], a[12], a[13], lo, hi);
 }
 #undef P
 
@@ -381,6 +432,8 @@ def _build() -> ctypes.CDLL:
     for name in ("bias_mask_relu_v", "ln_relu_backward_v", "gemm_batched_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args], None
     lib.ln_relu_forward_v.argtypes, lib.ln_relu_forward_v.restype = [args, ctypes.c_float], None
+    for name in ("tanh_gaussian_fwd_v", "tanh_gaussian_bwd_v"):
+        getattr(lib, name).argtypes, getattr(lib, name).restype = [args, ctypes.c_float, ctypes.c_float], None
     lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
     lib.fma_peak.restype = ctypes.c_int
     return lib
@@ -424,7 +477,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 11, 14, 16)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 10, 11, 14, 16)}
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:
@@ -626,6 +679,39 @@ def ln_relu_backward(grad: torch.Tensor, out: torch.Tensor, n: torch.Tensor, rst
     library().ln_relu_backward_v(_ARGS[14](grad.data_ptr(), out.data_ptr(), n.data_ptr(),  # type: ignore[union-attr]
                                            rstd.data_ptr(), scale.data_ptr(), _ptr(mask), *ptrs, m, b, w, threads))
     return grad
+
+
+def tanh_gaussian_forward(head: torch.Tensor, noise: torch.Tensor, lo: float, hi: float,
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """a [M, B, A] and log π [M, B] of the tanh-Gaussian sample from the actor head's output head
+    [M, B, 2A] (μ, then log σ before its clip to [lo, hi]; any strides) and noise [M, B, A]
+    (contiguous): `losses.tanh_gaussian_forward`'s arithmetic in one pass."""
+    m, b, two_a = head.shape
+    act = two_a // 2
+    if two_a != 2 * act or noise.shape != (m, b, act):
+        raise ValueError(f"tanh_gaussian_forward: head {tuple(head.shape)}, noise {tuple(noise.shape)}")
+    a = noise.new_empty((m, b, act))
+    logp = noise.new_empty((m, b))
+    library().tanh_gaussian_fwd_v(_ARGS[10](head.data_ptr(), *head.stride(), noise.data_ptr(),  # type: ignore[union-attr]
+                                            a.data_ptr(), logp.data_ptr(), m, b, act), lo, hi)
+    return a, logp
+
+
+def tanh_gaussian_backward(head: torch.Tensor, noise: torch.Tensor, a: torch.Tensor, grad_a: torch.Tensor,
+                           grad_logp: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    """dL/d(head) [M, B, 2A] of `tanh_gaussian_forward` from dL/da [M, B, A] (contiguous) and
+    dL/d log π [M, B] (any strides): the clip passes the log σ gradient where lo ≤ log σ ≤ hi."""
+    m, b, two_a = head.shape
+    act = two_a // 2
+    if noise.shape != (m, b, act) or a.shape != noise.shape or grad_a.shape != noise.shape or \
+            grad_logp.shape != (m, b):
+        raise ValueError(f"tanh_gaussian_backward: head {tuple(head.shape)}, noise {tuple(noise.shape)}, "
+                         f"a {tuple(a.shape)}, grad_a {tuple(grad_a.shape)}, grad_logp {tuple(grad_logp.shape)}")
+    grad_head = noise.new_empty((m, b, two_a))
+    library().tanh_gaussian_bwd_v(_ARGS[14](head.data_ptr(), *head.stride(), noise.data_ptr(),  # type: ignore[union-attr]
+                                            a.data_ptr(), grad_a.data_ptr(), grad_logp.data_ptr(),
+                                            *grad_logp.stride(), grad_head.data_ptr(), m, b, act), lo, hi)
+    return grad_head
 
 
 FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to cover the FMA latency).

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from avtd_dist import mlp_kernel
+from avtd_dist import losses, mlp_kernel, native
 from avtd_dist.mlp_kernel import FN_EPS, LN_EPS, MLPStack, Plan, Run
 from avtd_dist.nograd import no_grad
 from avtd_dist.specs import RegularizerSpec
@@ -119,6 +119,12 @@ class _HotParams(nn.Module):
         return out
 
 
+def _c_sample(head: torch.Tensor, *contiguous: torch.Tensor) -> bool:
+    """Whether the tanh-Gaussian sample runs in the C kernel: a float32 CPU head of any strides
+    and contiguous float32 CPU tensors beside it (`native.usable`)."""
+    return head.dim() == 3 and head.is_cpu and head.dtype is torch.float32 and native.usable(*contiguous)
+
+
 def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinear],
                  ln: Sequence[torch.Tensor], out: EnsembleLinear) -> list[torch.Tensor]:
     """MLPStack's parameter order: W_i, b_i per hidden layer, the LN scales and biases, the last layer."""
@@ -126,11 +132,6 @@ def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinea
     for weight, layer in zip(weights, hidden):
         params += [weight, layer.bias]
     return [*params, *ln, out.weight, out.bias]
-
-
-class ActorTape(NamedTuple):
-    kernel: mlp_kernel.Tape
-    log_std: torch.Tensor  # Before the clip.
 
 
 class CriticTape(NamedTuple):
@@ -172,8 +173,7 @@ class TanhGaussianActor(_HotParams):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
         if not torch.is_grad_enabled():
-            mean, log_std, _ = self.run(obs)
-            return mean, log_std
+            return self.run(obs)
         out = MLPStack.apply(self.plan, self._no_masks(), obs, *self._params())
         mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
@@ -182,22 +182,49 @@ class TanhGaussianActor(_HotParams):
         return [[None]] * self.plan.layers
 
     @no_grad
-    def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, ActorTape]:
-        """`forward` without autograd, and the tape that `grads` differentiates it with."""
-        out, tape = self.kernel_forward(self.plan, self._no_masks(), obs, self._params())
-        mean, raw = out.chunk(2, dim=-1)
-        return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), ActorTape(tape, raw)
+    def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward` without autograd."""
+        mean, raw = self.run_head(obs)[0].chunk(2, dim=-1)
+        return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     @no_grad
-    def grads(self, tape: ActorTape, grad_mean: torch.Tensor, grad_log_std: torch.Tensor,
+    def run_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, mlp_kernel.Tape]:
+        """The head's output [M, B, 2·|A|] (μ, then log σ before its clip) and the tape `grads` takes."""
+        return self.kernel_forward(self.plan, self._no_masks(), obs, self._params())
+
+    @no_grad
+    def sample(self, head: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """a = tanh(μ + σ·ε) [M, B, |A|] and log π(a|s) [M, B] from a `run_head` output and ε.
+
+        On the CPU in the C kernel (`native.tanh_gaussian_forward`), else
+        `losses.tanh_gaussian_forward`: the same arithmetic (the tests hold them to each other).
+        """
+        if _c_sample(head, noise):
+            return native.tanh_gaussian_forward(head, noise, LOG_STD_MIN, LOG_STD_MAX)
+        mean, raw = head.chunk(2, dim=-1)
+        return losses.tanh_gaussian_forward(mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)[:2]
+
+    @no_grad
+    def sample_grad(self, head: torch.Tensor, noise: torch.Tensor, act: torch.Tensor, grad_act: torch.Tensor,
+                    grad_logp: torch.Tensor) -> torch.Tensor:
+        """dL/d(head) [M, B, 2·|A|] of `sample` from dL/da and dL/d log π: through the sample, then
+        the log σ clip (which passes the gradient where min ≤ log σ ≤ max, as torch.clamp's backward)."""
+        if _c_sample(head, noise, act, grad_act) and grad_logp.is_cpu and grad_logp.dtype is torch.float32:
+            return native.tanh_gaussian_backward(head, noise, act, grad_act, grad_logp, LOG_STD_MIN, LOG_STD_MAX)
+        mean, raw = head.chunk(2, dim=-1)
+        std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+        grad_mean, grad_log_std = losses.tanh_gaussian_backward((act, std, noise), grad_act, grad_logp)
+        inside = (raw >= LOG_STD_MIN) & (raw <= LOG_STD_MAX)
+        return torch.cat([grad_mean, grad_log_std * inside], dim=-1)
+
+    @no_grad
+    def grads(self, tape: mlp_kernel.Tape, grad_head: torch.Tensor,
               out: Sequence[torch.Tensor] | None = None) -> list[torch.Tensor]:
-        """d/d(parameters), in `parameters()` order, from dL/dμ and dL/d log σ of a `run`.
+        """d/d(parameters), in `parameters()` order, from dL/d(head) of a `run_head`.
 
         out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
         """
-        # The clip passes the gradient where min ≤ log σ ≤ max (torch.clamp's backward).
-        inside = (tape.log_std >= LOG_STD_MIN) & (tape.log_std <= LOG_STD_MAX)
-        _, grads = mlp_kernel.backward(tape.kernel, torch.cat([grad_mean, grad_log_std * inside], dim=-1), out=out)
+        _, grads = mlp_kernel.backward(tape, grad_head, out=out)
         return grads  # type: ignore[return-value]  # stack_params' order is the registration order.
 
     def reference_forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

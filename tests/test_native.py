@@ -368,3 +368,62 @@ def test_the_row_kernel_ablation_keeps_the_products_it_is_given() -> None:
         with native.gemm_override(True):
             assert native.gemm_on() == bool(native.library().gemm_available())  # type: ignore[union-attr]
             assert not native.usable(torch.zeros(2, 3))
+
+
+def _head_and_noise(m: int, b: int, act: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """A head output laid out as the narrow product leaves it ([M, 2A, B] transposed) with log σ
+    values below, inside and above the clip, means large enough for softplus's linear branch."""
+    g = torch.Generator().manual_seed(seed)
+    head = torch.empty(m, 2 * act, b).transpose(1, 2)
+    head[..., :act] = torch.randn(m, b, act, generator=g) * 8.0
+    head[..., act:] = torch.rand(m, b, act, generator=g) * 16.0 - 13.0  # [-13, 3): both sides of [-10, 2].
+    head[0, 0, 0] = -60.0  # softplus(-2u) at 120, where exp overflows float32.
+    return head, torch.randn(m, b, act, generator=g)
+
+
+@pytest.mark.parametrize(("m", "b", "act"), [(1, 256, 3), (5, 7, 1), (2, 33, 6)])
+def test_the_tanh_gaussian_kernel_matches_the_formula_and_its_autograd(m: int, b: int, act: int) -> None:
+    from avtd_dist import losses
+    from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN
+
+    head, noise = _head_and_noise(m, b, act)
+    assert not head.is_contiguous()
+    a, logp = native.tanh_gaussian_forward(head, noise, LOG_STD_MIN, LOG_STD_MAX)
+    # The reference: the formula op by op in float64 under autograd, through the clip.
+    h64 = head.double().requires_grad_(True)
+    mean, raw = h64.chunk(2, dim=-1)
+    ref_a, ref_logp = losses.tanh_gaussian_sample_reference(mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), noise.double())
+    torch.testing.assert_close(a.double(), ref_a.detach(), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(logp.double(), ref_logp.detach(), atol=2e-5, rtol=1e-5)
+    g = torch.Generator().manual_seed(1)
+    grad_a = torch.randn(m, b, act, generator=g)
+    grad_logp = torch.randn(m, 1, generator=g).expand(m, b)  # As the actor loss gives it: α/B per agent.
+    grad = native.tanh_gaussian_backward(head, noise, a, grad_a, grad_logp, LOG_STD_MIN, LOG_STD_MAX)
+    (ref_grad,) = torch.autograd.grad((ref_a * grad_a.double()).sum() + (ref_logp * grad_logp.double()).sum(), h64)
+    torch.testing.assert_close(grad.double(), ref_grad, atol=2e-5, rtol=1e-4)
+    outside = (head[..., act:] < LOG_STD_MIN) | (head[..., act:] > LOG_STD_MAX)
+    assert outside.any() and (~outside).any() and bool((grad[..., act:][outside] == 0).all())
+
+
+def test_the_actor_samples_the_same_in_c_and_in_torch() -> None:
+    from avtd_dist.networks import TanhGaussianActor
+
+    actor = TanhGaussianActor(2, 4, 3, [16])
+    head, noise = _head_and_noise(2, 9, 3, seed=2)
+    grad_a, grad_logp = torch.randn(2, 9, 3), torch.randn(2, 9)
+    c = actor.sample(head, noise)
+    c_grad = actor.sample_grad(head, noise, c[0], grad_a, grad_logp)
+    with native.disabled():
+        t = actor.sample(head, noise)
+        t_grad = actor.sample_grad(head, noise, t[0], grad_a, grad_logp)
+    for x, y in zip((*c, c_grad), (*t, t_grad)):
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5)
+
+
+def test_the_tanh_gaussian_kernel_names_shapes_that_do_not_fit() -> None:
+    head, noise = _head_and_noise(2, 5, 3)
+    with pytest.raises(ValueError, match=r"head \(2, 5, 6\), noise \(2, 5, 2\)"):
+        native.tanh_gaussian_forward(head, noise[..., :2].contiguous(), -10.0, 2.0)
+    a, _ = native.tanh_gaussian_forward(head, noise, -10.0, 2.0)
+    with pytest.raises(ValueError, match=r"grad_logp \(2, 4\)"):
+        native.tanh_gaussian_backward(head, noise, a, a, torch.zeros(2, 4), -10.0, 2.0)

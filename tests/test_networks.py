@@ -218,6 +218,6 @@ def test_the_kept_parameter_lists_follow_deepcopy_assign_and_to(spec: str) -> No
         assert torch.allclose(critic.run(obs, act)[0], critic.reference_forward(obs, act), atol=1e-5)
         actor.load_state_dict({k: torch.randn_like(v) for k, v in actor.state_dict().items()}, assign=True)
         actor = actor.to(torch.float64).to(torch.float32)
-        mean, log_std, _ = actor.run(obs[:1])
+        mean, log_std = actor.run(obs[:1])
         ref_mean, ref_log_std = actor.reference_forward(obs[:1])
         assert torch.allclose(mean, ref_mean, atol=1e-5) and torch.allclose(log_std, ref_log_std, atol=1e-5)
