@@ -268,51 +268,48 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     outputs = [*inputs[1:], feature]
     for i in reversed(range(layers)):
         scale_parts = plan.cut(scales[i]) if plan.has_ln else None
-        out_parts, grad_parts = plan.cut(outputs[i]), plan.cut(grad)
-        # One decision per layer, as in `forward`; the C kernel takes the LayerNorm runs.
-        c_layer = plan.has_ln and native.usable(grad, outputs[i], scales[i], *tape.normed[i], *tape.rstds[i],
-                                                *tape.masks[i])
-        in_c = [c_layer and run.layer_norm for run in plan.runs]
+        out_parts = plan.cut(outputs[i])
         # In place: `grad` is this pass's own (a fresh product), and writing into it spares a cold buffer.
-        if not any(in_c):
-            dz = torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
-        else:  # The C kernel applies ReLU's threshold in its own pass.
-            dz = grad
-            for r, (gpart, opart) in enumerate(zip(grad_parts, out_parts)):
-                if not in_c[r]:
-                    torch.ops.aten.threshold_backward.grad_input(gpart, opart, 0, grad_input=gpart)
+        dz = grad
         if plan.has_ln and params:
             # Members without LayerNorm have a zero gradient for its (unused) parameters.
             grads_scale[i] = torch.zeros_like(scales[i]) if out is None else out[2 * layers + i].zero_()
             grads_shift[i] = torch.zeros_like(scales[i]) if out is None else out[3 * layers + i].zero_()
-        if params and any(in_c):
-            grads_b[i] = dz.new_empty((dz.shape[0], 1, dz.shape[2])) if out is None else out[2 * i + 1]
-        for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
-            sl = slice(run.start, run.stop)
-            if in_c[r]:
-                sums = (grads_scale[i][sl], grads_shift[i][sl], grads_b[i][sl]) if params else None
-                native.ln_relu_backward(dpart, out_parts[r], tape.normed[i][r], tape.rstds[i][r],  # type: ignore[arg-type]
-                                        scale_parts[r], tape.masks[i][r], sums)  # type: ignore[index]
-                continue
-            if run.layer_norm:
-                n, rstd = tape.normed[i][r], tape.rstds[i][r]
-                if params:
-                    torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
-                    torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
-                zero, one = _ln_rows(n)  # type: ignore[arg-type]
-                dn = dpart.mul_(scale_parts[r])  # type: ignore[index]
-                dh = torch.ops.aten.native_layer_norm_backward(
-                    dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]  # type: ignore[union-attr]
-                torch.mul(dh, rstd, out=dpart)
-            mask = tape.masks[i][r]
-            if mask is not None:
-                dpart.mul_(mask)
-            if params and any(in_c):
-                torch.sum(dpart, 1, keepdim=True, out=grads_b[i][sl])
+        # One decision per layer, as in `forward`: the C kernel takes every run (LayerNorm or not)
+        # in one pass per row, with the bias gradient's column sums.
+        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
+        if native.usable(grad, outputs[i], *ln_saved, *tape.masks[i]):
+            if params:
+                grads_b[i] = dz.new_empty((dz.shape[0], 1, dz.shape[2])) if out is None else out[2 * i + 1]
+            for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
+                sl = slice(run.start, run.stop)
+                if run.layer_norm:
+                    sums = (grads_scale[i][sl], grads_shift[i][sl], grads_b[i][sl]) if params else None
+                    native.ln_relu_backward(dpart, out_parts[r], tape.normed[i][r], tape.rstds[i][r],  # type: ignore[arg-type]
+                                            scale_parts[r], tape.masks[i][r], sums)  # type: ignore[index]
+                else:
+                    native.relu_backward(dpart, out_parts[r], tape.masks[i][r], grads_b[i][sl] if params else None)
+        else:
+            torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
+            for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
+                sl = slice(run.start, run.stop)
+                if run.layer_norm:
+                    n, rstd = tape.normed[i][r], tape.rstds[i][r]
+                    if params:
+                        torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
+                        torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
+                    zero, one = _ln_rows(n)  # type: ignore[arg-type]
+                    dn = dpart.mul_(scale_parts[r])  # type: ignore[index]
+                    dh = torch.ops.aten.native_layer_norm_backward(
+                        dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]  # type: ignore[union-attr]
+                    torch.mul(dh, rstd, out=dpart)
+                mask = tape.masks[i][r]
+                if mask is not None:
+                    dpart.mul_(mask)
+            if params:
+                grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
         if params:
             grads_w[i] = _mm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
-            if not any(in_c):
-                grads_b[i] = torch.sum(dz, 1, keepdim=True, out=dest(2 * i + 1))
         if i > 0:
             grad = _mm(dz, weights[i].transpose(1, 2))
         elif x_cols is not None:

@@ -179,6 +179,52 @@ void ln_relu_backward(float *grad, const float *out, const float *n, const float
     }
 }
 
+/* A layer without LayerNorm, backward, in place on grad [m, B, H]: grad <- (out > 0 ? grad : 0) *
+   mask, out being the layer's output and mask [m, B, H] or NULL. With grad_bias ([m, H], or NULL)
+   it also writes the column sums, the matmul bias's gradient; scratch holds threads * m * H floats
+   for the per-thread partial sums. Each thread takes the same rows of every member, so a member's
+   sums do not depend on the group it is in. */
+void relu_backward(float *grad, const float *out, const float *mask, float *grad_bias, float *scratch,
+                   long m, long B, long H, int threads) {
+    const int sums = grad_bias != NULL;
+    const long per = m * H;
+    #pragma omp parallel num_threads(threads)
+    {
+        int T = omp_get_num_threads(), t = omp_get_thread_num();
+        float *acc = sums ? scratch + t * per : NULL;
+        if (sums) memset(acc, 0, sizeof(float) * per);
+        long lo = B * t / T, hi = B * (t + 1) / T;
+        for (long k = 0; k < m; k++) {
+            float *ab = sums ? acc + k * H : NULL;
+            for (long b = lo; b < hi; b++) {
+                long r = k * B + b;
+                float *g = grad + r * H;
+                const float *o = out + r * H, *mk = mask ? mask + r * H : NULL;
+                if (mk) {
+                    #pragma omp simd
+                    for (long j = 0; j < H; j++) g[j] = (o[j] > 0.f ? g[j] : 0.f) * mk[j];
+                } else {
+                    #pragma omp simd
+                    for (long j = 0; j < H; j++) g[j] = o[j] > 0.f ? g[j] : 0.f;
+                }
+                if (sums) {
+                    #pragma omp simd
+                    for (long j = 0; j < H; j++) ab[j] += g[j];
+                }
+            }
+        }
+        if (sums) {
+            #pragma omp barrier
+            #pragma omp for schedule(static)
+            for (long i = 0; i < per; i++) {
+                float s = 0.f;
+                for (int u = 0; u < T; u++) s += scratch[u * per + i];
+                grad_bias[i] = s;
+            }
+        }
+    }
+}
+
 /* Batched matrix products, C[m] = A[m] @ B[m] for m < nb, for x86 with AVX2 and FMA. A [M, K] has
    element (i, k) at A + i*ars + k*acs, B [K, N] element (k, j) at B + k*brs + j*bcs, C [M, N] is
    row-major with row stride ldc; as, bs, cs are the batch strides. N is a multiple of 16. Each
@@ -326,6 +372,7 @@ void gemm_batched_v(const long *a) {
     gemm_batched(P(0), P(1), P(2), a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
                  (int)a[15]);
 }
+void relu_backward_v(const long *a) { relu_backward(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], (int)a[8]); }
 void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
     tanh_gaussian_fwd(P(0), a[1], a[2], a[3], P(4), P(5), P(6), a[7], a[8], a[9], lo, hi);
 }
@@ -429,7 +476,7 @@ def _build() -> ctypes.CDLL:
     lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
     lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
     args = ctypes.c_char_p  # A `_ARGS` bytes object: the array of longs.
-    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "gemm_batched_v"):
+    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "relu_backward_v", "gemm_batched_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args], None
     lib.ln_relu_forward_v.argtypes, lib.ln_relu_forward_v.restype = [args, ctypes.c_float], None
     for name in ("tanh_gaussian_fwd_v", "tanh_gaussian_bwd_v"):
@@ -477,7 +524,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 10, 11, 14, 16)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16)}
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:
@@ -712,6 +759,24 @@ def tanh_gaussian_backward(head: torch.Tensor, noise: torch.Tensor, a: torch.Ten
                                             a.data_ptr(), grad_a.data_ptr(), grad_logp.data_ptr(),
                                             *grad_logp.stride(), grad_head.data_ptr(), m, b, act), lo, hi)
     return grad_head
+
+
+def relu_backward(grad: torch.Tensor, out: torch.Tensor, mask: torch.Tensor | None,
+                  grad_bias: torch.Tensor | None) -> torch.Tensor:
+    """A layer without LayerNorm, backward, in place on grad [m, B, H] (returned): ReLU's threshold
+    on the layer's output `out`, then the dropout mask (or None); with `grad_bias` (a contiguous
+    [m, 1, H]) also the matmul bias's gradient, the column sums. Every tensor as `usable` takes."""
+    m, b, w = grad.shape
+    _check_rows("relu_backward", grad, None, mask)
+    if out.shape != grad.shape or (grad_bias is not None and (grad_bias.numel() != m * w
+                                                              or not grad_bias.is_contiguous())):
+        raise ValueError(f"relu_backward: grad {tuple(grad.shape)}, out {tuple(out.shape)}, "
+                         f"grad_bias {_shape(grad_bias)}")
+    threads = torch.get_num_threads()
+    scratch = grad.new_empty(threads * m * w) if grad_bias is not None else None
+    library().relu_backward_v(_ARGS[9](grad.data_ptr(), out.data_ptr(), _ptr(mask), _ptr(grad_bias),  # type: ignore[union-attr]
+                                       _ptr(scratch), m, b, w, threads))
+    return grad
 
 
 FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to cover the FMA latency).

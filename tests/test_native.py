@@ -222,6 +222,24 @@ def test_shapes_that_do_not_fit_are_named() -> None:
     with pytest.raises(ValueError, match="sums"):
         native.ln_relu_backward(torch.randn(2, 4, 8), h, n, rstd, torch.ones(2, 1, 8), None,
                                 (torch.empty(2, 1, 8), torch.empty(2, 1, 8), torch.empty(1, 1, 8)))
+    with pytest.raises(ValueError, match=r"relu_backward: grad \(2, 4, 8\), out \(2, 4, 7\)"):
+        native.relu_backward(torch.randn(2, 4, 8), torch.randn(2, 4, 7), None, None)
+    with pytest.raises(ValueError, match=r"grad_bias \(1, 1, 8\)"):
+        native.relu_backward(torch.randn(2, 4, 8), h, None, torch.empty(1, 1, 8))
+
+
+def test_the_relu_backward_kernel_matches_torch_with_and_without_a_mask() -> None:
+    g = torch.Generator().manual_seed(3)
+    out = torch.randn(3, 37, 40, generator=g).relu_()
+    mask = (torch.rand(3, 37, 40, generator=g) > 0.2).float() / 0.8
+    for m in (None, mask):
+        grad = torch.randn(3, 37, 40, generator=g)
+        ref = torch.where(out > 0, grad, 0.0) * (1.0 if m is None else m)
+        bias = torch.empty(3, 1, 40)
+        got = native.relu_backward(grad.clone(), out, m, bias)
+        torch.testing.assert_close(got, ref, atol=0, rtol=0)  # Elementwise: the same bits.
+        torch.testing.assert_close(bias, ref.sum(1, keepdim=True), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(native.relu_backward(grad.clone(), out, m, None), ref, atol=0, rtol=0)
 
 
 def test_float64_and_strided_tensors_are_not_the_kernels() -> None:
