@@ -88,8 +88,11 @@ def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) 
 
     MKL's batched product with few output columns (the critic's Q head, N = 1; the actor's mean
     and log-std head; d/da) runs at a fraction of its rate; the transposed problem, N rows of
-    output against the B-column activation, runs about 4x faster on the same numbers.
+    output against the B-column activation, runs about 4x faster on the same numbers. With the C
+    products on (`native.gemm_on`), the C kernel's `narrow` runs them instead (a contiguous result).
     """
+    if native.narrow_usable(x, w, bias):  # The C kernel's narrow products (with the C products on).
+        return native._narrow(x, w, bias)
     wt, xt = w.transpose(1, 2), x.transpose(1, 2)
     y = torch.bmm(wt, xt) if bias is None else torch.baddbmm(bias.transpose(1, 2), wt, xt)
     return y.transpose(1, 2)

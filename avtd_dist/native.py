@@ -6,11 +6,16 @@ normalization and the per-member affine (LayerNorm members), ReLU; and in a Laye
 backward pass ReLU's threshold, the affine's gradients (column sums), the affine's scale,
 LayerNorm's backward, the 1/σ, the mask and the bias gradient (another column sum). With a
 256-wide row held in L1 cache, one C loop does the forward chain per row and two the backward
-one.
+one (one for a layer without LayerNorm). The actor's tanh-Gaussian sample and its backward pass
+are one loop each over the head's output.
+
+Arguments cross into C packed as one array of longs (`_ARGS`): ctypes converts one argument
+instead of up to sixteen.
 
 The products (`bmm`): on x86 with AVX2 and FMA, the wide batched products of `mlp_kernel` (output
 widths that are multiples of 16) can run in a register-tiled kernel that reads transposed
-operands through their strides. `gemm_choice` says whether it does by default (`AVTD_GEMM`: on
+operands through their strides, and the narrow ones (at most 8 output columns: the heads, d/da)
+in a kernel of per-row dot products. `gemm_choice` says whether they do by default (`AVTD_GEMM`: on
 AMD CPUs, where MKL runs its generic code path). `fma_peak` is the loop `bench flops` times for
 the cores' fused multiply-add limit.
 
@@ -48,6 +53,7 @@ log = logging.getLogger(__name__)
 SOURCE = r"""
 #include <math.h>
 #include <omp.h>
+#include <stdlib.h>
 #include <string.h>
 
 /* x <- (x + bias) * mask over one row; either may be NULL. */
@@ -303,8 +309,83 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
         }
     }
 }
+
+/* Narrow products, C[m] = A[m] @ B[m] (+ bias[m]) for N <= 8 output columns: the heads (Q, N = 1;
+   the actor's mean and log std) and d/da. A's rows are contiguous (A[m][i][k] at A + m*as + i*ars
+   + k), B[m][k][j] is at B + m*bs + k*brs + j*bcs, bias[m][j] at bias + m*bias_s + j (or NULL), C
+   is contiguous [nb, M, N]. Each thread packs B's N columns of a member as contiguous rows of K,
+   then takes R rows of A at a time, R·N <= 8 sums of 8-wide FMAs held in registers (R and N known
+   to the compiler in each case); each output is one thread's sum in a fixed order, so it depends
+   neither on the batch nor on the thread count. */
+typedef float v8 __attribute__((vector_size(32)));
+typedef float v8u __attribute__((vector_size(32), aligned(4)));
+
+static inline __attribute__((always_inline)) void narrow_tile(const float *const *a, const float *bt, long K,
+                                                             const float *bias, float *c, int rows, int R, int N) {
+    v8 acc[4][8];
+    for (int r = 0; r < R; r++)
+        for (int j = 0; j < N; j++) acc[r][j] = (v8){0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f, 0.f};
+    long k = 0;
+    for (; k + 8 <= K; k += 8) {
+        v8 x[4];
+        for (int r = 0; r < R; r++) x[r] = *(const v8u *)(a[r] + k);
+        for (int j = 0; j < N; j++) {
+            v8 w = *(const v8u *)(bt + j * K + k);
+            for (int r = 0; r < R; r++) acc[r][j] += x[r] * w;
+        }
+    }
+    for (int r = 0; r < rows; r++)
+        for (int j = 0; j < N; j++) {
+            v8 v = acc[r][j];
+            float s = ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]));
+            for (long t = k; t < K; t++) s += a[r][t] * bt[j * K + t];
+            c[r * N + j] = bias ? s + bias[j] : s;
+        }
+}
+
+static void narrow_rows(const float *const *a, const float *bt, long K, const float *bias, float *c, int rows,
+                        long N) {
+    switch (N) {  /* R·N <= 8 accumulators, R <= 4. */
+        case 1: narrow_tile(a, bt, K, bias, c, rows, 4, 1); break;
+        case 2: narrow_tile(a, bt, K, bias, c, rows, 4, 2); break;
+        case 3: narrow_tile(a, bt, K, bias, c, rows, 2, 3); break;
+        case 4: narrow_tile(a, bt, K, bias, c, rows, 2, 4); break;
+        case 5: narrow_tile(a, bt, K, bias, c, rows, 1, 5); break;
+        case 6: narrow_tile(a, bt, K, bias, c, rows, 1, 6); break;
+        case 7: narrow_tile(a, bt, K, bias, c, rows, 1, 7); break;
+        default: narrow_tile(a, bt, K, bias, c, rows, 1, 8); break;
+    }
+}
+
+void gemm_narrow(const float *A, const float *B, const float *bias, float *C, long nb, long M, long K, long N,
+                 long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
+    const long R = N == 1 || N == 2 ? 4 : N <= 4 ? 2 : 1;
+    #pragma omp parallel num_threads(threads)
+    {
+        float *bt = (float *)malloc(sizeof(float) * (size_t)(N * K));
+        const float *ap[4];
+        for (long m = 0; m < nb; m++) {
+            const float *Bm = B + m * bs, *Am = A + m * as, *bm = bias ? bias + m * bias_s : NULL;
+            for (long j = 0; j < N; j++)
+                for (long k = 0; k < K; k++) bt[j * K + k] = Bm[k * brs + j * bcs];
+            #pragma omp for schedule(static)
+            for (long i0 = 0; i0 < M; i0 += R) {
+                int rows = M - i0 < R ? (int)(M - i0) : (int)R;
+                for (int r = 0; r < R; r++) ap[r] = Am + (i0 + (r < rows ? r : rows - 1)) * ars;
+                narrow_rows(ap, bt, K, bm, C + (m * M + i0) * N, rows, N);
+            }
+        }
+        free(bt);
+    }
+}
 #else
 int gemm_available(void) { return 0; }
+
+void gemm_narrow(const float *A, const float *B, const float *bias, float *C, long nb, long M, long K, long N,
+                 long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
+    (void)A; (void)B; (void)bias; (void)C; (void)nb; (void)M; (void)K; (void)N; (void)as; (void)ars; (void)bs;
+    (void)brs; (void)bcs; (void)bias_s; (void)threads;
+}
 
 void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
                   long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads) {
@@ -371,6 +452,9 @@ void ln_relu_backward_v(const long *a) {
 void gemm_batched_v(const long *a) {
     gemm_batched(P(0), P(1), P(2), a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
                  (int)a[15]);
+}
+void gemm_narrow_v(const long *a) {
+    gemm_narrow(P(0), P(1), P(2), P(3), a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], (int)a[14]);
 }
 void relu_backward_v(const long *a) { relu_backward(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], (int)a[8]); }
 void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
@@ -476,7 +560,7 @@ def _build() -> ctypes.CDLL:
     lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
     lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
     args = ctypes.c_char_p  # A `_ARGS` bytes object: the array of longs.
-    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "relu_backward_v", "gemm_batched_v"):
+    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "relu_backward_v", "gemm_batched_v", "gemm_narrow_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args], None
     lib.ln_relu_forward_v.argtypes, lib.ln_relu_forward_v.restype = [args, ctypes.c_float], None
     for name in ("tanh_gaussian_fwd_v", "tanh_gaussian_bwd_v"):
@@ -524,7 +608,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 15, 16)}
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:
@@ -541,7 +625,8 @@ def usable(*tensors: torch.Tensor | None) -> bool:
 # ----------------------------------------------------------------- the matrix products
 GEMM_NR = 16  # The product kernel's tile width: B's column count must be a multiple of it.
 _gemm_override: bool | None = None
-_recorders: list[list[tuple[tuple[int, ...], tuple[int, ...]]]] = []
+Recorded = tuple[str, tuple[int, ...], tuple[int, ...]]  # ("bmm" or "narrow", a's shape, b's shape).
+_recorders: list[list[Recorded]] = []
 
 
 def _vendor() -> str:
@@ -611,9 +696,10 @@ def gemm_usable(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = Non
 
 
 @contextlib.contextmanager
-def recording() -> Iterator[list[tuple[tuple[int, ...], tuple[int, ...]]]]:
-    """Within: the shapes (a, b) of every `bmm` call are appended to the list this yields."""
-    calls: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+def recording() -> Iterator[list[Recorded]]:
+    """Within: ("bmm", a's shape, b's shape) of every product of the C kernel (`bmm`; "narrow" for
+    `narrow`'s) is appended to the list this yields."""
+    calls: list[Recorded] = []
     _recorders.append(calls)
     try:
         yield calls
@@ -657,7 +743,50 @@ def _gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None) -> torch.T
         library().gemm_batched_v(_ARGS[16](a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n,  # type: ignore[union-attr]
                                            *a.stride(), *b.stride(), m * n, n, torch.get_num_threads()))
     for calls in _recorders:
-        calls.append((tuple(a.shape), tuple(b.shape)))
+        calls.append(("bmm", tuple(a.shape), tuple(b.shape)))
+    return out
+
+
+NARROW_MAX = 8  # `narrow`'s widest output.
+
+
+def narrow_usable(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> bool:
+    """Whether `narrow` runs x @ w (+ bias) now: [n, M, K] @ [n, K, N] float32 CPU operands with
+    N <= NARROW_MAX and x's rows contiguous, a contiguous [n, 1, N] bias or None, and the C products
+    on (`gemm_on`)."""
+    sx, sw = x.shape, w.shape
+    if len(sx) != 3 or len(sw) != 3 or sx[0] != sw[0] or sx[2] != sw[1] or not 0 < sw[2] <= NARROW_MAX:
+        return False
+    if not (x.is_cpu and w.is_cpu and x.dtype is _F32 and w.dtype is _F32 and x.stride(2) == 1) or not gemm_on():
+        return False
+    return bias is None or (bias.is_cpu and bias.dtype is _F32 and bias.is_contiguous()
+                            and bias.shape == (sx[0], 1, sw[2]))
+
+
+def narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x [n, M, K] @ w [n, K, N] (+ bias [n, 1, N]) for N <= NARROW_MAX, a new contiguous [n, M, N],
+    in the C kernel: operands as `narrow_usable` takes them (w of any strides)."""
+    if not narrow_usable(x, w, bias):
+        raise ValueError(f"narrow: x {tuple(x.shape)} (strides {x.stride()}) @ w {tuple(w.shape)}, bias "
+                         f"{_shape(bias)}: need float32 CPU [n, M, K] @ [n, K, N <= {NARROW_MAX}], x's rows "
+                         f"contiguous, with the C products on")
+    return _narrow(x, w, bias)
+
+
+def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """`narrow` without its checks, for operands `narrow_usable` took."""
+    nb, m, k = x.shape
+    n = w.shape[2]
+    out = x.new_empty((nb, m, n))
+    if k == 0:
+        return out.zero_() if bias is None else out.copy_(bias.expand(nb, m, n))
+    if nb and m:
+        sx, sw = x.stride(), w.stride()
+        library().gemm_narrow_v(_ARGS[15](x.data_ptr(), w.data_ptr(), _ptr(bias), out.data_ptr(),  # type: ignore[union-attr]
+                                          nb, m, k, n, sx[0], sx[1], sw[0], sw[1], sw[2], n,
+                                          torch.get_num_threads()))
+    for calls in _recorders:
+        calls.append(("narrow", tuple(x.shape), tuple(w.shape)))
     return out
 
 

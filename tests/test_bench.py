@@ -48,7 +48,8 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert code == 0, out
     assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
-    assert re.search(r"narrow products transposed vs plain bmm \(the fused group\): \d+\.\d+x", out), out
+    narrow = r"narrow products (in the C kernel|transposed) vs plain bmm \(the fused group\): \d+\.\d+x"
+    assert re.search(narrow, out), out
     assert re.search(r"C row kernel vs torch row operations \(the fused group's hidden layers\): \d+\.\d+x", out), out
     assert _products_line("the fused group's wide products", "the fused group ran torch's bmm").search(out), out
 

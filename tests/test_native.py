@@ -376,7 +376,7 @@ def test_recordings_nest_and_each_keeps_its_own_calls() -> None:
         with native.recording() as inner:
             native.bmm(a, b)
         native.bmm(a, b)
-    assert inner == [((1, 4, 8), (1, 8, 16))] and len(outer) == 3 and not native._recorders
+    assert inner == [("bmm", (1, 4, 8), (1, 8, 16))] and len(outer) == 3 and not native._recorders
 
 
 def test_the_row_kernel_ablation_keeps_the_products_it_is_given() -> None:
@@ -445,3 +445,58 @@ def test_the_tanh_gaussian_kernel_names_shapes_that_do_not_fit() -> None:
     a, _ = native.tanh_gaussian_forward(head, noise, -10.0, 2.0)
     with pytest.raises(ValueError, match=r"grad_logp \(2, 4\)"):
         native.tanh_gaussian_backward(head, noise, a, a, torch.zeros(2, 4), -10.0, 2.0)
+
+
+# ----------------------------------------------------------------- the narrow products
+def _needs_products() -> None:
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernels need x86 with AVX2 and FMA")
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("n", list(range(1, native.NARROW_MAX + 1)))
+@pytest.mark.parametrize(("nb", "m", "k"), [(2, 256, 256), (1, 7, 14), (3, 5, 3), (10, 33, 261)])
+def test_the_narrow_kernel_matches_a_float64_product(nb: int, m: int, k: int, n: int, threads: int) -> None:
+    """x @ w (+ bias) for every narrow width, row counts that are no multiple of the row tile, K
+    below and past a multiple of 8, w plain and as a transposed slice (d/da's operand)."""
+    _needs_products()
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(nb * 1000 + m * 10 + k + n)
+    x = torch.randn(nb, m, k, generator=g)
+    with native.gemm_override(True):
+        sliced = torch.randn(nb, n + 2, k, generator=g)[:, 1 : n + 1].transpose(1, 2)
+        for w in (torch.randn(nb, k, n, generator=g), sliced):
+            for bias in (None, torch.randn(nb, 1, n, generator=g)):
+                ref = torch.bmm(x.double(), w.double()) + (0.0 if bias is None else bias.double())
+                out = native.narrow(x, w, bias)
+                assert out.shape == (nb, m, n) and out.is_contiguous()
+                assert (out.double() - ref).abs().max().item() <= 2e-6 * k**0.5 * max(1.0, ref.abs().max().item())
+
+
+def test_a_members_narrow_product_depends_neither_on_the_batch_nor_on_the_threads() -> None:
+    _needs_products()
+    g = torch.Generator().manual_seed(12)
+    x, w, bias = torch.randn(5, 256, 256, generator=g), torch.randn(5, 256, 6, generator=g), torch.randn(5, 1, 6)
+    outs = []
+    with native.gemm_override(True):
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            outs += [native.narrow(x, w, bias)[3], native.narrow(x[3:4], w[3:4], bias[3:4])[0]]
+    assert all(torch.equal(outs[0], o) for o in outs[1:])
+
+
+def test_what_the_narrow_kernel_takes() -> None:
+    _needs_products()
+    x, w = torch.randn(2, 8, 16), torch.randn(2, 16, 3)
+    with native.gemm_override(True):
+        assert native.narrow_usable(x, w) and native.narrow_usable(x, w, torch.zeros(2, 1, 3))
+        assert not native.narrow_usable(x, torch.randn(2, 16, 9))  # Wider than NARROW_MAX: the wide products.
+        assert not native.narrow_usable(x.transpose(1, 2).contiguous().transpose(1, 2), w)  # x's rows strided.
+        assert not native.narrow_usable(x.double(), w.double())
+        assert not native.narrow_usable(x, w, torch.zeros(2, 3))
+        with pytest.raises(ValueError, match=r"narrow: x \(2, 8, 16\) .* @ w \(2, 15, 3\)"):
+            native.narrow(x, torch.randn(2, 15, 3))
+        out = native.narrow(torch.randn(2, 8, 0), torch.randn(2, 0, 3), torch.ones(2, 1, 3))
+        assert torch.equal(out, torch.ones(2, 8, 3))  # K = 0: the bias alone.
+    with native.gemm_override(False):
+        assert not native.narrow_usable(x, w)

@@ -41,8 +41,8 @@ def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...],
 
     with Recorder(), native.recording() as c_calls:
         fn()
-    # The C kernel's products (native.bmm) do not reach the dispatcher: they are recorded apart.
-    return calls + [("native", a, b) for a, b in c_calls]
+    # The C kernel's products (native.bmm, native.narrow) do not reach the dispatcher: they are recorded apart.
+    return calls + [(f"native {op}", a, b) for op, a, b in c_calls]
 
 
 def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> float:
@@ -65,8 +65,10 @@ def matmul_replay(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]])
 
     def run() -> None:
         for kind, (x, y, out) in zip(kinds, operands):
-            if kind == "native":
+            if kind == "native bmm":
                 native.bmm(x, y, out)
+            elif kind == "native narrow":
+                native.narrow(x, y)
             else:
                 (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
 

@@ -73,7 +73,8 @@ def main(argv: list[str]) -> int:
           f"dims {args.obs_dim}/{args.act_dim}, sampling included, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["case", f"ms per update of all {k}", "ms per agent-update", "speed-up vs sb3"], rows))
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")
-    print(f"narrow products transposed vs plain bmm (the fused group): {t['fused, plain heads'] / t['fused']:.2f}x "
+    narrow = "in the C kernel" if products_on else "transposed"
+    print(f"narrow products {narrow} vs plain bmm (the fused group): {t['fused, plain heads'] / t['fused']:.2f}x "
           f"({t['fused, plain heads'] * 1e3:.2f} ms with plain bmm)")
     if "fused, torch rows" in t:
         print(f"C row kernel vs torch row operations (the fused group's hidden layers): "
