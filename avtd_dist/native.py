@@ -53,7 +53,6 @@ log = logging.getLogger(__name__)
 SOURCE = r"""
 #include <math.h>
 #include <omp.h>
-#include <stdlib.h>
 #include <string.h>
 
 /* x <- (x + bias) * mask over one row; either may be NULL. */
@@ -313,10 +312,10 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
 /* Narrow products, C[m] = A[m] @ B[m] (+ bias[m]) for N <= 8 output columns: the heads (Q, N = 1;
    the actor's mean and log std) and d/da. A's rows are contiguous (A[m][i][k] at A + m*as + i*ars
    + k), B[m][k][j] is at B + m*bs + k*brs + j*bcs, bias[m][j] at bias + m*bias_s + j (or NULL), C
-   is contiguous [nb, M, N]. Each thread packs B's N columns of a member as contiguous rows of K,
-   then takes R rows of A at a time, R·N <= 8 sums of 8-wide FMAs held in registers (R and N known
-   to the compiler in each case); each output is one thread's sum in a fixed order, so it depends
-   neither on the batch nor on the thread count. */
+   is contiguous [nb, M, N]. B's N columns of each member are first packed into `packed` [nb, N, K]
+   as contiguous rows; then each task takes R rows of one member's A, R·N <= 8 sums of 8-wide
+   FMAs held in registers (R and N known to the compiler in each case). Each output is one
+   thread's sum in a fixed order, so it depends neither on the batch nor on the thread count. */
 typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4)));
 
@@ -357,34 +356,36 @@ static void narrow_rows(const float *const *a, const float *bt, long K, const fl
     }
 }
 
-void gemm_narrow(const float *A, const float *B, const float *bias, float *C, long nb, long M, long K, long N,
-                 long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
-    const long R = N == 1 || N == 2 ? 4 : N <= 4 ? 2 : 1;
+void gemm_narrow(const float *A, const float *B, const float *bias, float *C, float *packed, long nb, long M,
+                 long K, long N, long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
+    const long R = N == 1 || N == 2 ? 4 : N <= 4 ? 2 : 1, tiles = (M + R - 1) / R;
     #pragma omp parallel num_threads(threads)
     {
-        float *bt = (float *)malloc(sizeof(float) * (size_t)(N * K));
         const float *ap[4];
-        for (long m = 0; m < nb; m++) {
-            const float *Bm = B + m * bs, *Am = A + m * as, *bm = bias ? bias + m * bias_s : NULL;
-            for (long j = 0; j < N; j++)
-                for (long k = 0; k < K; k++) bt[j * K + k] = Bm[k * brs + j * bcs];
-            #pragma omp for schedule(static)
-            for (long i0 = 0; i0 < M; i0 += R) {
-                int rows = M - i0 < R ? (int)(M - i0) : (int)R;
-                for (int r = 0; r < R; r++) ap[r] = Am + (i0 + (r < rows ? r : rows - 1)) * ars;
-                narrow_rows(ap, bt, K, bm, C + (m * M + i0) * N, rows, N);
-            }
+        /* packed [nb, N, K]: member m's columns of B as contiguous rows. */
+        #pragma omp for schedule(static)
+        for (long mj = 0; mj < nb * N; mj++) {
+            long m = mj / N, j = mj % N;
+            const float *Bm = B + m * bs;
+            for (long k = 0; k < K; k++) packed[mj * K + k] = Bm[k * brs + j * bcs];
         }
-        free(bt);
+        #pragma omp for schedule(static)
+        for (long t = 0; t < nb * tiles; t++) {
+            long m = t / tiles, i0 = (t % tiles) * R;
+            const float *Am = A + m * as, *bm = bias ? bias + m * bias_s : NULL;
+            int rows = M - i0 < R ? (int)(M - i0) : (int)R;
+            for (int r = 0; r < R; r++) ap[r] = Am + (i0 + (r < rows ? r : rows - 1)) * ars;
+            narrow_rows(ap, packed + m * N * K, K, bm, C + (m * M + i0) * N, rows, N);
+        }
     }
 }
 #else
 int gemm_available(void) { return 0; }
 
-void gemm_narrow(const float *A, const float *B, const float *bias, float *C, long nb, long M, long K, long N,
-                 long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
-    (void)A; (void)B; (void)bias; (void)C; (void)nb; (void)M; (void)K; (void)N; (void)as; (void)ars; (void)bs;
-    (void)brs; (void)bcs; (void)bias_s; (void)threads;
+void gemm_narrow(const float *A, const float *B, const float *bias, float *C, float *packed, long nb, long M,
+                 long K, long N, long as, long ars, long bs, long brs, long bcs, long bias_s, int threads) {
+    (void)A; (void)B; (void)bias; (void)C; (void)packed; (void)nb; (void)M; (void)K; (void)N; (void)as;
+    (void)ars; (void)bs; (void)brs; (void)bcs; (void)bias_s; (void)threads;
 }
 
 void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
@@ -454,7 +455,8 @@ void gemm_batched_v(const long *a) {
                  (int)a[15]);
 }
 void gemm_narrow_v(const long *a) {
-    gemm_narrow(P(0), P(1), P(2), P(3), a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], (int)a[14]);
+    gemm_narrow(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
+                (int)a[15]);
 }
 void relu_backward_v(const long *a) { relu_backward(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], (int)a[8]); }
 void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
@@ -608,7 +610,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 15, 16)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16)}
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:
@@ -782,8 +784,9 @@ def _narrow(x: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torc
         return out.zero_() if bias is None else out.copy_(bias.expand(nb, m, n))
     if nb and m:
         sx, sw = x.stride(), w.stride()
-        library().gemm_narrow_v(_ARGS[15](x.data_ptr(), w.data_ptr(), _ptr(bias), out.data_ptr(),  # type: ignore[union-attr]
-                                          nb, m, k, n, sx[0], sx[1], sw[0], sw[1], sw[2], n,
+        packed = x.new_empty(nb * n * k)  # w's columns as contiguous rows, per member.
+        library().gemm_narrow_v(_ARGS[16](x.data_ptr(), w.data_ptr(), _ptr(bias), out.data_ptr(),  # type: ignore[union-attr]
+                                          packed.data_ptr(), nb, m, k, n, sx[0], sx[1], sw[0], sw[1], sw[2], n,
                                           torch.get_num_threads()))
     for calls in _recorders:
         calls.append(("narrow", tuple(x.shape), tuple(w.shape)))
