@@ -64,6 +64,9 @@ def test_prometheus_scrapes_the_values_the_run_logged(live_run: LiveRun) -> None
     for key, values in valid.items():
         agent = dict(key)["agent"]
         for t, v in values.items():
+            if t not in steps:  # A scrape before the first record: the gauges' initial NaN, no step yet.
+                assert math.isnan(v), (agent, t, v)
+                continue
             record = by_step[int(steps[t])]  # Same scrape, same timestamp: one consistent record.
             assert _same(record["agents"][agent]["valid_td"], v), (agent, record["env_steps"], v)
             checked += 1
