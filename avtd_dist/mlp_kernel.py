@@ -162,8 +162,16 @@ def forward(plan: Plan, masks: Sequence[Sequence[torch.Tensor | None]], x: torch
         affine = [*scale_parts, *shift_parts] if plan.has_ln else []  # type: ignore[misc]
         if native.usable(biases[i], *masks[i], *affine):
             # The bias add joins the C kernel's pass (baddbmm would first copy it into every row).
-            h = _mm(h_in, weights[i])
-            layer_n, layer_r = _c_rows(plan, h, plan.cut(biases[i]), masks[i], scale_parts, shift_parts)
+            bias_parts = plan.cut(biases[i])
+            if native.gemm_usable(h_in, weights[i]):
+                # Runs without LayerNorm take the bias, mask and ReLU in the product's store.
+                fused = [(run.start, run.stop, native.GEMM_RELU, bias_parts[r], masks[i][r], None)
+                         for r, run in enumerate(plan.runs) if not run.layer_norm] if native.fused_stores() else []
+                h = native._gemm(h_in, weights[i], None, fused)
+            else:
+                fused = []
+                h = torch.bmm(h_in, weights[i])
+            layer_n, layer_r = _c_rows(plan, h, bias_parts, masks[i], scale_parts, shift_parts, bool(fused))
         else:
             h = torch.baddbmm(biases[i], h_in, weights[i])
             layer_n, layer_r = _torch_rows(plan, h, masks[i], scale_parts, shift_parts)
@@ -189,9 +197,10 @@ Saved = tuple[list[torch.Tensor | None], list[torch.Tensor | None]]
 
 
 def _c_rows(plan: Plan, h: torch.Tensor, bias_parts: Sequence[torch.Tensor], masks: Sequence[torch.Tensor | None],
-            scale_parts: Parts, shift_parts: Parts) -> Saved:
+            scale_parts: Parts, shift_parts: Parts, plain_done: bool = False) -> Saved:
     """A hidden layer's row work after its bias-free matmul, in the C kernel, run by run: the bias,
-    the mask, LayerNorm and its affine where the run has it, ReLU. Returns n̂ and 1/σ per run."""
+    the mask, LayerNorm and its affine where the run has it, ReLU. Returns n̂ and 1/σ per run.
+    `plain_done`: the runs without LayerNorm had theirs in the product's store."""
     layer_n: list[torch.Tensor | None] = []
     layer_r: list[torch.Tensor | None] = []
     for r, (run, part) in enumerate(zip(plan.runs, plan.cut(h))):
@@ -201,7 +210,8 @@ def _c_rows(plan: Plan, h: torch.Tensor, bias_parts: Sequence[torch.Tensor], mas
             layer_n.append(n)
             layer_r.append(rstd)
         else:
-            native.bias_mask_relu(part, bias_parts[r], masks[r])
+            if not plain_done:
+                native.bias_mask_relu(part, bias_parts[r], masks[r])
             layer_n.append(None)
             layer_r.append(None)
     return layer_n, layer_r
@@ -251,24 +261,43 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     def dest(j: int) -> torch.Tensor | None:
         return None if out is None else out[j]
 
+    grads_w: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_b: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_scale: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    grads_shift: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
+    outputs = [*inputs[1:], feature]
+
+    def grad_of(i: int, a: torch.Tensor, w_t: torch.Tensor) -> tuple[torch.Tensor, bool]:
+        """a @ w_t, dL/d(layer i's output); and whether layer i's runs without LayerNorm had their
+        ReLU backward (mask, bias gradient) in the product's store, where the C kernels take it."""
+        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
+        if not (native.fused_stores() and native.gemm_usable(a, w_t)
+                and native.usable(outputs[i], *ln_saved, *tape.masks[i])):
+            return _mm(a, w_t), False
+        if params:
+            grads_b[i] = a.new_empty((a.shape[0], 1, w_t.shape[2])) if out is None else out[2 * i + 1]
+        out_parts = plan.cut(outputs[i])
+        fused = [(run.start, run.stop, native.GEMM_RELU_BACKWARD, out_parts[r], tape.masks[i][r],
+                  grads_b[i][run.start : run.stop] if params else None)
+                 for r, run in enumerate(plan.runs) if not run.layer_norm]
+        return native._gemm(a, w_t, None, fused), bool(fused)
+
     grad_w_out = _grad_w_out(feature, grad_out, dest(-2)) if params else None
     grad_b_out = torch.sum(grad_out, 1, keepdim=True, out=dest(-1)) if params else None
     # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
+    done = False  # Whether `grad` has had its layer's ReLU backward (`grad_of`).
     if w_out.shape[-1] == 1:
         grad = grad_out * w_out.transpose(1, 2)
-    else:
+    elif any(n is not None for n in tape.norms):  # Feature norm's backward comes before ReLU's.
         grad = _mm(grad_out, w_out.transpose(1, 2))
+    else:
+        grad, done = grad_of(layers - 1, grad_out, w_out.transpose(1, 2))
     for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), tape.norms):
         if norm is not None:
             # f = y/‖y‖: dy = (df − f·⟨f, df⟩)/‖y‖; below the floor the norm is a constant.
             dot = (part * gpart).sum(-1, keepdim=True).mul_(norm >= FN_EPS)
             gpart.sub_(part * dot).div_(norm.clamp_min(FN_EPS))
-    grads_w: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
-    grads_b: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
-    grads_scale: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
-    grads_shift: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
     grad_x = None
-    outputs = [*inputs[1:], feature]
     for i in reversed(range(layers)):
         scale_parts = plan.cut(scales[i]) if plan.has_ln else None
         out_parts = plan.cut(outputs[i])
@@ -281,8 +310,8 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
         # One decision per layer, as in `forward`: the C kernel takes every run (LayerNorm or not)
         # in one pass per row, with the bias gradient's column sums.
         ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
-        if native.usable(grad, outputs[i], *ln_saved, *tape.masks[i]):
-            if params:
+        if done or native.usable(grad, outputs[i], *ln_saved, *tape.masks[i]):
+            if params and grads_b[i] is None:
                 grads_b[i] = dz.new_empty((dz.shape[0], 1, dz.shape[2])) if out is None else out[2 * i + 1]
             for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
                 sl = slice(run.start, run.stop)
@@ -290,7 +319,7 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
                     sums = (grads_scale[i][sl], grads_shift[i][sl], grads_b[i][sl]) if params else None
                     native.ln_relu_backward(dpart, out_parts[r], tape.normed[i][r], tape.rstds[i][r],  # type: ignore[arg-type]
                                             scale_parts[r], tape.masks[i][r], sums)  # type: ignore[index]
-                else:
+                elif not done:
                     native.relu_backward(dpart, out_parts[r], tape.masks[i][r], grads_b[i][sl] if params else None)
         else:
             torch.ops.aten.threshold_backward.grad_input(grad, outputs[i], 0, grad_input=grad)
@@ -314,7 +343,7 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
         if params:
             grads_w[i] = _mm(inputs[i].transpose(1, 2), dz, out=dest(2 * i))
         if i > 0:
-            grad = _mm(dz, weights[i].transpose(1, 2))
+            grad, done = grad_of(i - 1, dz, weights[i].transpose(1, 2))
         elif x_cols is not None:
             grad_x = _product(dz, weights[0][:, x_cols].transpose(1, 2))
     if not params:

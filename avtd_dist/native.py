@@ -41,7 +41,7 @@ import struct
 import subprocess
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -255,9 +255,23 @@ static void gemm_pack(const float *B, long brs, long bcs, long k0, long kc, long
     }
 }
 
-/* One tile of `rows` <= 6 rows (rows past it repeat the last one and are not stored). */
+/* What a product's store does to each member's result (the row work of a layer without LayerNorm,
+   fused into the product): GEMM_PLAIN stores C; GEMM_RELU stores relu((C + bias) * mask), the
+   forward pass (`bias_mask_relu`); GEMM_RELU_BACKWARD stores (out > 0 ? C : 0) * mask and adds
+   the stored values' column sums into `sums`, the backward pass (`relu_backward`). bias is the
+   member's [N] (or NULL); out and mask its [M, N] with row stride ldc (mask may be NULL); sums its
+   [N] (or NULL). */
+#define GEMM_PLAIN 0
+#define GEMM_RELU 1
+#define GEMM_RELU_BACKWARD 2
+typedef struct { int kind; const float *bias, *out, *mask; float *sums; } gemm_epilogue;
+
+/* One tile of `rows` <= 6 rows (rows past it repeat the last one and are not stored); `add` adds
+   to C's stored partial sum (a later K block), `ep` (at the last K block, else NULL) is the
+   member's epilogue at this tile (its pointers at the tile's first element), `sum` the column sums
+   of the tile's 16 columns that GEMM_RELU_BACKWARD accumulates, rows in order. */
 static inline void gemm_tile(const float *const *ap, long acs, const float *bp, long kc, float *c, long ldc,
-                             int rows, int add) {
+                             int rows, int add, const gemm_epilogue *ep, __m256 *sum) {
     const float *a0p = ap[0], *a1p = ap[1], *a2p = ap[2], *a3p = ap[3], *a4p = ap[4], *a5p = ap[5];
     __m256 c00 = _mm256_setzero_ps(), c01 = c00, c10 = c00, c11 = c00, c20 = c00, c21 = c00,
            c30 = c00, c31 = c00, c40 = c00, c41 = c00, c50 = c00, c51 = c00;
@@ -272,20 +286,67 @@ static inline void gemm_tile(const float *const *ap, long acs, const float *bp, 
         a = _mm256_broadcast_ss(a5p + o); c50 = _mm256_fmadd_ps(a, b0, c50); c51 = _mm256_fmadd_ps(a, b1, c51);
     }
     __m256 acc[12] = {c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51};
+    const __m256 zero = _mm256_setzero_ps();
+    const int kind = ep ? ep->kind : GEMM_PLAIN;
     for (int r = 0; r < rows; r++) {
         float *cr = c + r * ldc;
+        __m256 v0 = acc[2 * r], v1 = acc[2 * r + 1];
         if (add) {
-            _mm256_storeu_ps(cr, _mm256_add_ps(_mm256_loadu_ps(cr), acc[2 * r]));
-            _mm256_storeu_ps(cr + 8, _mm256_add_ps(_mm256_loadu_ps(cr + 8), acc[2 * r + 1]));
-        } else {
-            _mm256_storeu_ps(cr, acc[2 * r]);
-            _mm256_storeu_ps(cr + 8, acc[2 * r + 1]);
+            v0 = _mm256_add_ps(_mm256_loadu_ps(cr), v0);
+            v1 = _mm256_add_ps(_mm256_loadu_ps(cr + 8), v1);
         }
+        if (kind == GEMM_RELU) {
+            if (ep->bias) {
+                v0 = _mm256_add_ps(v0, _mm256_loadu_ps(ep->bias));
+                v1 = _mm256_add_ps(v1, _mm256_loadu_ps(ep->bias + 8));
+            }
+            if (ep->mask) {
+                v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
+                v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
+            }
+            v0 = _mm256_max_ps(v0, zero);  /* max(x, 0) with 0 second: 0 for NaN and -0, as x > 0 ? x : 0. */
+            v1 = _mm256_max_ps(v1, zero);
+        } else if (kind == GEMM_RELU_BACKWARD) {
+            const float *orow = ep->out + r * ldc;
+            v0 = _mm256_and_ps(v0, _mm256_cmp_ps(_mm256_loadu_ps(orow), zero, _CMP_GT_OQ));
+            v1 = _mm256_and_ps(v1, _mm256_cmp_ps(_mm256_loadu_ps(orow + 8), zero, _CMP_GT_OQ));
+            if (ep->mask) {
+                v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
+                v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
+            }
+            sum[0] = _mm256_add_ps(sum[0], v0);
+            sum[1] = _mm256_add_ps(sum[1], v1);
+        }
+        _mm256_storeu_ps(cr, v0);
+        _mm256_storeu_ps(cr + 8, v1);
     }
 }
 
+/* Member m's epilogue from `runs` (NULL, or a count then 6 longs per run of members: start, stop,
+   kind, bias or out, mask, sums, each pointer at the run's first member, 0 for NULL). */
+static gemm_epilogue gemm_member_epilogue(const long *runs, long m, long M, long N) {
+    gemm_epilogue e = {GEMM_PLAIN, NULL, NULL, NULL, NULL};
+    if (!runs) return e;
+    for (long u = 0; u < runs[0]; u++) {
+        const long *d = runs + 1 + 6 * u;
+        if (m < d[0] || m >= d[1]) continue;
+        long i = m - d[0];
+        e.kind = (int)d[2];
+        if (e.kind == GEMM_RELU) {
+            e.bias = d[3] ? (const float *)d[3] + i * N : NULL;
+        } else {
+            e.out = (const float *)d[3] + i * M * N;
+            e.sums = d[5] ? (float *)d[5] + i * N : NULL;
+        }
+        e.mask = d[4] ? (const float *)d[4] + i * M * N : NULL;
+        break;
+    }
+    return e;
+}
+
 void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
-                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads) {
+                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads,
+                  const long *runs) {
     long panels = N / GEMM_NR, tasks = nb * panels;
     #pragma omp parallel num_threads(threads)
     {
@@ -296,14 +357,27 @@ void gemm_batched(const float *A, const float *B, float *C, long nb, long M, lon
             long m = t / panels, j0 = (t % panels) * GEMM_NR;
             const float *Am = A + m * as, *Bm = B + m * bs;
             float *Cm = C + m * cs;
-            for (long k0 = 0; k0 < K; k0 += GEMM_KC) {
+            gemm_epilogue e = gemm_member_epilogue(runs, m, M, ldc);
+            __m256 sum[2] = {_mm256_setzero_ps(), _mm256_setzero_ps()};
+            /* K = 0 runs one empty block: the epilogue applies to a zero product. */
+            for (long k0 = 0; k0 < K || k0 == 0; k0 += GEMM_KC) {
                 long kc = K - k0 < GEMM_KC ? K - k0 : GEMM_KC;
+                int last = k0 + kc >= K;
                 gemm_pack(Bm, brs, bcs, k0, kc, j0, bp);
                 for (long i0 = 0; i0 < M; i0 += GEMM_MR) {
                     int rows = M - i0 < GEMM_MR ? (int)(M - i0) : GEMM_MR;
                     for (int r = 0; r < GEMM_MR; r++) ap[r] = Am + (i0 + (r < rows ? r : rows - 1)) * ars + k0 * acs;
-                    gemm_tile(ap, acs, bp, kc, Cm + i0 * ldc + j0, ldc, rows, k0 > 0);
+                    gemm_epilogue te = e;  /* At this tile. */
+                    if (te.bias) te.bias += j0;
+                    if (te.out) te.out += i0 * ldc + j0;
+                    if (te.mask) te.mask += i0 * ldc + j0;
+                    gemm_tile(ap, acs, bp, kc, Cm + i0 * ldc + j0, ldc, rows, k0 > 0,
+                              last && e.kind != GEMM_PLAIN ? &te : NULL, sum);
                 }
+            }
+            if (e.kind == GEMM_RELU_BACKWARD && e.sums) {
+                _mm256_storeu_ps(e.sums + j0, sum[0]);
+                _mm256_storeu_ps(e.sums + j0 + 8, sum[1]);
             }
         }
     }
@@ -389,9 +463,10 @@ void gemm_narrow(const float *A, const float *B, const float *bias, float *C, fl
 }
 
 void gemm_batched(const float *A, const float *B, float *C, long nb, long M, long K, long N,
-                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads) {
+                  long as, long ars, long acs, long bs, long brs, long bcs, long cs, long ldc, int threads,
+                  const long *runs) {
     (void)A; (void)B; (void)C; (void)nb; (void)M; (void)K; (void)N; (void)as; (void)ars; (void)acs;
-    (void)bs; (void)brs; (void)bcs; (void)cs; (void)ldc; (void)threads;
+    (void)bs; (void)brs; (void)bcs; (void)cs; (void)ldc; (void)threads; (void)runs;
 }
 #endif
 
@@ -450,9 +525,9 @@ void ln_relu_forward_v(const long *a, float eps) {
 void ln_relu_backward_v(const long *a) {
     ln_relu_backward(P(0), P(1), P(2), P(3), P(4), P(5), P(6), P(7), P(8), P(9), a[10], a[11], a[12], (int)a[13]);
 }
-void gemm_batched_v(const long *a) {
+void gemm_batched_v(const long *a) {  /* a[16]: the epilogue's run count, its runs after it. */
     gemm_batched(P(0), P(1), P(2), a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
-                 (int)a[15]);
+                 (int)a[15], a[16] ? a + 16 : NULL);
 }
 void gemm_narrow_v(const long *a) {
     gemm_narrow(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
@@ -610,7 +685,15 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17, 23, 29)}
+
+
+def _args(n: int) -> Callable[..., bytes]:
+    """The packer of n longs."""
+    pack = _ARGS.get(n)
+    if pack is None:
+        pack = _ARGS[n] = struct.Struct(f"{n}q").pack
+    return pack
 
 
 def usable(*tensors: torch.Tensor | None) -> bool:
@@ -671,6 +754,26 @@ def gemm_override(on: bool) -> Iterator[None]:
         _gemm_override = old
 
 
+_plain_stores = 0
+
+
+@contextlib.contextmanager
+def plain_stores() -> Iterator[None]:
+    """Within: `mlp_kernel`'s products store their results plain and the row passes do the layers'
+    row work (`bias_mask_relu`, `relu_backward`), for A/B benchmarks and tests of the fused stores."""
+    global _plain_stores
+    _plain_stores += 1
+    try:
+        yield
+    finally:
+        _plain_stores -= 1
+
+
+def fused_stores() -> bool:
+    """Whether `mlp_kernel`'s C products take the ReLU layers' row work in their stores (unless in `plain_stores`)."""
+    return not _plain_stores
+
+
 def gemm_on() -> bool:
     """Whether `mlp_kernel` sends its wide products to `bmm` now: `gemm_override` where one is active
     (so an A/B of the row kernel can keep the products as they were), else off inside `disabled()`,
@@ -710,6 +813,21 @@ def recording() -> Iterator[list[Recorded]]:
         del _recorders[next(i for i, c in enumerate(_recorders) if c is calls)]
 
 
+def _check_product(name: str, a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None) -> None:
+    if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[1] or \
+            b.shape[2] % GEMM_NR:
+        raise ValueError(f"{name}: a {tuple(a.shape)} @ b {tuple(b.shape)}: need [n, M, K] @ [n, K, N] with N a "
+                         f"multiple of {GEMM_NR}")
+    for what, t in (("a", a), ("b", b), ("out", out)):
+        if t is not None and (t.dtype != torch.float32 or t.device.type != "cpu" or t.layout != torch.strided):
+            raise ValueError(f"{name}: {what} is {t.dtype} {t.layout} on {t.device}; the kernel takes strided "
+                             f"float32 CPU tensors")
+    shape = (a.shape[0], a.shape[1], b.shape[2])
+    if out is not None and (tuple(out.shape) != shape or not out.is_contiguous()):
+        raise ValueError(f"{name}: out {tuple(out.shape)} (contiguous: {out.is_contiguous()}) for a contiguous "
+                         f"{shape} product")
+
+
 def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """a [n, M, K] @ b [n, K, N] in the C kernel, into `out` (contiguous [n, M, N]) or a new tensor.
 
@@ -717,33 +835,67 @@ def bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None = None) -> to
     of GEMM_NR; `out` must not overlap them. Checks shapes, dtypes and devices (ValueError naming
     them); `mlp_kernel` calls `_gemm` after `gemm_usable` instead, so the hot path checks once.
     """
-    if a.dim() != 3 or b.dim() != 3 or a.shape[0] != b.shape[0] or a.shape[2] != b.shape[1] or \
-            b.shape[2] % GEMM_NR:
-        raise ValueError(f"bmm: a {tuple(a.shape)} @ b {tuple(b.shape)}: need [n, M, K] @ [n, K, N] with N a "
-                         f"multiple of {GEMM_NR}")
-    for name, t in (("a", a), ("b", b), ("out", out)):
-        if t is not None and (t.dtype != torch.float32 or t.device.type != "cpu" or t.layout != torch.strided):
-            raise ValueError(f"bmm: {name} is {t.dtype} {t.layout} on {t.device}; the kernel takes strided float32 "
-                             f"CPU tensors")
-    nb, m = a.shape[:2]
-    n = b.shape[2]
-    if out is not None and (tuple(out.shape) != (nb, m, n) or not out.is_contiguous()):
-        raise ValueError(f"bmm: out {tuple(out.shape)} (contiguous: {out.is_contiguous()}) for a contiguous "
-                         f"{(nb, m, n)} product")
+    _check_product("bmm", a, b, out)
     return _gemm(a, b, out)
 
 
-def _gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
-    """`bmm` without its checks: for operands `gemm_usable` took, of shapes a product has."""
+def _check_epilogue(name: str, a: torch.Tensor, b: torch.Tensor, rows: dict[str, torch.Tensor | None],
+                    columns: dict[str, torch.Tensor | None]) -> None:
+    """`rows`: tensors shaped as the product; `columns`: [n, 1, N] ones; each contiguous float32 CPU, or None."""
+    shape = (a.shape[0], a.shape[1], b.shape[2])
+    for what, t in (*rows.items(), *columns.items()):
+        if t is None:
+            continue
+        want = shape if what in rows else (shape[0], 1, shape[2])
+        if tuple(t.shape) != want or not (t.is_cpu and t.dtype is _F32 and t.is_contiguous()):
+            raise ValueError(f"{name}: {what} {tuple(t.shape)} {t.dtype} on {t.device} (contiguous: "
+                             f"{t.is_contiguous()}); need a contiguous float32 CPU {want}")
+
+
+def bmm_relu(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+             out: torch.Tensor | None = None) -> torch.Tensor:
+    """relu((a @ b + bias) · mask), a layer without LayerNorm, with the row work in the product's
+    store: `bmm`'s operands; bias [n, 1, N] and the dropout mask [n, M, N] may be None. The same
+    float32 operations as `bmm` then `bias_mask_relu`, so the same bits."""
+    _check_product("bmm_relu", a, b, out)
+    _check_epilogue("bmm_relu", a, b, {"mask": mask}, {"bias": bias})
+    return _gemm(a, b, out, ((0, a.shape[0], GEMM_RELU, bias, mask, None),))
+
+
+def bmm_relu_backward(a: torch.Tensor, b: torch.Tensor, act: torch.Tensor, mask: torch.Tensor | None = None,
+                      grad_bias: torch.Tensor | None = None, out: torch.Tensor | None = None) -> torch.Tensor:
+    """(a @ b > 0 where act > 0, else 0) · mask: the gradient a@b of a layer's output `act`
+    [n, M, N] (a layer without LayerNorm) taken back through its ReLU and dropout mask (or None)
+    in the product's store, as `relu_backward`; with grad_bias [n, 1, N] also its column sums (each
+    column of a member summed by one thread over the rows in order)."""
+    _check_product("bmm_relu_backward", a, b, out)
+    _check_epilogue("bmm_relu_backward", a, b, {"act": act, "mask": mask}, {"grad_bias": grad_bias})
+    return _gemm(a, b, out, ((0, a.shape[0], GEMM_RELU_BACKWARD, act, mask, grad_bias),))
+
+
+# The product's epilogues: what its store does to the result of a run of members (`_gemm`).
+GEMM_RELU, GEMM_RELU_BACKWARD = 1, 2
+# (start, stop, kind, bias (GEMM_RELU) or the layer's output (GEMM_RELU_BACKWARD), mask, column sums):
+# members [start, stop), each tensor starting at member `start`'s slice, or None.
+Epilogue = tuple[int, int, int, "torch.Tensor | None", "torch.Tensor | None", "torch.Tensor | None"]
+
+
+def _gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None,
+          runs: Sequence[Epilogue] = ()) -> torch.Tensor:
+    """`bmm` without its checks: for operands `gemm_usable` took, of shapes a product has; `runs`:
+    the epilogues of the members they name (the rest are stored plain), their tensors as `usable`
+    takes them, members' slices shaped as `bmm_relu` and `bmm_relu_backward` take."""
     nb, m, k = a.shape
     n = b.shape[2]
     if out is None:
         out = a.new_empty((nb, m, n))
-    if k == 0:
-        out.zero_()
-    elif nb and m:
-        library().gemm_batched_v(_ARGS[16](a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n,  # type: ignore[union-attr]
-                                           *a.stride(), *b.stride(), m * n, n, torch.get_num_threads()))
+    if nb and m:
+        ep: list[int] = []
+        for start, stop, kind, t, mask, sums in runs:
+            ep += (start, stop, kind, _ptr(t), _ptr(mask), _ptr(sums))
+        library().gemm_batched_v(_args(17 + len(ep))(  # type: ignore[union-attr]
+            a.data_ptr(), b.data_ptr(), out.data_ptr(), nb, m, k, n, *a.stride(), *b.stride(), m * n, n,
+            torch.get_num_threads(), len(runs), *ep))
     for calls in _recorders:
         calls.append(("bmm", tuple(a.shape), tuple(b.shape)))
     return out

@@ -32,6 +32,7 @@ def test_update_prints_critic_and_full_ratios_vs_sb3(capsys: pytest.CaptureFixtu
     rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
     assert len(rows) == 2 and all(RATIO.search(r) for r in rows), out
     assert _products_line("the full update's wide products", "the update ran torch's bmm").search(out), out
+    assert _stores_line("the full update").search(out) or not _native_products(), out
 
 
 def _products_line(what: str, otherwise: str) -> re.Pattern[str]:
@@ -43,6 +44,18 @@ def _products_line(what: str, otherwise: str) -> re.Pattern[str]:
     return re.compile(rf"C product kernel not in use \({re.escape(native.gemm_choice()[1])}\): {re.escape(otherwise)}")
 
 
+def _native_products() -> bool:
+    from avtd_dist import native
+
+    return native.gemm_on()
+
+
+def _stores_line(what: str) -> re.Pattern[str]:
+    """The fused stores' ablation line (printed where the C products are in use)."""
+    return re.compile(rf"ReLU layers' row work in the products' stores vs in row passes \({re.escape(what)}\): "
+                      rf"\d+\.\d+x \(\d+\.\d+ ms with row passes\)")
+
+
 def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "fused", *TINY, "--agents", "ln+wd0.01", "droq0.01", "sn")
     assert code == 0, out
@@ -52,6 +65,7 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert re.search(narrow, out), out
     assert re.search(r"C row kernel vs torch row operations \(the fused group's hidden layers\): \d+\.\d+x", out), out
     assert _products_line("the fused group's wide products", "the fused group ran torch's bmm").search(out), out
+    assert _stores_line("the fused group").search(out) or not _native_products(), out
 
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(

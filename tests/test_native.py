@@ -39,7 +39,7 @@ def test_the_kernel_builds_on_this_machine() -> None:
 
 def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
     """Counts the kernel's calls (the real functions still run)."""
-    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0, "bias_mask_relu": 0}
+    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0, "bias_mask_relu": 0, "relu_backward": 0}
     for name in calls:
         real: Callable[..., object] = getattr(native, name)
 
@@ -48,6 +48,16 @@ def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
             return _real(*args)
 
         monkeypatch.setattr(native, name, counted)
+    # Runs whose row work the C products took in their store, by kind.
+    calls.update({"fused relu": 0, "fused relu backward": 0})
+    real_gemm = native._gemm
+
+    def gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None, runs: tuple = ()) -> torch.Tensor:
+        for run in runs:
+            calls["fused relu" if run[2] == native.GEMM_RELU else "fused relu backward"] += 1
+        return real_gemm(a, b, out, runs)
+
+    monkeypatch.setattr(native, "_gemm", gemm)
     return calls
 
 
@@ -87,11 +97,16 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, produc
     with _products(products), native.recording() as products_run:
         fast = _critic_pass(c, obs, act, 5)
     assert bool(products_run) == products  # The C products ran exactly when forced on.
-    # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way.
-    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
+    # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way; the run
+    # without LN (none) in its two layers' products with the C products, else in its own passes
+    # (the last layer's backward, after the critic's outer product, in its own pass either way).
+    want = {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 0 if products else 2,
+            "relu_backward": 1 if products else 2, "fused relu": 2 if products else 0,
+            "fused relu backward": 1 if products else 0}
+    assert calls == want
     with native.disabled():
         slow = _critic_pass(c, obs, act, 5)
-    assert calls == {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 2}
+    assert calls == want
     names = ["q", "act"] + [n for n, _ in c.named_parameters()]
     for name, a, b in zip(names, fast, slow, strict=True):
         scale = b.abs().max().item()
@@ -500,3 +515,154 @@ def test_what_the_narrow_kernel_takes() -> None:
         assert torch.equal(out, torch.ones(2, 8, 3))  # K = 0: the bias alone.
     with native.gemm_override(False):
         assert not native.narrow_usable(x, w)
+
+
+def _needs_products() -> None:
+    if not native.library().gemm_available():  # type: ignore[union-attr]
+        pytest.skip("the C product kernel needs x86 with AVX2 and FMA")
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dims", [(2, 256, 14, 256), (1, 37, 300, 32), (3, 5, 0, 16), (1, 7, 600, 48)])
+@pytest.mark.parametrize("mask", [True, False], ids=["mask", "no mask"])
+def test_the_products_relu_store_is_the_product_then_the_row_pass(dims: tuple[int, int, int, int], mask: bool,
+                                                                 threads: int) -> None:
+    """bmm_relu gives the bits of bmm then bias_mask_relu: K = 0, one and three K blocks, row counts
+    no multiple of the tile, a transposed operand, with and without bias and mask."""
+    _needs_products()
+    torch.set_num_threads(threads)
+    nb, m, k, n = dims
+    g = torch.Generator().manual_seed(sum(dims))
+    a = _operand((nb, m, k), True, g)
+    b = torch.randn(nb, k, n, generator=g)
+    bias = torch.randn(nb, 1, n, generator=g)
+    mk = (torch.rand(nb, m, n, generator=g) > 0.3).float() / 0.7 if mask else None
+    for bs in (bias, None):
+        ref = native.bmm(a, b)
+        native.bias_mask_relu(ref, bs, mk)
+        assert torch.equal(native.bmm_relu(a, b, bs, mk), ref)
+        into = torch.full((nb, m, n), float("nan"))
+        assert native.bmm_relu(a, b, bs, mk, out=into) is into and torch.equal(into, ref)
+    # And against float64.
+    ref64 = torch.relu((torch.bmm(a.double(), b.double()) + bias.double()) * (1.0 if mk is None else mk.double()))
+    got = native.bmm_relu(a, b, bias, mk).double()
+    assert (got - ref64).abs().max().item() <= 2e-6 * max(k, 1) ** 0.5 * max(1.0, ref64.abs().max().item())
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("dims", [(2, 256, 256, 256), (1, 37, 300, 32), (3, 5, 0, 16), (1, 7, 600, 48),
+                                  (1, 256, 6, 256)])
+@pytest.mark.parametrize("mask", [True, False], ids=["mask", "no mask"])
+def test_the_products_relu_backward_store_matches_the_row_pass_and_float64(dims: tuple[int, int, int, int],
+                                                                           mask: bool, threads: int) -> None:
+    """bmm_relu_backward: the values are relu_backward's bits (threshold on the layer's output, then
+    the mask); the bias gradient's column sums agree with float64."""
+    _needs_products()
+    torch.set_num_threads(threads)
+    nb, m, k, n = dims
+    g = torch.Generator().manual_seed(sum(dims) + 1)
+    a = torch.randn(nb, m, k, generator=g)
+    b = _operand((nb, k, n), True, g)  # dz @ Wᵀ: W read transposed.
+    act = torch.relu(torch.randn(nb, m, n, generator=g))
+    mk = (torch.rand(nb, m, n, generator=g) > 0.3).float() / 0.7 if mask else None
+    ref = native.bmm(a, b)
+    ref_sums = torch.empty(nb, 1, n)
+    native.relu_backward(ref, act, mk, ref_sums)
+    sums = torch.full((nb, 1, n), float("nan"))
+    got = native.bmm_relu_backward(a, b, act, mk, sums)
+    assert torch.equal(got, ref)
+    assert torch.equal(native.bmm_relu_backward(a, b, act, mk), ref)  # Without the sums.
+    ref64 = torch.bmm(a.double(), b.double()) * (act > 0) * (1.0 if mk is None else mk.double())
+    scale = max(1.0, ref64.abs().max().item())
+    assert (sums.double() - ref64.sum(1, keepdim=True)).abs().max().item() <= 2e-6 * max(k, 1) ** 0.5 * m * scale
+    assert (ref_sums - sums).abs().max().item() <= 1e-5 * m * scale
+
+
+def test_a_members_fused_store_depends_neither_on_the_batch_nor_on_the_threads() -> None:
+    """Each column's bias-gradient sum is one thread's, over the rows in order: member 3 of 5 and member
+    3 alone, on 1 or 2 threads, give the same bits (values and sums)."""
+    _needs_products()
+    g = torch.Generator().manual_seed(12)
+    a = torch.randn(5, 256, 256, generator=g)
+    b = torch.randn(5, 256, 256, generator=g).transpose(1, 2)
+    act = torch.relu(torch.randn(5, 256, 256, generator=g))
+    mk = (torch.rand(5, 256, 256, generator=g) > 0.2).float() / 0.8
+    outs = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for sl in (slice(None), slice(3, 4)):
+            sums = torch.empty(a[sl].shape[0], 1, 256)
+            vals = native.bmm_relu_backward(a[sl], b[sl], act[sl].contiguous(), mk[sl].contiguous(), sums)
+            member = 3 if sl.start is None else 0
+            outs.append((vals[member], sums[member]))
+    assert all(torch.equal(outs[0][0], v) and torch.equal(outs[0][1], s) for v, s in outs[1:])
+
+
+def test_the_fused_stores_name_what_does_not_fit() -> None:
+    a, b = torch.randn(2, 4, 8), torch.randn(2, 8, 16)
+    with pytest.raises(ValueError, match=r"bmm_relu: bias \(2, 16\)"):
+        native.bmm_relu(a, b, torch.randn(2, 16))
+    with pytest.raises(ValueError, match=r"bmm_relu: mask \(2, 4, 16\) torch.float64"):
+        native.bmm_relu(a, b, None, torch.ones(2, 4, 16, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"bmm_relu_backward: act \(2, 4, 16\).*contiguous: False"):
+        native.bmm_relu_backward(a, b, torch.ones(2, 16, 4).transpose(1, 2))
+    with pytest.raises(ValueError, match=r"bmm_relu_backward: grad_bias \(2, 1, 8\)"):
+        native.bmm_relu_backward(a, b, torch.ones(2, 4, 16), None, torch.empty(2, 1, 8))
+    with pytest.raises(ValueError, match=r"bmm_relu: a \(2, 4, 8\) @ b \(2, 8, 12\)"):
+        native.bmm_relu(a, torch.randn(2, 8, 12))
+
+
+@pytest.mark.parametrize("agents", [["none"], ["do0.1"], ["none", "ln", "do0.1", "ln+do0.1", "fn", "sn+wd0.01"]],
+                         ids=["none", "dropout", "mixed"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_fused_stores_give_the_row_passes_numbers_in_an_update(agents: list[str], threads: int) -> None:
+    """The critic's and the actor's gradients with the products' stores taking the ReLU layers' row
+    work, and with the row passes doing it (`plain_stores`): the losses the same bits, every gradient
+    the same to the rounding of the bias sums; the fused stores ran, and the plain ones did not."""
+    _needs_products()
+    torch.set_num_threads(threads)
+    config = SACConfig(hidden_dims=(64, 48), batch_size=40)
+    g = torch.Generator().manual_seed(4)
+    k = len(agents)
+    batch = Batch(torch.randn(k, 40, OBS, generator=g), torch.rand(k, 40, ACT, generator=g) * 2 - 1,
+                  torch.randn(k, 40, generator=g), torch.randn(k, 40, OBS, generator=g),
+                  (torch.rand(k, 40, generator=g) < 0.1).float())
+    specs = [parse_agent_spec(a) for a in agents]
+
+    def grads(plain: bool) -> tuple[list[torch.Tensor], dict[str, torch.Tensor], list[Recorded]]:
+        group = SACGroup(specs, OBS, ACT, config, list(range(k)))
+        dropout = group.generators if group.dropout_on else None
+        with native.gemm_override(True), (native.plain_stores() if plain else contextlib.nullcontext()), \
+                _stores() as stores:
+            target = group._target(batch, dropout, group.generators)
+            critic, info = group.critic_grads(batch, target, dropout)
+            actor, logp, actor_info = group.actor_grads(batch.obs, dropout)
+        return [*critic, *actor, logp], {**info, **actor_info}, stores
+
+    fused, fused_info, fused_runs = grads(False)
+    plain, plain_info, plain_runs = grads(True)
+    assert fused_runs and not plain_runs
+    for name, value in fused_info.items():
+        assert torch.equal(value, plain_info[name]), name
+    for a, b in zip(fused, plain, strict=True):
+        assert (a - b).abs().max().item() <= 1e-5 * max(1.0, b.abs().max().item())
+
+
+Recorded = tuple[int, int, int]
+
+
+@contextlib.contextmanager
+def _stores() -> Iterator[list[Recorded]]:
+    """The fused stores `_gemm` runs within: (start, stop, kind) of each."""
+    runs: list[Recorded] = []
+    real = native._gemm
+
+    def gemm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor | None, fused: tuple = ()) -> torch.Tensor:
+        runs.extend(r[:3] for r in fused)
+        return real(a, b, out, fused)
+
+    native._gemm = gemm  # type: ignore[assignment]
+    try:
+        yield runs
+    finally:
+        native._gemm = real  # type: ignore[assignment]

@@ -55,12 +55,17 @@ def main(argv: list[str]) -> int:
         with native.gemm_override(False):
             fused_step()
 
+    def fused_plain_stores() -> None:  # The same group with its ReLU layers' row work in their own passes.
+        with native.plain_stores():
+            fused_step()
+
     cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic,
              "fused, plain heads": fused_plain_heads}
     if native.unavailable_reason() is None:
         cases["fused, torch rows"] = fused_torch_rows
     if products_on:
         cases["fused, torch products"] = fused_torch_products
+        cases["fused, plain stores"] = fused_plain_stores
     t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]
     rows = [
@@ -85,6 +90,8 @@ def main(argv: list[str]) -> int:
         print(f"C product kernel vs torch bmm (the fused group's wide products): "
               f"{t['fused, torch products'] / t['fused']:.2f}x "
               f"({t['fused, torch products'] * 1e3:.2f} ms with torch's)")
+        print(f"ReLU layers' row work in the products' stores vs in row passes (the fused group): "
+              f"{t['fused, plain stores'] / t['fused']:.2f}x ({t['fused, plain stores'] * 1e3:.2f} ms with row passes)")
     else:
         print(f"C product kernel not in use ({native.gemm_choice()[1]}): the fused group ran torch's bmm")
     return 0

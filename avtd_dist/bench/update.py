@@ -28,9 +28,14 @@ def main(argv: list[str]) -> int:
         with native.gemm_override(False):
             full()
 
+    def full_plain_stores() -> None:  # The same update with its ReLU layers' row work in their own passes.
+        with native.plain_stores():
+            full()
+
     cases = {"avtd critic": ours.step(False), "sb3 critic": sb3.critic, "avtd full": full, "sb3 full": sb3.full}
     if native.gemm_on():
         cases["avtd full, torch products"] = full_torch_products
+        cases["avtd full, plain stores"] = full_plain_stores
     t = interleaved(cases, args.reps, args.iters)
     rows = [[kind, f"{t['avtd ' + kind] * 1e3:.2f}", f"{t['sb3 ' + kind] * 1e3:.2f}",
              f"{t['sb3 ' + kind] / t['avtd ' + kind]:.2f}x"] for kind in ("critic", "full")]
@@ -41,6 +46,9 @@ def main(argv: list[str]) -> int:
         print(f"C product kernel vs torch bmm (the full update's wide products): "
               f"{t['avtd full, torch products'] / t['avtd full']:.2f}x "
               f"({t['avtd full, torch products'] * 1e3:.2f} ms with torch's)")
+        print(f"ReLU layers' row work in the products' stores vs in row passes (the full update): "
+              f"{t['avtd full, plain stores'] / t['avtd full']:.2f}x ({t['avtd full, plain stores'] * 1e3:.2f} ms "
+              f"with row passes)")
     else:
         print(f"C product kernel not in use ({native.gemm_choice()[1]}): the update ran torch's bmm")
     return 0
