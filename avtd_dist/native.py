@@ -266,12 +266,50 @@ static void gemm_pack(const float *B, long brs, long bcs, long k0, long kc, long
 #define GEMM_RELU_BACKWARD 2
 typedef struct { int kind; const float *bias, *out, *mask; float *sums; } gemm_epilogue;
 
+/* One row of a tile, v0 and v1 its 16 values: added to C's partial sum (`add`), through the
+   epilogue `ep` (or NULL: stored plain), into row r of the tile at c. */
+static inline __attribute__((always_inline)) void gemm_store_row(float *c, long ldc, int r, __m256 v0, __m256 v1,
+                                                                 int add, const gemm_epilogue *ep, __m256 *sum) {
+    float *cr = c + r * ldc;
+    const __m256 zero = _mm256_setzero_ps();
+    if (add) {
+        v0 = _mm256_add_ps(_mm256_loadu_ps(cr), v0);
+        v1 = _mm256_add_ps(_mm256_loadu_ps(cr + 8), v1);
+    }
+    if (ep && ep->kind == GEMM_RELU) {
+        if (ep->bias) {
+            v0 = _mm256_add_ps(v0, _mm256_loadu_ps(ep->bias));
+            v1 = _mm256_add_ps(v1, _mm256_loadu_ps(ep->bias + 8));
+        }
+        if (ep->mask) {
+            v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
+            v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
+        }
+        v0 = _mm256_max_ps(v0, zero);  /* max(x, 0) with 0 second: 0 for NaN and -0, as x > 0 ? x : 0. */
+        v1 = _mm256_max_ps(v1, zero);
+    } else if (ep && ep->kind == GEMM_RELU_BACKWARD) {
+        const float *orow = ep->out + r * ldc;
+        v0 = _mm256_and_ps(v0, _mm256_cmp_ps(_mm256_loadu_ps(orow), zero, _CMP_GT_OQ));
+        v1 = _mm256_and_ps(v1, _mm256_cmp_ps(_mm256_loadu_ps(orow + 8), zero, _CMP_GT_OQ));
+        if (ep->mask) {
+            v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
+            v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
+        }
+        sum[0] = _mm256_add_ps(sum[0], v0);
+        sum[1] = _mm256_add_ps(sum[1], v1);
+    }
+    _mm256_storeu_ps(cr, v0);
+    _mm256_storeu_ps(cr + 8, v1);
+}
+
 /* One tile of `rows` <= 6 rows (rows past it repeat the last one and are not stored); `add` adds
    to C's stored partial sum (a later K block), `ep` (at the last K block, else NULL) is the
    member's epilogue at this tile (its pointers at the tile's first element), `sum` the column sums
-   of the tile's 16 columns that GEMM_RELU_BACKWARD accumulates, rows in order. */
-static inline void gemm_tile(const float *const *ap, long acs, const float *bp, long kc, float *c, long ldc,
-                             int rows, int add, const gemm_epilogue *ep, __m256 *sum) {
+   of the tile's 16 columns that GEMM_RELU_BACKWARD accumulates, rows in order. The rows are
+   stored one by one from named registers (an array indexed by the row would go through memory). */
+static inline __attribute__((always_inline)) void gemm_tile(const float *const *ap, long acs, const float *bp,
+                                                            long kc, float *c, long ldc, int rows, int add,
+                                                            const gemm_epilogue *ep, __m256 *sum) {
     const float *a0p = ap[0], *a1p = ap[1], *a2p = ap[2], *a3p = ap[3], *a4p = ap[4], *a5p = ap[5];
     __m256 c00 = _mm256_setzero_ps(), c01 = c00, c10 = c00, c11 = c00, c20 = c00, c21 = c00,
            c30 = c00, c31 = c00, c40 = c00, c41 = c00, c50 = c00, c51 = c00;
@@ -285,41 +323,12 @@ static inline void gemm_tile(const float *const *ap, long acs, const float *bp, 
         a = _mm256_broadcast_ss(a4p + o); c40 = _mm256_fmadd_ps(a, b0, c40); c41 = _mm256_fmadd_ps(a, b1, c41);
         a = _mm256_broadcast_ss(a5p + o); c50 = _mm256_fmadd_ps(a, b0, c50); c51 = _mm256_fmadd_ps(a, b1, c51);
     }
-    __m256 acc[12] = {c00, c01, c10, c11, c20, c21, c30, c31, c40, c41, c50, c51};
-    const __m256 zero = _mm256_setzero_ps();
-    const int kind = ep ? ep->kind : GEMM_PLAIN;
-    for (int r = 0; r < rows; r++) {
-        float *cr = c + r * ldc;
-        __m256 v0 = acc[2 * r], v1 = acc[2 * r + 1];
-        if (add) {
-            v0 = _mm256_add_ps(_mm256_loadu_ps(cr), v0);
-            v1 = _mm256_add_ps(_mm256_loadu_ps(cr + 8), v1);
-        }
-        if (kind == GEMM_RELU) {
-            if (ep->bias) {
-                v0 = _mm256_add_ps(v0, _mm256_loadu_ps(ep->bias));
-                v1 = _mm256_add_ps(v1, _mm256_loadu_ps(ep->bias + 8));
-            }
-            if (ep->mask) {
-                v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
-                v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
-            }
-            v0 = _mm256_max_ps(v0, zero);  /* max(x, 0) with 0 second: 0 for NaN and -0, as x > 0 ? x : 0. */
-            v1 = _mm256_max_ps(v1, zero);
-        } else if (kind == GEMM_RELU_BACKWARD) {
-            const float *orow = ep->out + r * ldc;
-            v0 = _mm256_and_ps(v0, _mm256_cmp_ps(_mm256_loadu_ps(orow), zero, _CMP_GT_OQ));
-            v1 = _mm256_and_ps(v1, _mm256_cmp_ps(_mm256_loadu_ps(orow + 8), zero, _CMP_GT_OQ));
-            if (ep->mask) {
-                v0 = _mm256_mul_ps(v0, _mm256_loadu_ps(ep->mask + r * ldc));
-                v1 = _mm256_mul_ps(v1, _mm256_loadu_ps(ep->mask + r * ldc + 8));
-            }
-            sum[0] = _mm256_add_ps(sum[0], v0);
-            sum[1] = _mm256_add_ps(sum[1], v1);
-        }
-        _mm256_storeu_ps(cr, v0);
-        _mm256_storeu_ps(cr + 8, v1);
-    }
+    gemm_store_row(c, ldc, 0, c00, c01, add, ep, sum);
+    if (rows > 1) gemm_store_row(c, ldc, 1, c10, c11, add, ep, sum);
+    if (rows > 2) gemm_store_row(c, ldc, 2, c20, c21, add, ep, sum);
+    if (rows > 3) gemm_store_row(c, ldc, 3, c30, c31, add, ep, sum);
+    if (rows > 4) gemm_store_row(c, ldc, 4, c40, c41, add, ep, sum);
+    if (rows > 5) gemm_store_row(c, ldc, 5, c50, c51, add, ep, sum);
 }
 
 /* Member m's epilogue from `runs` (NULL, or a count then 6 longs per run of members: start, stop,
