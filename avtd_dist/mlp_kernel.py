@@ -282,14 +282,33 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
                  for r, run in enumerate(plan.runs) if not run.layer_norm]
         return native._gemm(a, w_t, None, fused), bool(fused)
 
+    def outer_grad() -> tuple[torch.Tensor, bool]:
+        """dL/d(feature) from a one-output head (a critic's Q), grad_out · w_outᵀ; where the C kernel
+        takes the last layer, its runs without LayerNorm get their ReLU backward in the same pass."""
+        i = layers - 1
+        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
+        if not (native.fused_stores() and native.usable(grad_out, w_out, feature, *ln_saved, *tape.masks[i])):
+            return grad_out * w_out.transpose(1, 2), False
+        grad = torch.empty_like(feature)
+        if params:
+            grads_b[i] = grad.new_empty((grad.shape[0], 1, grad.shape[2])) if out is None else out[2 * i + 1]
+        for r, (run, g, gq, w, act) in enumerate(zip(plan.runs, plan.cut(grad), plan.cut(grad_out), plan.cut(w_out),
+                                                     plan.cut(feature))):
+            if run.layer_norm:
+                torch.mul(gq, w.transpose(1, 2), out=g)
+            else:
+                native._relu_backward(g, act, tape.masks[i][r], grads_b[i][run.start : run.stop] if params else None,
+                                      gq, w)
+        return grad, True
+
     grad_w_out = _grad_w_out(feature, grad_out, dest(-2)) if params else None
     grad_b_out = torch.sum(grad_out, 1, keepdim=True, out=dest(-1)) if params else None
-    # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
-    done = False  # Whether `grad` has had its layer's ReLU backward (`grad_of`).
-    if w_out.shape[-1] == 1:
-        grad = grad_out * w_out.transpose(1, 2)
-    elif any(n is not None for n in tape.norms):  # Feature norm's backward comes before ReLU's.
-        grad = _mm(grad_out, w_out.transpose(1, 2))
+    done = False  # Whether `grad` has had its layer's ReLU backward (`grad_of`, `outer_grad`).
+    if any(n is not None for n in tape.norms):  # Feature norm's backward comes before ReLU's.
+        # d/d(feature); for one output (a critic) an outer product, as a broadcast multiply.
+        grad = grad_out * w_out.transpose(1, 2) if w_out.shape[-1] == 1 else _mm(grad_out, w_out.transpose(1, 2))
+    elif w_out.shape[-1] == 1:
+        grad, done = outer_grad()
     else:
         grad, done = grad_of(layers - 1, grad_out, w_out.transpose(1, 2))
     for part, gpart, norm in zip(plan.cut(feature), plan.cut(grad), tape.norms):

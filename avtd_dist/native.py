@@ -188,9 +188,11 @@ void ln_relu_backward(float *grad, const float *out, const float *n, const float
    mask, out being the layer's output and mask [m, B, H] or NULL. With grad_bias ([m, H], or NULL)
    it also writes the column sums, the matmul bias's gradient; scratch holds threads * m * H floats
    for the per-thread partial sums. Each thread takes the same rows of every member, so a member's
-   sums do not depend on the group it is in. */
+   sums do not depend on the group it is in. With gq ([m, B]) and wq ([m, H]) grad is not read but
+   written: its incoming value is the outer product gq[b] * wq[j], the gradient a one-output layer
+   (a critic's Q head) passes back to its input. */
 void relu_backward(float *grad, const float *out, const float *mask, float *grad_bias, float *scratch,
-                   long m, long B, long H, int threads) {
+                   const float *gq, const float *wq, long m, long B, long H, int threads) {
     const int sums = grad_bias != NULL;
     const long per = m * H;
     #pragma omp parallel num_threads(threads)
@@ -205,7 +207,16 @@ void relu_backward(float *grad, const float *out, const float *mask, float *grad
                 long r = k * B + b;
                 float *g = grad + r * H;
                 const float *o = out + r * H, *mk = mask ? mask + r * H : NULL;
-                if (mk) {
+                if (gq) {
+                    const float q = gq[r], *w = wq + k * H;
+                    if (mk) {
+                        #pragma omp simd
+                        for (long j = 0; j < H; j++) g[j] = (o[j] > 0.f ? q * w[j] : 0.f) * mk[j];
+                    } else {
+                        #pragma omp simd
+                        for (long j = 0; j < H; j++) g[j] = o[j] > 0.f ? q * w[j] : 0.f;
+                    }
+                } else if (mk) {
                     #pragma omp simd
                     for (long j = 0; j < H; j++) g[j] = (o[j] > 0.f ? g[j] : 0.f) * mk[j];
                 } else {
@@ -542,7 +553,9 @@ void gemm_narrow_v(const long *a) {
     gemm_narrow(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13], a[14],
                 (int)a[15]);
 }
-void relu_backward_v(const long *a) { relu_backward(P(0), P(1), P(2), P(3), P(4), a[5], a[6], a[7], (int)a[8]); }
+void relu_backward_v(const long *a) {
+    relu_backward(P(0), P(1), P(2), P(3), P(4), P(5), P(6), a[7], a[8], a[9], (int)a[10]);
+}
 void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
     tanh_gaussian_fwd(P(0), a[1], a[2], a[3], P(4), P(5), P(6), a[7], a[8], a[9], lo, hi);
 }
@@ -694,7 +707,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17, 23, 29)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 10, 11, 14, 16, 17, 23, 29)}
 
 
 def _args(n: int) -> Callable[..., bytes]:
@@ -769,7 +782,8 @@ _plain_stores = 0
 @contextlib.contextmanager
 def plain_stores() -> Iterator[None]:
     """Within: `mlp_kernel`'s products store their results plain and the row passes do the layers'
-    row work (`bias_mask_relu`, `relu_backward`), for A/B benchmarks and tests of the fused stores."""
+    row work (`bias_mask_relu`, `relu_backward` after the critic head's outer product), for A/B
+    benchmarks and tests of the fused stores (`bmm_relu`, `bmm_relu_backward`, `outer_relu_backward`)."""
     global _plain_stores
     _plain_stores += 1
     try:
@@ -779,7 +793,7 @@ def plain_stores() -> Iterator[None]:
 
 
 def fused_stores() -> bool:
-    """Whether `mlp_kernel`'s C products take the ReLU layers' row work in their stores (unless in `plain_stores`)."""
+    """Whether `mlp_kernel` fuses the ReLU layers' row work into the passes before it (unless in `plain_stores`)."""
     return not _plain_stores
 
 
@@ -1065,10 +1079,34 @@ def relu_backward(grad: torch.Tensor, out: torch.Tensor, mask: torch.Tensor | No
                                                               or not grad_bias.is_contiguous())):
         raise ValueError(f"relu_backward: grad {tuple(grad.shape)}, out {tuple(out.shape)}, "
                          f"grad_bias {_shape(grad_bias)}")
+    _relu_backward(grad, out, mask, grad_bias, None, None)
+    return grad
+
+
+def _relu_backward(grad: torch.Tensor, out: torch.Tensor, mask: torch.Tensor | None, grad_bias: torch.Tensor | None,
+                   gq: torch.Tensor | None, wq: torch.Tensor | None) -> None:
+    m, b, w = grad.shape
     threads = torch.get_num_threads()
     scratch = grad.new_empty(threads * m * w) if grad_bias is not None else None
-    library().relu_backward_v(_ARGS[9](grad.data_ptr(), out.data_ptr(), _ptr(mask), _ptr(grad_bias),  # type: ignore[union-attr]
-                                       _ptr(scratch), m, b, w, threads))
+    library().relu_backward_v(_ARGS[11](grad.data_ptr(), out.data_ptr(), _ptr(mask), _ptr(grad_bias),  # type: ignore[union-attr]
+                                        _ptr(scratch), _ptr(gq), _ptr(wq), m, b, w, threads))
+
+
+def outer_relu_backward(grad_q: torch.Tensor, w: torch.Tensor, out: torch.Tensor, mask: torch.Tensor | None,
+                        grad_bias: torch.Tensor | None, into: torch.Tensor | None = None) -> torch.Tensor:
+    """`relu_backward` of the gradient grad_q [m, B, 1] · wᵀ (w [m, H, 1]), the gradient a layer of
+    one output passes to its input, without that product's own pass: the result, [m, B, H] (into
+    `into` where given), is the bits of relu_backward(grad_q * w.transpose(1, 2), ...). Every
+    tensor as `usable` takes."""
+    m, b, h = out.shape
+    if grad_q.shape != (m, b, 1) or w.shape != (m, h, 1) or (into is not None and into.shape != out.shape):
+        raise ValueError(f"outer_relu_backward: grad_q {tuple(grad_q.shape)}, w {tuple(w.shape)}, out "
+                         f"{tuple(out.shape)}, into {_shape(into)}: need [m, B, 1], [m, H, 1], [m, B, H]")
+    _check_rows("outer_relu_backward", out, None, mask)
+    if grad_bias is not None and (grad_bias.numel() != m * h or not grad_bias.is_contiguous()):
+        raise ValueError(f"outer_relu_backward: grad_bias {_shape(grad_bias)} for out {tuple(out.shape)}")
+    grad = torch.empty_like(out) if into is None else into
+    _relu_backward(grad, out, mask, grad_bias, grad_q, w)
     return grad
 
 

@@ -39,7 +39,7 @@ def test_the_kernel_builds_on_this_machine() -> None:
 
 def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
     """Counts the kernel's calls (the real functions still run)."""
-    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0, "bias_mask_relu": 0, "relu_backward": 0}
+    calls = {"ln_relu_forward": 0, "ln_relu_backward": 0, "bias_mask_relu": 0}
     for name in calls:
         real: Callable[..., object] = getattr(native, name)
 
@@ -48,6 +48,16 @@ def _counting(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
             return _real(*args)
 
         monkeypatch.setattr(native, name, counted)
+    # ReLU backward passes, alone or with the critic head's outer product.
+    calls.update({"relu_backward": 0, "outer relu backward": 0})
+    real_relu = native._relu_backward
+
+    def relu(grad: torch.Tensor, out: torch.Tensor, mask: torch.Tensor | None, sums: torch.Tensor | None,
+             gq: torch.Tensor | None, wq: torch.Tensor | None) -> None:
+        calls["relu_backward" if gq is None else "outer relu backward"] += 1
+        real_relu(grad, out, mask, sums, gq, wq)
+
+    monkeypatch.setattr(native, "_relu_backward", relu)
     # Runs whose row work the C products took in their store, by kind.
     calls.update({"fused relu": 0, "fused relu backward": 0})
     real_gemm = native._gemm
@@ -98,10 +108,10 @@ def test_paper_critics_at_full_width_match_torch_operations(threads: int, produc
         fast = _critic_pass(c, obs, act, 5)
     assert bool(products_run) == products  # The C products ran exactly when forced on.
     # Two LN runs (ln+wd, ln; then droq0.03, droq0.01) times two hidden layers, each way; the run
-    # without LN (none) in its two layers' products with the C products, else in its own passes
-    # (the last layer's backward, after the critic's outer product, in its own pass either way).
+    # without LN (none) in its two layers' products with the C products, else in its own passes,
+    # and its last layer's backward in the pass of the critic head's outer product either way.
     want = {"ln_relu_forward": 4, "ln_relu_backward": 4, "bias_mask_relu": 0 if products else 2,
-            "relu_backward": 1 if products else 2, "fused relu": 2 if products else 0,
+            "relu_backward": 0 if products else 1, "outer relu backward": 1, "fused relu": 2 if products else 0,
             "fused relu backward": 1 if products else 0}
     assert calls == want
     with native.disabled():
@@ -666,3 +676,29 @@ def _stores() -> Iterator[list[Recorded]]:
         yield runs
     finally:
         native._gemm = real  # type: ignore[assignment]
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize(("m", "b", "h"), [(2, 256, 256), (3, 7, 48), (1, 1, 16)])
+def test_the_outer_relu_backward_is_the_outer_product_then_relu_backward(m: int, b: int, h: int,
+                                                                        threads: int) -> None:
+    """The critic head's gradient grad_q · wᵀ through the last layer's ReLU and mask in one pass: the
+    bits of the torch product followed by relu_backward, sums included, with and without a mask."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(m * b + h)
+    gq, w = torch.randn(m, b, 1, generator=g), torch.randn(m, h, 1, generator=g)
+    act = torch.relu(torch.randn(m, b, h, generator=g))
+    for mk in ((torch.rand(m, b, h, generator=g) > 0.3).float() / 0.7, None):
+        ref = gq * w.transpose(1, 2)
+        ref_sums = torch.empty(m, 1, h)
+        native.relu_backward(ref, act, mk, ref_sums)
+        sums = torch.full((m, 1, h), float("nan"))
+        got = native.outer_relu_backward(gq, w, act, mk, sums)
+        assert torch.equal(got, ref) and torch.equal(sums, ref_sums)
+        into = torch.full((m, b, h), float("nan"))
+        assert native.outer_relu_backward(gq, w, act, mk, None, into) is into and torch.equal(into, ref)
+    with pytest.raises(ValueError, match=r"outer_relu_backward: grad_q \(2, 5, 1\), w \(2, 16, 1\), out \(2, 4, 16\)"):
+        native.outer_relu_backward(torch.ones(2, 5, 1), torch.ones(2, 16, 1), torch.ones(2, 4, 16), None, None)
+    with pytest.raises(ValueError, match=r"outer_relu_backward: grad_bias \(2, 1, 8\)"):
+        native.outer_relu_backward(torch.ones(2, 4, 1), torch.ones(2, 16, 1), torch.ones(2, 4, 16), None,
+                                   torch.empty(2, 1, 8))
