@@ -208,15 +208,13 @@ void relu_backward(float *grad, const float *out, const float *mask, float *grad
                 float *g = grad + r * H;
                 const float *o = out + r * H, *mk = mask ? mask + r * H : NULL;
                 if (gq) {
+                    /* The row of the outer product first (in L1): a multiply inside the select
+                       below would not be vectorized, as it might raise where the scalar code does not. */
                     const float q = gq[r], *w = wq + k * H;
-                    if (mk) {
-                        #pragma omp simd
-                        for (long j = 0; j < H; j++) g[j] = (o[j] > 0.f ? q * w[j] : 0.f) * mk[j];
-                    } else {
-                        #pragma omp simd
-                        for (long j = 0; j < H; j++) g[j] = o[j] > 0.f ? q * w[j] : 0.f;
-                    }
-                } else if (mk) {
+                    #pragma omp simd
+                    for (long j = 0; j < H; j++) g[j] = q * w[j];
+                }
+                if (mk) {
                     #pragma omp simd
                     for (long j = 0; j < H; j++) g[j] = (o[j] > 0.f ? g[j] : 0.f) * mk[j];
                 } else {
@@ -607,7 +605,9 @@ int fma_peak(long rounds, int threads, float b_in, float c_in, float *sum) {
 }
 """
 
-FLAGS = ("-O3", "-march=native", "-fopenmp", "-shared", "-fPIC")
+# -mprefer-vector-width=256: GCC's tuning for some CPUs (znver1) vectorizes loops 128 bits wide;
+# the row passes stream memory and run faster 256 wide where AVX2 is there (and no wider elsewhere).
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=256", "-fopenmp", "-shared", "-fPIC")
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
