@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from avtd_dist import losses, mlp_kernel
+from avtd_dist import losses, mlp_kernel, native
 from avtd_dist.config import SACConfig
 from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
 from avtd_dist.nograd import no_grad
@@ -161,13 +161,16 @@ class SACGroup:
                 noise: Sequence[torch.Generator]) -> torch.Tensor:
         """The critic target y, [K, B] (no gradient); a′ noise drawn from `noise`."""
         head, _ = self.actor.run_head(batch.next_obs)
-        alpha = self.log_alpha.exp().unsqueeze(-1)
         if self.config.backup == "deterministic":
             next_act, next_logp = torch.tanh(head[..., : self.act_dim]), None
         else:
             eps = self._noise((head.shape[1], self.act_dim), noise)
             next_act, next_logp = self.actor.sample(head, eps)
         next_q = self._q(self.target_critic, batch.next_obs, next_act, dropout)
+        if native.usable(batch.reward, batch.terminated, next_q, next_logp, self.log_alpha):
+            return native.sac_target(batch.reward, batch.terminated, next_q, next_logp, self.log_alpha,
+                                     self.config.gamma)
+        alpha = self.log_alpha.exp().unsqueeze(-1)
         return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha, self.config.gamma)
 
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, torch.Tensor]:
@@ -211,7 +214,12 @@ class SACGroup:
         to write the gradients (shaped as the parameters), else new tensors.
         """
         q, tape = self.critic.run(self._pairs(batch.obs), self._pairs(batch.action), dropout)
-        grad_q, info = losses.critic_loss_grad(q.view(self.k, NUM_CRITICS, -1), target)
+        qs = q.view(self.k, NUM_CRITICS, -1)
+        # The losses' arithmetic in the C kernel where it runs (native.sac_*), else as torch operations.
+        if native.usable(qs, target):
+            grad_q, info = native.sac_critic_grad(qs, target)
+        else:
+            grad_q, info = losses.critic_loss_grad(qs, target)
         return self.critic.grads(tape, grad_q.view(q.shape), out=out), info
 
     @no_grad
@@ -228,8 +236,11 @@ class SACGroup:
         act, logp = self.actor.sample(head, noise)
         # DroQ keeps dropout on in the critic pass of the actor loss too.
         q, critic_tape = self.critic.run(self._pairs(obs), self._pairs(act), dropout)
-        alpha = self.log_alpha.exp().unsqueeze(-1)
-        grad_q, grad_logp, info = losses.actor_loss_grads(q.view(self.k, NUM_CRITICS, -1), logp, alpha)
+        qs = q.view(self.k, NUM_CRITICS, -1)
+        if native.usable(qs, logp, self.log_alpha):
+            grad_q, grad_logp, info = native.sac_actor_grad(qs, logp, self.log_alpha)
+        else:
+            grad_q, grad_logp, info = losses.actor_loss_grads(qs, logp, self.log_alpha.exp().unsqueeze(-1))
         # Each agent's action feeds both of its critics: their gradients add up.
         grad_act = self.critic.action_grad(critic_tape, grad_q.view(q.shape))
         grad_act = grad_act.view(self.k, NUM_CRITICS, *grad_act.shape[1:]).sum(1)
@@ -239,7 +250,8 @@ class SACGroup:
     def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
         grads, logp, info = self.actor_grads(obs, dropout, out=self.actor_opt.grads)
         self.actor_opt.step(grads)
-        _, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
+        # The entropy the actor's info holds is the temperature loss's (-mean log π of these actions).
+        _, t_info = losses.temperature_loss_of_entropy(self.log_alpha, info["actor/entropy"], self.target_entropy)
         # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.
         self.alpha_opt.step([t_info["alpha/loss"]])
         self.actor_updates += 1

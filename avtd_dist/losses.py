@@ -156,9 +156,15 @@ def actor_loss_grads(q: torch.Tensor, log_prob: torch.Tensor, alpha: torch.Tenso
 def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float,
                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """J(α) = E[α·(−log π(a|s) − H̄)] with α = exp(log α) (jaxrl's temperature loss)."""
-    entropy = -log_prob.detach().mean(dim=-1)
-    per_agent = log_alpha.exp() * (entropy - target_entropy)
-    return per_agent.sum(), {"alpha/value": log_alpha.detach().exp(), "alpha/loss": per_agent.detach()}
+    return temperature_loss_of_entropy(log_alpha, -log_prob.detach().mean(dim=-1), target_entropy)
+
+
+def temperature_loss_of_entropy(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float,
+                                ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """`temperature_loss` from the entropy estimate −mean log π [...] the actor step already has."""
+    alpha = log_alpha.exp()
+    per_agent = alpha * (entropy - target_entropy)
+    return per_agent.sum(), {"alpha/value": alpha.detach(), "alpha/loss": per_agent.detach()}
 
 
 @no_grad

@@ -533,6 +533,77 @@ void tanh_gaussian_bwd(const float *head, long hm, long hb, long hc, const float
         }
 }
 
+/* SAC's losses for K agents with J critics each over a batch of B (`losses`' formulas, one pass
+   each): q [K, J, B], y, logp, reward, terminated [K, B], log_alpha [K], all contiguous; the
+   temperature is alpha_k = exp(log_alpha[k]). Means are summed in double, in order. */
+
+/* The critic target y = r + gamma * (1 - terminated) * (min_j nq_j - alpha * nlogp) (nlogp NULL:
+   the deterministic backup, no entropy term). */
+void sac_target(const float *r, const float *d, const float *nq, const float *nlogp, const float *log_alpha,
+                float gamma, float *y, long K, long J, long B) {
+    for (long k = 0; k < K; k++) {
+        const float alpha = expf(log_alpha[k]);
+        for (long b = 0; b < B; b++) {
+            long i = k * B + b;
+            float v = nq[k * J * B + b];
+            for (long j = 1; j < J; j++) { float x = nq[(k * J + j) * B + b]; v = x < v ? x : v; }
+            if (nlogp) v = v - alpha * nlogp[i];
+            y[i] = r[i] + gamma * (1.f - d[i]) * v;
+        }
+    }
+}
+
+/* dJ_Q/dq = 2 (q - y) / B into grad [K, J, B]; info [K, 3]: the loss sum_j mean_b (q - y)^2, the
+   TD error (its mean over the critics) and the mean Q. */
+void sac_critic_grad(const float *q, const float *y, float *grad, float *info, long K, long J, long B) {
+    const float scale = 2.f / (float)B;
+    for (long k = 0; k < K; k++) {
+        double loss = 0.0, qsum = 0.0;
+        for (long j = 0; j < J; j++) {
+            const float *qj = q + (k * J + j) * B, *yk = y + k * B;
+            float *gj = grad + (k * J + j) * B;
+            double sq = 0.0;
+            for (long b = 0; b < B; b++) {
+                float diff = qj[b] - yk[b];
+                sq += (double)diff * diff;
+                qsum += qj[b];
+                gj[b] = diff * scale;
+            }
+            loss += sq / (double)B;
+        }
+        info[3 * k] = (float)loss;
+        info[3 * k + 1] = (float)(loss / (double)J);
+        info[3 * k + 2] = (float)(qsum / (double)(J * B));
+    }
+}
+
+/* J_pi = mean_b (alpha logp - min_j q_j): dJ/dq = -1/B on the smallest critic (the first of equal
+   ones, as torch.min), 0 elsewhere, into grad_q [K, J, B]; dJ/dlogp = alpha / B into grad_logp
+   [K, B]; info [K, 2]: the loss and the entropy -mean_b logp. */
+void sac_actor_grad(const float *q, const float *logp, const float *log_alpha, float *grad_q, float *grad_logp,
+                    float *info, long K, long J, long B) {
+    const float inv = 1.f / (float)B;
+    for (long k = 0; k < K; k++) {
+        const float alpha = expf(log_alpha[k]), ga = alpha / (float)B;
+        double loss = 0.0, lsum = 0.0;
+        for (long b = 0; b < B; b++) {
+            long low = 0;
+            float v = q[k * J * B + b];
+            for (long j = 1; j < J; j++) {
+                float x = q[(k * J + j) * B + b];
+                if (x < v) { v = x; low = j; }
+            }
+            for (long j = 0; j < J; j++) grad_q[(k * J + j) * B + b] = j == low ? -inv : 0.f;
+            float lp = logp[k * B + b];
+            grad_logp[k * B + b] = ga;
+            loss += (double)(alpha * lp - v);
+            lsum += lp;
+        }
+        info[2 * k] = (float)(loss / (double)B);
+        info[2 * k + 1] = (float)(-lsum / (double)B);
+    }
+}
+
 /* The entry points above with their arguments in one array of longs (pointers as addresses, 0 for
    NULL): one argument for ctypes to convert instead of up to sixteen. */
 #define P(i) ((float *)a[i])
@@ -560,6 +631,11 @@ void tanh_gaussian_fwd_v(const long *a, float lo, float hi) {
 void tanh_gaussian_bwd_v(const long *a, float lo, float hi) {
     tanh_gaussian_bwd(P(0), a[1], a[2], a[3], P(4), P(5), P(6), P(7), a[8], a[9], P(10), a[11], a[12], a[13], lo, hi);
 }
+void sac_target_v(const long *a, float gamma) {
+    sac_target(P(0), P(1), P(2), P(3), P(4), gamma, P(5), a[6], a[7], a[8]);
+}
+void sac_critic_grad_v(const long *a) { sac_critic_grad(P(0), P(1), P(2), P(3), a[4], a[5], a[6]); }
+void sac_actor_grad_v(const long *a) { sac_actor_grad(P(0), P(1), P(2), P(3), P(4), P(5), a[6], a[7], a[8]); }
 #undef P
 
 /* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
@@ -659,9 +735,11 @@ def _build() -> ctypes.CDLL:
     lib.fma_width.argtypes, lib.fma_width.restype = [], ctypes.c_int
     lib.gemm_available.argtypes, lib.gemm_available.restype = [], ctypes.c_int
     args = ctypes.c_char_p  # A `_ARGS` bytes object: the array of longs.
-    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "relu_backward_v", "gemm_batched_v", "gemm_narrow_v"):
+    for name in ("bias_mask_relu_v", "ln_relu_backward_v", "relu_backward_v", "gemm_batched_v", "gemm_narrow_v",
+                 "sac_critic_grad_v", "sac_actor_grad_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args], None
-    lib.ln_relu_forward_v.argtypes, lib.ln_relu_forward_v.restype = [args, ctypes.c_float], None
+    for name in ("ln_relu_forward_v", "sac_target_v"):
+        getattr(lib, name).argtypes, getattr(lib, name).restype = [args, ctypes.c_float], None
     for name in ("tanh_gaussian_fwd_v", "tanh_gaussian_bwd_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args, ctypes.c_float, ctypes.c_float], None
     lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
@@ -707,7 +785,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 10, 11, 14, 16, 17, 23, 29)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17, 23, 29)}
 
 
 def _args(n: int) -> Callable[..., bytes]:
@@ -1108,6 +1186,53 @@ def outer_relu_backward(grad_q: torch.Tensor, w: torch.Tensor, out: torch.Tensor
     grad = torch.empty_like(out) if into is None else into
     _relu_backward(grad, out, mask, grad_bias, grad_q, w)
     return grad
+
+
+def _check_losses(name: str, q: torch.Tensor, **rows: torch.Tensor | None) -> tuple[int, int, int]:
+    """q [K, J, B] and the [K, B] (or, for log_alpha, [K]) tensors beside it: their sizes, or a
+    ValueError naming them."""
+    if q.dim() != 3:
+        raise ValueError(f"{name}: q {tuple(q.shape)}: need [K, J, B]")
+    k, j, b = q.shape
+    for what, t in rows.items():
+        want = (k,) if what == "log_alpha" else (k, b)
+        if t is not None and tuple(t.shape) != want:
+            raise ValueError(f"{name}: {what} {tuple(t.shape)} for q {tuple(q.shape)}: need {want}")
+    return k, j, b
+
+
+def sac_target(reward: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor, next_log_prob: torch.Tensor | None,
+               log_alpha: torch.Tensor, gamma: float) -> torch.Tensor:
+    """`losses.critic_target` in one pass, with α = exp(log α) [K]: y [K, B]. Every tensor as `usable` takes."""
+    k, j, b = _check_losses("sac_target", next_q, reward=reward, terminated=terminated, next_log_prob=next_log_prob,
+                            log_alpha=log_alpha)
+    y = reward.new_empty((k, b))
+    library().sac_target_v(_ARGS[9](reward.data_ptr(), terminated.data_ptr(), next_q.data_ptr(),  # type: ignore[union-attr]
+                                    _ptr(next_log_prob), log_alpha.data_ptr(), y.data_ptr(), k, j, b), gamma)
+    return y
+
+
+def sac_critic_grad(q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """`losses.critic_loss_grad` in one pass: dJ_Q/dq [K, J, B] and its info. Every tensor as `usable` takes."""
+    k, j, b = _check_losses("sac_critic_grad", q, target=target)
+    grad = q.new_empty((k, j, b))
+    info = q.new_empty((k, 3))
+    library().sac_critic_grad_v(_ARGS[7](q.data_ptr(), target.data_ptr(), grad.data_ptr(),  # type: ignore[union-attr]
+                                         info.data_ptr(), k, j, b))
+    return grad, {"critic/loss": info[:, 0], "critic/td_error": info[:, 1], "critic/q": info[:, 2]}
+
+
+def sac_actor_grad(q: torch.Tensor, log_prob: torch.Tensor, log_alpha: torch.Tensor,
+                   ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """`losses.actor_loss_grads` in one pass, with α = exp(log α) [K]: dJ_π/dq [K, J, B], dJ_π/d log π
+    [K, B] and the info. Every tensor as `usable` takes."""
+    k, j, b = _check_losses("sac_actor_grad", q, log_prob=log_prob, log_alpha=log_alpha)
+    grad_q = q.new_empty((k, j, b))
+    grad_logp = q.new_empty((k, b))
+    info = q.new_empty((k, 2))
+    library().sac_actor_grad_v(_ARGS[9](q.data_ptr(), log_prob.data_ptr(), log_alpha.data_ptr(),  # type: ignore[union-attr]
+                                        grad_q.data_ptr(), grad_logp.data_ptr(), info.data_ptr(), k, j, b))
+    return grad_q, grad_logp, {"actor/loss": info[:, 0], "actor/entropy": info[:, 1]}
 
 
 FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to cover the FMA latency).

@@ -702,3 +702,79 @@ def test_the_outer_relu_backward_is_the_outer_product_then_relu_backward(m: int,
     with pytest.raises(ValueError, match=r"outer_relu_backward: grad_bias \(2, 1, 8\)"):
         native.outer_relu_backward(torch.ones(2, 4, 1), torch.ones(2, 16, 1), torch.ones(2, 4, 16), None,
                                    torch.empty(2, 1, 8))
+
+
+@pytest.mark.parametrize(("k", "j", "b"), [(1, 2, 256), (5, 2, 33), (2, 3, 7)])
+def test_the_loss_kernels_compute_the_losses_formulas(k: int, j: int, b: int) -> None:
+    """sac_target, sac_critic_grad and sac_actor_grad against `losses` in float64: the target (with
+    and without the entropy term), every gradient and info value; ties go to the first critic, as torch.min."""
+    from avtd_dist import losses
+
+    g = torch.Generator().manual_seed(k * 100 + j * 10 + b)
+    q = torch.randn(k, j, b, generator=g)
+    q[:, 1, :3] = q[:, 0, :3]  # Ties.
+    reward, logp = torch.randn(k, b, generator=g), torch.randn(k, b, generator=g)
+    terminated = (torch.rand(k, b, generator=g) < 0.3).float()
+    log_alpha = torch.randn(k, generator=g)
+    alpha64 = log_alpha.double().exp().unsqueeze(-1)
+    d = {t: t.double() for t in (q, reward, logp, terminated)}
+    for nlogp in (logp, None):
+        y = native.sac_target(reward, terminated, q, nlogp, log_alpha, 0.99)
+        ref = losses.critic_target(d[reward], d[terminated], d[q], None if nlogp is None else d[logp], alpha64, 0.99)
+        assert torch.allclose(y.double(), ref, rtol=1e-6, atol=1e-6)
+    target = torch.randn(k, b, generator=g)
+    grad, info = native.sac_critic_grad(q, target)
+    ref_grad, ref_info = losses.critic_loss_grad(d[q], target.double())
+    assert torch.allclose(grad.double(), ref_grad, rtol=1e-6, atol=1e-7)
+    assert info.keys() == ref_info.keys()
+    for name, value in info.items():
+        assert value.shape == (k,) and torch.allclose(value.double(), ref_info[name], rtol=1e-6, atol=1e-6), name
+    grad_q, grad_logp, info = native.sac_actor_grad(q, logp, log_alpha)
+    ref_q, ref_logp, ref_info = losses.actor_loss_grads(d[q], d[logp], alpha64)
+    assert torch.equal(grad_q != 0, ref_q != 0)  # The same critic is the smaller one, ties included.
+    assert torch.allclose(grad_q.double(), ref_q, rtol=1e-6) and torch.allclose(grad_logp.double(), ref_logp, rtol=1e-6)
+    assert info.keys() == ref_info.keys()
+    for name, value in info.items():
+        assert value.shape == (k,) and torch.allclose(value.double(), ref_info[name], rtol=1e-6, atol=1e-6), name
+
+
+def test_the_loss_kernels_name_shapes_that_do_not_fit() -> None:
+    q = torch.randn(2, 2, 8)
+    with pytest.raises(ValueError, match=r"sac_target: reward \(2, 7\) for q \(2, 2, 8\): need \(2, 8\)"):
+        native.sac_target(torch.randn(2, 7), torch.randn(2, 8), q, None, torch.zeros(2), 0.99)
+    with pytest.raises(ValueError, match=r"sac_actor_grad: log_alpha \(1,\) for q \(2, 2, 8\): need \(2,\)"):
+        native.sac_actor_grad(q, torch.randn(2, 8), torch.zeros(1))
+    with pytest.raises(ValueError, match=r"sac_critic_grad: q \(2, 8\): need \[K, J, B\]"):
+        native.sac_critic_grad(torch.randn(2, 8), torch.randn(2, 8))
+
+
+def test_an_update_takes_the_loss_kernels_and_matches_the_torch_losses() -> None:
+    """One update's critic and actor gradients with the kernels (the loss kernels called once each),
+    and inside `native.disabled()` (`losses`' torch operations): the same to float32 rounding."""
+    config = SACConfig(hidden_dims=(32, 32), batch_size=24)
+    g = torch.Generator().manual_seed(9)
+    batch = Batch(torch.randn(2, 24, OBS, generator=g), torch.rand(2, 24, ACT, generator=g) * 2 - 1,
+                  torch.randn(2, 24, generator=g), torch.randn(2, 24, OBS, generator=g),
+                  (torch.rand(2, 24, generator=g) < 0.2).float())
+    specs = [parse_agent_spec(a) for a in ("ln", "do0.1")]
+    calls: list[str] = []
+
+    def grads() -> list[torch.Tensor]:
+        group = SACGroup(specs, OBS, ACT, config, [0, 1])
+        with pytest.MonkeyPatch.context() as mp:
+            for name in ("sac_target", "sac_critic_grad", "sac_actor_grad"):
+                fn = getattr(native, name)
+                mp.setattr(native, name, lambda *a, _fn=fn, _n=name: (calls.append(_n), _fn(*a))[1])
+            dropout = group.generators
+            target = group._target(batch, dropout, group.generators)
+            critic, info = group.critic_grads(batch, target, dropout)
+            actor, logp, actor_info = group.actor_grads(batch.obs, dropout)
+        return [target, *critic, *actor, logp, *info.values(), *actor_info.values()]
+
+    fast = grads()
+    assert calls == ["sac_target", "sac_critic_grad", "sac_actor_grad"]
+    with native.disabled():
+        slow = grads()
+    assert len(calls) == 3  # None inside disabled().
+    for a, b in zip(fast, slow, strict=True):
+        assert (a - b).abs().max().item() <= 1e-5 * max(1.0, b.abs().max().item())
