@@ -80,8 +80,10 @@ class EnsembleAdam:
         # Where `step` reads the gradients from: a backward pass that writes into these views
         # (mlp_kernel.backward's `out`) spares the step its copy into the flat buffer.
         self.grads = views(self._grad, self.params)
-        self.steps = torch.zeros(members, dtype=torch.float64)
-        self._common: int | None = 0  # Every member's step count while they are equal, else None.
+        # Each member's step count: while they are equal, `_common` alone (a tensor op a step costs
+        # more than the fused step itself at SAC's sizes); `_steps` holds them once they differ.
+        self._common: int | None = 0
+        self._steps = torch.zeros(members, dtype=torch.float64)
         self._member: torch.Tensor | None = None  # Each flat element's member; built at the first reset.
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
@@ -111,9 +113,10 @@ class EnsembleAdam:
         else:
             torch.cat([x.reshape(-1) for x in grads], out=g)
         b1, b2 = self.betas
-        self.steps += 1
         if self._common is not None:
             self._common += 1
+        else:
+            self._steps += 1
         for i, mult in self.decay.items():
             self.params[i].mul_(mult)
         same = self._common is not None
@@ -138,8 +141,8 @@ class EnsembleAdam:
         if self._member is None:
             self._member = torch.cat([torch.arange(self.members, device=device).repeat_interleave(p[0].numel())
                                       for p in self.params])
-        bc2_sqrt = (1 - b2**self.steps).sqrt().to(device, dtype)[self._member]
-        step_size = (self.lr / (1 - b1**self.steps)).to(device, dtype)[self._member]
+        bc2_sqrt = (1 - b2**self._steps).sqrt().to(device, dtype)[self._member]
+        step_size = (self.lr / (1 - b1**self._steps)).to(device, dtype)[self._member]
         denom = (self._exp_avg_sq.sqrt() / bc2_sqrt).add_(self.eps)
         self.flat.sub_(step_size * self._exp_avg / denom)
 
@@ -148,12 +151,21 @@ class EnsembleAdam:
         for a, b in zip(self.exp_avg, self.exp_avg_sq):
             a[m].zero_()
             b[m].zero_()
-        self.steps[m] = 0
-        self._sync_common()
+        steps = self.steps
+        steps[m] = 0
+        self._set_steps(steps)
 
-    def _sync_common(self) -> None:
-        first = self.steps[0]
-        self._common = int(first) if bool((self.steps == first).all()) else None
+    @property
+    def steps(self) -> torch.Tensor:
+        """Each member's step count, [members] float64 (a copy)."""
+        if self._common is not None:
+            return torch.full((self.members,), float(self._common), dtype=torch.float64)
+        return self._steps.clone()
+
+    def _set_steps(self, steps: torch.Tensor) -> None:
+        first = steps[0]
+        self._common = int(first) if bool((steps == first).all()) else None
+        self._steps = steps.to(torch.float64).clone()
 
     def state_dict(self) -> dict[str, object]:
         return {"exp_avg": [t.clone() for t in self.exp_avg], "exp_avg_sq": [t.clone() for t in self.exp_avg_sq],
@@ -164,5 +176,7 @@ class EnsembleAdam:
             dst.copy_(src)
         for dst, src in zip(self.exp_avg_sq, state["exp_avg_sq"]):  # type: ignore[call-overload]
             dst.copy_(src)
-        self.steps.copy_(state["steps"])  # type: ignore[arg-type]
-        self._sync_common()
+        steps = state["steps"]
+        if not isinstance(steps, torch.Tensor) or steps.shape != (self.members,):
+            raise ValueError(f"EnsembleAdam.load_state_dict: steps {steps!r} for {self.members} members")
+        self._set_steps(steps)

@@ -101,9 +101,21 @@ def test_state_dict_round_trip() -> None:
     opt = EnsembleAdam([p], 2, 0.1)
     p.grad = torch.ones(2, 3)
     opt.step()
-    other = EnsembleAdam([torch.nn.Parameter(torch.ones(2, 3))], 2, 0.1)
+    q = torch.nn.Parameter(torch.ones(2, 3))
+    q.grad = torch.ones(2, 3)
+    other = EnsembleAdam([q], 2, 0.1)
     other.load_state_dict(opt.state_dict())
     assert torch.equal(other.exp_avg[0], opt.exp_avg[0]) and torch.equal(other.steps, opt.steps)
+    # Unequal step counts survive the round trip, and later steps count on from them.
+    opt.reset_member(0)
+    opt.step()
+    other.load_state_dict(opt.state_dict())
+    other.step()
+    assert other.steps.tolist() == [2.0, 3.0]
+    opt.steps[0] = 7.0  # `steps` is a copy: writing it changes nothing.
+    assert opt.steps.tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match=r"steps tensor\(\[1\.\], dtype=torch.float64\) for 2 members"):
+        other.load_state_dict({**opt.state_dict(), "steps": torch.ones(1, dtype=torch.float64)})
 
 
 def _decay_probe(group: SACGroup) -> dict[str, torch.Tensor]:
