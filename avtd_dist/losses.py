@@ -161,7 +161,7 @@ def temperature_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_ent
 
 def temperature_loss_of_entropy(log_alpha: torch.Tensor, entropy: torch.Tensor, target_entropy: float,
                                 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """`temperature_loss` from the entropy estimate −mean log π [...] the actor step already has."""
+    """`temperature_loss` from the entropy estimate −mean log π (shaped as log α) the actor step already has."""
     alpha = log_alpha.exp()
     per_agent = alpha * (entropy - target_entropy)
     return per_agent.sum(), {"alpha/value": alpha.detach(), "alpha/loss": per_agent.detach()}

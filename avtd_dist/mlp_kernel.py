@@ -267,15 +267,22 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     grads_shift: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
     outputs = [*inputs[1:], feature]
 
+    def ln_saved(i: int) -> tuple[torch.Tensor, ...]:
+        """Layer i's LayerNorm tensors the C kernel reads (none without LN parameters)."""
+        return (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
+
+    def bias_grad(i: int, like: torch.Tensor) -> torch.Tensor:
+        """Where layer i's bias gradient goes: its `out` view, else a new [M, 1, H] like `like` [M, B, H]."""
+        return like.new_empty((like.shape[0], 1, like.shape[2])) if out is None else out[2 * i + 1]
+
     def grad_of(i: int, a: torch.Tensor, w_t: torch.Tensor) -> tuple[torch.Tensor, bool]:
         """a @ w_t, dL/d(layer i's output); and whether layer i's runs without LayerNorm had their
         ReLU backward (mask, bias gradient) in the product's store, where the C kernels take it."""
-        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
         if not (native.fused_stores() and native.gemm_usable(a, w_t)
-                and native.usable(outputs[i], *ln_saved, *tape.masks[i])):
+                and native.usable(outputs[i], *ln_saved(i), *tape.masks[i])):
             return _mm(a, w_t), False
         if params:
-            grads_b[i] = a.new_empty((a.shape[0], 1, w_t.shape[2])) if out is None else out[2 * i + 1]
+            grads_b[i] = bias_grad(i, outputs[i])
         out_parts = plan.cut(outputs[i])
         fused = [(run.start, run.stop, native.GEMM_RELU_BACKWARD, out_parts[r], tape.masks[i][r],
                   grads_b[i][run.start : run.stop] if params else None)
@@ -286,12 +293,11 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
         """dL/d(feature) from a one-output head (a critic's Q), grad_out · w_outᵀ; where the C kernel
         takes the last layer, its runs without LayerNorm get their ReLU backward in the same pass."""
         i = layers - 1
-        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
-        if not (native.fused_stores() and native.usable(grad_out, w_out, feature, *ln_saved, *tape.masks[i])):
+        if not (native.fused_stores() and native.usable(grad_out, w_out, feature, *ln_saved(i), *tape.masks[i])):
             return grad_out * w_out.transpose(1, 2), False
         grad = torch.empty_like(feature)
         if params:
-            grads_b[i] = grad.new_empty((grad.shape[0], 1, grad.shape[2])) if out is None else out[2 * i + 1]
+            grads_b[i] = bias_grad(i, feature)
         for r, (run, g, gq, w, act) in enumerate(zip(plan.runs, plan.cut(grad), plan.cut(grad_out), plan.cut(w_out),
                                                      plan.cut(feature))):
             if run.layer_norm:
@@ -328,10 +334,9 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
             grads_shift[i] = torch.zeros_like(scales[i]) if out is None else out[3 * layers + i].zero_()
         # One decision per layer, as in `forward`: the C kernel takes every run (LayerNorm or not)
         # in one pass per row, with the bias gradient's column sums.
-        ln_saved = (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
-        if done or native.usable(grad, outputs[i], *ln_saved, *tape.masks[i]):
+        if done or native.usable(grad, outputs[i], *ln_saved(i), *tape.masks[i]):
             if params and grads_b[i] is None:
-                grads_b[i] = dz.new_empty((dz.shape[0], 1, dz.shape[2])) if out is None else out[2 * i + 1]
+                grads_b[i] = bias_grad(i, dz)
             for r, (run, dpart) in enumerate(zip(plan.runs, plan.cut(dz))):
                 sl = slice(run.start, run.stop)
                 if run.layer_norm:

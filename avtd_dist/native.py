@@ -785,11 +785,11 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17, 23, 29)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17)}
 
 
 def _args(n: int) -> Callable[..., bytes]:
-    """The packer of n longs."""
+    """The packer of n longs (the product's, whose length grows with its epilogue's runs, made on first use)."""
     pack = _ARGS.get(n)
     if pack is None:
         pack = _ARGS[n] = struct.Struct(f"{n}q").pack
