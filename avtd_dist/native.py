@@ -604,6 +604,24 @@ void sac_actor_grad(const float *q, const float *logp, const float *log_alpha, f
     }
 }
 
+/* A dropout mask drawn as the gaps of a Bernoulli(rate) process (`networks.drop_positions`): each
+   of the `count` gaps g (whole numbers >= 0, as float64) puts the next dropped unit g units after
+   the first unit after the last drop, counting from `start`. start == 0 first sets all n units to
+   `keep`. Drops are set to +0 until one would fall at or past n: then -1 is returned; otherwise
+   every gap was used and the next start is returned. */
+long sparse_mask(float *mask, long n, const double *gaps, long count, long start, float keep) {
+    if (start == 0)
+        for (long j = 0; j < n; j++) mask[j] = keep;
+    long from = start;
+    for (long i = 0; i < count; i++) {
+        long drop = from + (long)gaps[i];
+        if (drop >= n) return -1;
+        mask[drop] = 0.f;
+        from = drop + 1;
+    }
+    return from;
+}
+
 /* The entry points above with their arguments in one array of longs (pointers as addresses, 0 for
    NULL): one argument for ctypes to convert instead of up to sixteen. */
 #define P(i) ((float *)a[i])
@@ -636,6 +654,9 @@ void sac_target_v(const long *a, float gamma) {
 }
 void sac_critic_grad_v(const long *a) { sac_critic_grad(P(0), P(1), P(2), P(3), a[4], a[5], a[6]); }
 void sac_actor_grad_v(const long *a) { sac_actor_grad(P(0), P(1), P(2), P(3), P(4), P(5), a[6], a[7], a[8]); }
+long sparse_mask_v(const long *a, float keep) {
+    return sparse_mask(P(0), a[1], (const double *)a[2], a[3], a[4], keep);
+}
 #undef P
 
 /* The FMA peak: each of `threads` threads runs 12 independent chains a <- a*b + c of the widest
@@ -742,6 +763,8 @@ def _build() -> ctypes.CDLL:
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args, ctypes.c_float], None
     for name in ("tanh_gaussian_fwd_v", "tanh_gaussian_bwd_v"):
         getattr(lib, name).argtypes, getattr(lib, name).restype = [args, ctypes.c_float, ctypes.c_float], None
+    lib.sparse_mask_v.argtypes = [args, ctypes.c_float]
+    lib.sparse_mask_v.restype = i64
     lib.fma_peak.argtypes = [i64, ctypes.c_int, ctypes.c_float, ctypes.c_float, ctypes.POINTER(ctypes.c_float)]
     lib.fma_peak.restype = ctypes.c_int
     return lib
@@ -785,7 +808,7 @@ def disabled() -> Iterator[None]:
 _F32 = torch.float32
 # The `*_v` entry points' argument arrays, packed as bytes (ctypes passes a bytes object as a
 # pointer to its contents, without a copy; packing is several times faster than a ctypes array).
-_ARGS = {n: struct.Struct(f"{n}q").pack for n in (7, 9, 10, 11, 14, 16, 17)}
+_ARGS = {n: struct.Struct(f"{n}q").pack for n in (5, 7, 9, 10, 11, 14, 16, 17)}
 
 
 def _args(n: int) -> Callable[..., bytes]:
@@ -1239,6 +1262,24 @@ FMA_CHAINS = 12  # Independent FMA chains per thread in `fma_peak` (enough to co
 
 
 FMA_B, FMA_C = 0.999999, 1e-6  # b < 1 and c > 0 keep every chain finite (it tends to c / (1 - b)).
+
+
+def sparse_mask(mask: torch.Tensor, gaps: torch.Tensor, rate: float, start: int) -> int:
+    """One chunk of a dropout mask drawn as its dropped units' gaps (`networks.drop_positions`),
+    written in one pass: `gaps` (a contiguous float64 vector of whole numbers ≥ 0) put each drop
+    that many units after the first unit following the last one, counting from `start`; start 0
+    first sets every unit to 1/(1 − rate). Drops are +0. Returns the next chunk's start, or -1 once
+    a drop falls past the end (the mask is then whole). mask: contiguous float32 on the CPU,
+    written as a flat vector."""
+    if not (mask.is_cpu and mask.dtype is _F32 and mask.is_contiguous()) or gaps.dtype is not torch.float64 \
+            or not (gaps.is_cpu and gaps.is_contiguous() and gaps.dim() == 1):
+        raise ValueError(f"sparse_mask: mask {mask.dtype} {tuple(mask.shape)} on {mask.device}, gaps "
+                         f"{gaps.dtype} {tuple(gaps.shape)} on {gaps.device} (a contiguous float32 mask and "
+                         "float64 vector on the CPU)")
+    if not 0.0 < rate < 1.0 or not 0 <= start <= mask.numel():
+        raise ValueError(f"sparse_mask: rate {rate} (in (0, 1)), start {start} (in [0, {mask.numel()}])")
+    return library().sparse_mask_v(_ARGS[5](mask.data_ptr(), mask.numel(), gaps.data_ptr(),  # type: ignore[union-attr]
+                                            gaps.numel(), start), 1.0 / (1.0 - rate))
 
 
 def fma_peak(rounds: int, threads: int) -> tuple[float, float]:

@@ -62,15 +62,11 @@ def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int |
     n·rate plus six standard deviations) until the marks pass n; a chunk's uniforms are the
     generator's next ones, so the positions do not depend on the chunk size.
     """
-    if chunk is None:
-        mean = n * rate
-        chunk = int(mean + 6 * math.sqrt(mean * (1 - rate))) + 16
-    inv = 1.0 / math.log1p(-rate)
+    chunk = _drop_chunk(n, rate) if chunk is None else chunk
     parts: list[torch.Tensor] = []
     start = 0  # The first position the next gap counts from.
     while True:
-        gaps = torch.rand(chunk, dtype=torch.float64, generator=generator, device=generator.device)
-        gaps.neg_().log1p_().mul_(inv).floor_()
+        gaps = _gaps(chunk, rate, generator)
         pos = gaps.to(torch.int64).add_(1).cumsum_(0).add_(start - 1)
         last = int(pos[-1])
         if last >= n:
@@ -78,6 +74,33 @@ def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int |
             return parts[0] if len(parts) == 1 else torch.cat(parts)
         parts.append(pos)
         start = last + 1
+
+
+def _drop_chunk(n: int, rate: float) -> int:
+    """The uniforms drawn at a time for n units' dropped positions: n·rate plus six standard deviations."""
+    mean = n * rate
+    return int(mean + 6 * math.sqrt(mean * (1 - rate))) + 16
+
+
+def _gaps(count: int, rate: float, generator: torch.Generator) -> torch.Tensor:
+    """The generator's next `count` geometric gaps, ⌊log(1 − U) / log(1 − rate)⌋ (float64, whole numbers)."""
+    gaps = torch.rand(count, dtype=torch.float64, generator=generator, device=generator.device)
+    return gaps.neg_().log1p_().mul_(1.0 / math.log1p(-rate)).floor_()
+
+
+def fill_sparse_mask(into: torch.Tensor, rate: float, generator: torch.Generator, chunk: int | None = None) -> None:
+    """A contiguous `into` <- the inverted dropout mask whose dropped units are `drop_positions`
+    (into.numel(), rate, generator, chunk): 1/(1 − rate) where kept, +0 where dropped, from the
+    same draws of the generator. Float32 CPU masks are written by the C kernel in one pass from
+    the gaps (`native.sparse_mask`); others by a fill and an index_fill_ of the positions."""
+    n = into.numel()
+    if not native.usable(into):
+        into.fill_(1.0 / (1.0 - rate)).view(-1).index_fill_(0, drop_positions(n, rate, generator, chunk), 0.0)
+        return
+    chunk = _drop_chunk(n, rate) if chunk is None else chunk
+    start = 0
+    while start >= 0:
+        start = native.sparse_mask(into, _gaps(chunk, rate, generator), rate, start)
 
 
 class EnsembleLinear(nn.Module):
@@ -379,8 +402,7 @@ class EnsembleCritic(_HotParams):
                     into = masks[first - run.start : first - run.start + per]
                     n = per * batch * width
                     if rate <= SPARSE_RATE and masks.device.type == "cpu":
-                        # A contiguous slice: its flat view is the members' units in order.
-                        into.fill_(1.0 / (1.0 - rate)).view(-1).index_fill_(0, drop_positions(n, rate, generator), 0.0)
+                        fill_sparse_mask(into, rate, generator)  # A contiguous slice: the members' units in order.
                         continue
                     kept = round((1.0 - rate) * 65536)
                     if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
