@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -31,7 +32,7 @@ class Step:
     agent: int
     rejected: bool  # Non-finite observation or reward: not to be inserted.
 
-    def transition(self) -> dict[str, np.ndarray]:
+    def transition(self) -> dict[str, np.ndarray | np.generic]:
         return {"obs": self.obs, "action": self.action, "reward": np.float32(self.reward),
                 "next_obs": self.next_obs, "terminated": np.float32(self.terminated),
                 "truncated": np.float32(self.truncated), "episode": np.int64(self.episode)}
@@ -53,7 +54,7 @@ class Collector:
         self.env, self.schedule, self.seed = env, schedule, seed
         self.rng = np.random.default_rng([seed, 3])
         self.obs: np.ndarray | None = None
-        self.episode, self.split = -1, "train"
+        self.episode, self.split = -1, typing.cast(Split, "train")
         self.episode_return, self.episode_length = 0.0, 0
         self.nan_rejections = 0
         self.finished: list[tuple[Split, float, int]] = []  # (split, return, length) of ended episodes.
@@ -85,7 +86,7 @@ class Collector:
         assert obs is not None
         action = self.random_action() if policy is None else np.asarray(policy(obs), np.float32)
         next_obs, reward, terminated, truncated, _ = self.env.step(action)
-        rejected = not (np.all(np.isfinite(next_obs)) and np.isfinite(reward))
+        rejected = not (np.all(np.isfinite(next_obs)) and np.isfinite(float(reward)))
         step = Step(obs, action, float(reward), np.asarray(next_obs, np.float32), bool(terminated),
                     bool(truncated), self.episode, self.split, agent, rejected)
         self.episode_length += 1

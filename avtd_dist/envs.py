@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 import os
+from collections.abc import Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -16,7 +17,7 @@ class UnknownEnvError(ValueError):
     """An environment id that is not registered."""
 
 
-def _registry() -> dict[str, object]:
+def _registry() -> Mapping[str, object]:
     try:  # Importing Shimmy registers the dm_control/<domain>-<task>-v0 ids.
         import shimmy
 
@@ -42,6 +43,8 @@ class FlatFloat32(gym.ObservationWrapper):
         super().__init__(env)
         self._space = env.observation_space
         flat = gym.spaces.flatten_space(self._space)
+        if not isinstance(flat, gym.spaces.Box):
+            raise ValueError(f"the observation space {self._space} does not flatten to a Box")
         self.observation_space = gym.spaces.Box(flat.low.astype(np.float32), flat.high.astype(np.float32),
                                                 dtype=np.float32)
 
@@ -65,13 +68,13 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     """
     check_env_id(env_id)
     env = gym.make(env_id)
-    if not isinstance(env.action_space, gym.spaces.Box) or not np.all(np.isfinite(env.action_space.low)) \
-            or not np.all(np.isfinite(env.action_space.high)):
+    box = env.action_space
+    if not isinstance(box, gym.spaces.Box) or not np.all(np.isfinite(box.low)) or not np.all(np.isfinite(box.high)):
         env.close()
-        raise ValueError(f"{env_id}: needs a bounded continuous (Box) action space; got {env.action_space}")
+        raise ValueError(f"{env_id}: needs a bounded continuous (Box) action space; got {box}")
     env = FlatFloat32(env)
-    if not (np.allclose(env.action_space.low, -1) and np.allclose(env.action_space.high, 1)):
-        ones = np.ones(env.action_space.shape, np.float32)
+    if not (np.allclose(box.low, -1) and np.allclose(box.high, 1)):
+        ones = np.ones(box.shape, np.float32)
         env = gym.wrappers.RescaleAction(env, -ones, ones)
     if seed is not None:
         env.action_space.seed(seed)
@@ -80,4 +83,7 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
 
 def env_dims(env: gym.Env) -> tuple[int, int]:
     """(obs_dim, act_dim) of a flat env from make_env."""
-    return int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    obs, act = env.observation_space.shape, env.action_space.shape
+    if obs is None or act is None:
+        raise ValueError(f"env_dims: spaces without a shape ({env.observation_space}, {env.action_space})")
+    return int(np.prod(obs)), int(np.prod(act))

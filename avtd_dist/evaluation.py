@@ -32,7 +32,7 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
         while not done:
             action = np.asarray(policy(obs), np.float32)
             next_obs, reward, terminated, truncated, _ = env.step(action)
-            if not (np.all(np.isfinite(next_obs)) and np.isfinite(reward)):
+            if not (np.all(np.isfinite(next_obs)) and np.isfinite(float(reward))):
                 break  # A non-finite step ends the episode and adds nothing to its return.
             if i < keep:
                 o.append(obs)

@@ -5,6 +5,7 @@ The serial runner holds its learners directly; the Ray service wraps each in a L
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Sequence
 
 import numpy as np
@@ -126,7 +127,7 @@ class Learner:
         return {"group": self.group.state_dict(), "rngs": [r.bit_generator.state for r in self.rngs],
                 "diag_rng": self.diag_rng.bit_generator.state}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, typing.Any]) -> None:
         self.group.load_state_dict(state["group"])  # type: ignore[arg-type]
         for r, s in zip(self.rngs, state["rngs"]):  # type: ignore[call-overload]
             r.bit_generator.state = s

@@ -267,7 +267,7 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
     grads_shift: list[torch.Tensor] = [None] * layers  # type: ignore[list-item]
     outputs = [*inputs[1:], feature]
 
-    def ln_saved(i: int) -> tuple[torch.Tensor, ...]:
+    def ln_saved(i: int) -> tuple[torch.Tensor | None, ...]:
         """Layer i's LayerNorm tensors the C kernel reads (none without LN parameters)."""
         return (scales[i], *tape.normed[i], *tape.rstds[i]) if plan.has_ln else ()
 
@@ -351,13 +351,14 @@ def backward(tape: Tape, grad_out: torch.Tensor, params: bool = True, x_cols: sl
                 sl = slice(run.start, run.stop)
                 if run.layer_norm:
                     n, rstd = tape.normed[i][r], tape.rstds[i][r]
+                    assert n is not None and rstd is not None  # Saved for every LayerNorm run.
                     if params:
                         torch.sum(dpart * n, 1, keepdim=True, out=grads_scale[i][sl])
                         torch.sum(dpart, 1, keepdim=True, out=grads_shift[i][sl])
-                    zero, one = _ln_rows(n)  # type: ignore[arg-type]
+                    zero, one = _ln_rows(n)
                     dn = dpart.mul_(scale_parts[r])  # type: ignore[index]
                     dh = torch.ops.aten.native_layer_norm_backward(
-                        dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]  # type: ignore[union-attr]
+                        dn, n, n.shape[-1:], zero, one, None, None, [True, False, False])[0]
                     torch.mul(dh, rstd, out=dpart)
                 mask = tape.masks[i][r]
                 if mask is not None:

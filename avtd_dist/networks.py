@@ -169,12 +169,16 @@ class TanhGaussianActor(_HotParams):
     # The forward computation `run` calls: pure (no randomness, no input changed), so an instance
     # may replace it by a compiled version (SACGroup(compile=True)).
     kernel_forward = staticmethod(mlp_kernel.forward)
+    # For the type checker (nn.Module resolves these through __getattr__): hidden is an nn.ModuleList.
+    hidden: Sequence[EnsembleLinear]
+    _stack: list[torch.Tensor]
 
     def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
         super().__init__()
         dims = [obs_dim, *hidden]
         self.members = members
-        self.hidden = nn.ModuleList(EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.hidden = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
+            EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:])))
         # Mean and log-std come from one head of 2·|A| outputs.
         self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)
         self.act_dim = act_dim
@@ -275,6 +279,14 @@ class EnsembleCritic(_HotParams):
     """
 
     kernel_forward = staticmethod(mlp_kernel.forward)  # As TanhGaussianActor's: masks are drawn before.
+    # For the type checker (nn.Module resolves these through __getattr__): hidden is an nn.ModuleList.
+    hidden: Sequence[EnsembleLinear]
+    sn_mask: torch.Tensor
+    out_bias_keep: torch.Tensor
+    sn_u: torch.Tensor
+    sn_v: torch.Tensor
+    _hidden_weights: list[torch.Tensor]
+    _stack_fixed: list[torch.Tensor]
 
     def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int,
                  hidden: Sequence[int], members_per_spec: int = 2) -> None:
@@ -286,7 +298,8 @@ class EnsembleCritic(_HotParams):
         self.members = m
         self.members_per_spec = members_per_spec
         dims = [obs_dim + act_dim, *hidden]
-        self.hidden = nn.ModuleList(EnsembleLinear(m, i, o) for i, o in zip(dims[:-1], dims[1:]))
+        self.hidden = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
+            EnsembleLinear(m, i, o) for i, o in zip(dims[:-1], dims[1:])))
         self.out = EnsembleLinear(m, dims[-1], 1)
         def mode(values: list[float]) -> str:
             return "all" if all(values) else "none" if not any(values) else "some"

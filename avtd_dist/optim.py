@@ -119,18 +119,18 @@ class EnsembleAdam:
             self._steps += 1
         for i, mult in self.decay.items():
             self.params[i].mul_(mult)
-        same = self._common is not None
-        if same and FUSED:
+        common = self._common
+        if common is not None and FUSED:
             # Moments and the bias-corrected step in one pass; the decay was applied above.
-            self._step.fill_(self._common)
+            self._step.fill_(common)
             torch._fused_adam_([self.flat], [g], [self._exp_avg], [self._exp_avg_sq], [], [self._step],
                                lr=self.lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=self.eps,
                                amsgrad=False, maximize=False)
             return
         self._exp_avg.lerp_(g, 1 - b1)
         self._exp_avg_sq.mul_(b2).addcmul_(g, g, value=1 - b2)
-        if same:
-            t = float(self._common)  # type: ignore[arg-type]
+        if common is not None:
+            t = float(common)
             bc1, bc2 = 1 - b1**t, 1 - b2**t
             denom = self._exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
             self.flat.addcdiv_(self._exp_avg, denom, value=-self.lr / bc1)

@@ -7,7 +7,10 @@ worker is computed as the serial runner computes it.
 
 from __future__ import annotations
 
-MATMUL_PRECISIONS = ("highest", "high", "medium")
+import typing
+
+MatmulPrecision = typing.Literal["highest", "high", "medium"]
+MATMUL_PRECISIONS: tuple[MatmulPrecision, ...] = typing.get_args(MatmulPrecision)
 GEMM_MODES = ("auto", "native", "torch")  # AVTD_GEMM: which implementation runs the wide CPU products.
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import typing
+
 import numpy as np
 
 from avtd_dist.config import ExperimentConfig
@@ -71,7 +73,7 @@ class Selector:
         return {"scores": None if self.scores is None else self.scores.tolist(), "counts": self.counts.tolist(),
                 "rng": self.rng.bit_generator.state}
 
-    def load_state_dict(self, state: dict[str, object]) -> None:
+    def load_state_dict(self, state: dict[str, typing.Any]) -> None:
         self.scores = None if state["scores"] is None else np.asarray(state["scores"], np.float64)
         self.counts = np.asarray(state["counts"], np.int64)
         self.rng.bit_generator.state = state["rng"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -57,7 +57,7 @@ def set_threads(threads: int | None, matmul_precision: str = "highest") -> int:
     return n
 
 
-def interleaved(cases: dict[str, Callable[[], None]], reps: int, iters: int, warmup: int = 3,
+def interleaved(cases: Mapping[str, Callable[[], object]], reps: int, iters: int, warmup: int = 3,
                 ) -> dict[str, float]:
     """Median seconds per call of each case, alternating the cases within every repetition.
 

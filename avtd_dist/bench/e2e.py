@@ -17,10 +17,11 @@ import time
 from pathlib import Path
 
 from avtd_dist.bench.common import add_precision_option, check_positive, machine, set_threads, table
+from avtd_dist.runtime import MatmulPrecision
 
 
 def time_avtd(env: str, warmup: int, steps: int, agents_per_learner: int, utd: int,
-              seed: int = 0, matmul_precision: str = "highest") -> tuple[float, int]:
+              seed: int = 0, matmul_precision: MatmulPrecision = "highest") -> tuple[float, int]:
     """Seconds for the `steps` env steps after warm-up of a paper-gym AVTD run at UTD `utd`, and the
     critic updates done."""
     from avtd_dist import rundir

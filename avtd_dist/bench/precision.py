@@ -15,8 +15,9 @@ float32 on fixed inputs) are, relative to their mean size; the second float32 co
 
 from __future__ import annotations
 
+import functools
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -26,7 +27,7 @@ from avtd_dist.runtime import MATMUL_PRECISIONS
 from avtd_dist.specs import PAPER_AGENTS
 
 
-def under(precision: str, fn: Callable[[], None]) -> Callable[[], None]:
+def under(precision: str, fn: Callable[[], object]) -> Callable[[], None]:
     """`fn` run with torch's float32 matmul precision set to `precision` (restored after)."""
 
     def run() -> None:
@@ -40,7 +41,7 @@ def under(precision: str, fn: Callable[[], None]) -> Callable[[], None]:
     return run
 
 
-def _flat(params: list[torch.Tensor]) -> torch.Tensor:
+def _flat(params: Sequence[torch.Tensor]) -> torch.Tensor:
     return torch.cat([p.detach().reshape(-1) for p in params])
 
 
@@ -55,7 +56,7 @@ def drift(agents: list[str], dims: tuple, precision: str, updates: int) -> dict[
     for _ in range(updates):
         batch = feed.sample()
         for name, w in copies.items():
-            under(precision if name == precision else "highest", lambda w=w, b=batch: w.group.update(b, True))()
+            under(precision if name == precision else "highest", functools.partial(w.group.update, batch, True))()
     ref = _flat(copies["reference"].group.critic_params)
     moved = float((ref - start).norm())
     with torch.no_grad():

@@ -7,6 +7,7 @@ comparison is of what a training loop pays per update.
 
 from __future__ import annotations
 
+import typing
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -53,7 +54,7 @@ class AVTDWorkload:
             return self.buffer.sample(self.batch, self.rngs[0], self.device).grouped()
         return Batch.stack([self.buffer.sample(self.batch, r, self.device) for r in self.rngs])
 
-    def step(self, update_actor: bool) -> Callable[[], None]:
+    def step(self, update_actor: bool) -> Callable[[], object]:
         return lambda: self.group.update(self.sample(), update_actor)
 
 
@@ -97,7 +98,7 @@ class SB3Workload:
             next_q = next_q - ent_coef * next_log_prob.reshape(-1, 1)
             target = data.rewards + (1 - data.dones) * m.gamma * next_q
         current = m.critic(data.observations, data.actions)
-        loss = 0.5 * sum(F.mse_loss(q, target) for q in current)
+        loss = typing.cast(torch.Tensor, 0.5 * sum(F.mse_loss(q, target) for q in current))  # SB3's expression.
         m.critic.optimizer.zero_grad()
         loss.backward()
         m.critic.optimizer.step()
