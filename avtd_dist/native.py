@@ -82,6 +82,56 @@ void bias_mask_relu(float *h, const float *bias, const float *mask, long m, long
     }
 }
 
+/* Row reductions in four 8-lane partial sums (one chain of vector adds waits on the add's latency
+   at every step: a LayerNorm row took 1.35x as long with it), added in a fixed order, so a row
+   gives the same bits wherever it is. H need not be a multiple of 32: the rest is added last. */
+typedef float v8r __attribute__((vector_size(32), aligned(4), may_alias));
+static inline float hsum8(v8r v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
+
+/* x <- (x + bias) * mask over one row (`bias_mask`), returning the sum of the new x. */
+static inline __attribute__((always_inline)) float bias_mask_sum_k(float *x, const float *bias, const float *mk,
+                                                                   long H, const int hb, const int hm) {
+    v8r a[4] = {{0}, {0}, {0}, {0}};
+    long j = 0;
+    for (; j + 32 <= H; j += 32)
+        for (int q = 0; q < 4; q++) {
+            v8r v = *(v8r *)(x + j + 8 * q);
+            if (hb) v += *(const v8r *)(bias + j + 8 * q);
+            if (hm) v *= *(const v8r *)(mk + j + 8 * q);
+            *(v8r *)(x + j + 8 * q) = v;
+            a[q] += v;
+        }
+    float s = hsum8((a[0] + a[1]) + (a[2] + a[3]));
+    for (; j < H; j++) {
+        float v = x[j];
+        if (hb) v += bias[j];
+        if (hm) v *= mk[j];
+        x[j] = v;
+        s += v;
+    }
+    return s;
+}
+static inline float bias_mask_sum(float *x, const float *bias, const float *mk, long H) {
+    if (bias && mk) return bias_mask_sum_k(x, bias, mk, H, 1, 1);
+    if (bias) return bias_mask_sum_k(x, bias, mk, H, 1, 0);
+    if (mk) return bias_mask_sum_k(x, bias, mk, H, 0, 1);
+    return bias_mask_sum_k(x, bias, mk, H, 0, 0);
+}
+
+/* The sum of (x[j] - c)^2 over one row. */
+static inline float centered_squares(const float *x, float c, long H) {
+    v8r a[4] = {{0}, {0}, {0}, {0}};
+    long j = 0;
+    for (; j + 32 <= H; j += 32)
+        for (int q = 0; q < 4; q++) {
+            v8r d = *(const v8r *)(x + j + 8 * q) - c;
+            a[q] += d * d;
+        }
+    float s = hsum8((a[0] + a[1]) + (a[2] + a[3]));
+    for (; j < H; j++) { float d = x[j] - c; s += d * d; }
+    return s;
+}
+
 /* One LayerNorm run's layer, in place: h [m, B, H] <- relu(n * scale + shift) with
    n = (x - mean) / sqrt(var + eps) and x = (h + bias) * mask (bias [m, H], mask [m, B, H], each
    or NULL); scale and shift [m, H]; saves n [m, B, H] and 1/sqrt(var + eps) [m, B] for the
@@ -93,13 +143,8 @@ void ln_relu_forward(float *h, const float *bias, const float *mask, const float
     for (long r = 0; r < rows; r++) {
         float *x = h + r * H, *n = n_out + r * H;
         const float *sc = scale + (r / B) * H, *sh = shift + (r / B) * H;
-        bias_mask(x, bias ? bias + (r / B) * H : NULL, mask ? mask + r * H : NULL, H);
-        float s = 0.f;
-        #pragma omp simd reduction(+:s)
-        for (long j = 0; j < H; j++) s += x[j];
-        float mean = s / (float)H, v = 0.f;
-        #pragma omp simd reduction(+:v)
-        for (long j = 0; j < H; j++) { float d = x[j] - mean; v += d * d; }
+        float mean = bias_mask_sum(x, bias ? bias + (r / B) * H : NULL, mask ? mask + r * H : NULL, H) / (float)H;
+        float v = centered_squares(x, mean, H);
         float rs = 1.f / sqrtf(v / (float)H + eps);
         rstd_out[r] = rs;
         #pragma omp simd

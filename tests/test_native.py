@@ -267,6 +267,34 @@ def test_the_relu_backward_kernel_matches_torch_with_and_without_a_mask() -> Non
         torch.testing.assert_close(native.relu_backward(grad.clone(), out, m, None), ref, atol=0, rtol=0)
 
 
+@pytest.mark.parametrize("width", [8, 32, 40, 256])  # Within one block of 32, one block, a block and 8, eight.
+@pytest.mark.parametrize("with_bias_and_mask", [False, True])
+def test_the_layer_norm_kernel_matches_float64_and_a_row_is_the_same_anywhere(width: int,
+                                                                               with_bias_and_mask: bool) -> None:
+    g = torch.Generator().manual_seed(width)
+    h = torch.randn(5, 19, width, generator=g) * 3 + 1
+    bias = torch.randn(5, 1, width, generator=g) if with_bias_and_mask else None
+    mask = (torch.rand(5, 19, width, generator=g) > 0.1).float() / 0.9 if with_bias_and_mask else None
+    scale, shift = torch.rand(5, 1, width, generator=g) + 0.5, torch.randn(5, 1, width, generator=g) * 0.1
+    x = h.double()
+    if bias is not None and mask is not None:
+        x = (x + bias.double()) * mask.double()
+    mean = x.mean(-1, keepdim=True)
+    rstd_ref = 1 / (x.var(-1, unbiased=False, keepdim=True) + 1e-5).sqrt()
+    n_ref = (x - mean) * rstd_ref
+    out = h.clone()
+    n, rstd = native.ln_relu_forward(out, bias, mask, scale, shift, 1e-5)
+    torch.testing.assert_close(n.double(), n_ref, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(rstd.double(), rstd_ref, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(out.double(), (n_ref * scale.double() + shift.double()).relu(), atol=2e-5, rtol=1e-5)
+    # Member 3 alone gives the bits it gets among five: its rows' sums do not depend on where they are.
+    alone = h[3:4].clone()
+    n3, rstd3 = native.ln_relu_forward(alone, None if bias is None else bias[3:4].clone(),
+                                       None if mask is None else mask[3:4].clone(), scale[3:4].clone(),
+                                       shift[3:4].clone(), 1e-5)
+    assert torch.equal(alone, out[3:4]) and torch.equal(n3, n[3:4]) and torch.equal(rstd3, rstd[3:4])
+
+
 def test_float64_and_strided_tensors_are_not_the_kernels() -> None:
     assert native.usable(torch.zeros(2, 3))
     assert not native.usable(torch.zeros(2, 3, dtype=torch.float64))
