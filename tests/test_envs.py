@@ -100,3 +100,16 @@ def test_dmc_time_limit_is_a_truncation() -> None:
         assert _episode(env, 0, max_steps=1500) == (1000, False, True)
     finally:
         env.close()
+
+
+def test_an_observation_space_that_does_not_flatten_to_a_box_is_named() -> None:
+    import gymnasium as gym
+
+    from avtd_dist.envs import FlatFloat32
+
+    class Varying(gym.Env):  # Observations of varying length: Gymnasium's Sequence space.
+        observation_space = gym.spaces.Sequence(gym.spaces.Box(-1.0, 1.0, (2,)))
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+    with pytest.raises(ValueError, match="does not flatten to a Box"):
+        FlatFloat32(Varying())
