@@ -89,7 +89,7 @@ class SACGroup:
         self.target_critic.requires_grad_(False)
         if compile:
             for net in (self.critic, self.target_critic, self.actor):
-                net.kernel_forward = CompiledOrEager(mlp_kernel.forward)  # type: ignore[method-assign]
+                net.kernel_forward = CompiledOrEager(mlp_kernel.forward)
         self.critic_params = list(self.critic.parameters())
         self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())

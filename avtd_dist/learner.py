@@ -128,7 +128,7 @@ class Learner:
                 "diag_rng": self.diag_rng.bit_generator.state}
 
     def load_state_dict(self, state: dict[str, typing.Any]) -> None:
-        self.group.load_state_dict(state["group"])  # type: ignore[arg-type]
-        for r, s in zip(self.rngs, state["rngs"]):  # type: ignore[call-overload]
+        self.group.load_state_dict(state["group"])
+        for r, s in zip(self.rngs, state["rngs"]):
             r.bit_generator.state = s
         self.diag_rng.bit_generator.state = state["diag_rng"]

@@ -540,7 +540,7 @@ class EnsembleCritic(_HotParams):
             # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
             i = 2 * self.sn_layer  # type: ignore[operator]
             w = self._hidden_weights[self.sn_layer]  # type: ignore[index]
-            u, v, mask = typing.cast("tuple[torch.Tensor, ...]", (self.sn_u, self.sn_v, self.sn_mask))
+            u, v, mask = self.sn_u, self.sn_v, self.sn_mask
             d_sigma = (grads[i] * w).sum((1, 2)).div_(tape.sigma.square()).neg_()
             if self.sn_mode == "some":
                 d_sigma.mul_(mask)
