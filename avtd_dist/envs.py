@@ -72,7 +72,11 @@ def make_env(env_id: str, seed: int | None = None) -> gym.Env:
     if not isinstance(box, gym.spaces.Box) or not np.all(np.isfinite(box.low)) or not np.all(np.isfinite(box.high)):
         env.close()
         raise ValueError(f"{env_id}: needs a bounded continuous (Box) action space; got {box}")
-    env = FlatFloat32(env)
+    try:
+        env = FlatFloat32(env)
+    except ValueError:
+        env.close()
+        raise
     if not (np.allclose(box.low, -1) and np.allclose(box.high, 1)):
         ones = np.ones(box.shape, np.float32)
         env = gym.wrappers.RescaleAction(env, -ones, ones)

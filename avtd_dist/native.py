@@ -7,7 +7,8 @@ backward pass ReLU's threshold, the affine's gradients (column sums), the affine
 LayerNorm's backward, the 1/σ, the mask and the bias gradient (another column sum). With a
 256-wide row held in L1 cache, one C loop does the forward chain per row and two the backward
 one (one for a layer without LayerNorm). The actor's tanh-Gaussian sample and its backward pass
-are one loop each over the head's output.
+are one loop each over the head's output; SAC's losses are one pass each; a sparse dropout mask
+is written from its dropped units' gaps in one pass (`sparse_mask`).
 
 Arguments cross into C packed as one array of longs (`_ARGS`): ctypes converts one argument
 instead of up to sixteen.
@@ -84,7 +85,8 @@ void bias_mask_relu(float *h, const float *bias, const float *mask, long m, long
 
 /* Row reductions in four 8-lane partial sums (one chain of vector adds waits on the add's latency
    at every step: a LayerNorm row took 1.35x as long with it), added in a fixed order, so a row
-   gives the same bits wherever it is. H need not be a multiple of 32: the rest is added last. */
+   gives the same bits wherever it is. H need not be a multiple of 32: the rest goes 8 wide into
+   the first partial sum, then one by one after the 8-lane sum. */
 typedef float v8r __attribute__((vector_size(32), aligned(4), may_alias));
 static inline float hsum8(v8r v) { return ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7])); }
 
@@ -101,6 +103,13 @@ static inline __attribute__((always_inline)) float bias_mask_sum_k(float *x, con
             *(v8r *)(x + j + 8 * q) = v;
             a[q] += v;
         }
+    for (; j + 8 <= H; j += 8) {
+        v8r v = *(v8r *)(x + j);
+        if (hb) v += *(const v8r *)(bias + j);
+        if (hm) v *= *(const v8r *)(mk + j);
+        *(v8r *)(x + j) = v;
+        a[0] += v;
+    }
     float s = hsum8((a[0] + a[1]) + (a[2] + a[3]));
     for (; j < H; j++) {
         float v = x[j];
@@ -127,6 +136,10 @@ static inline float centered_squares(const float *x, float c, long H) {
             v8r d = *(const v8r *)(x + j + 8 * q) - c;
             a[q] += d * d;
         }
+    for (; j + 8 <= H; j += 8) {
+        v8r d = *(const v8r *)(x + j) - c;
+        a[0] += d * d;
+    }
     float s = hsum8((a[0] + a[1]) + (a[2] + a[3]));
     for (; j < H; j++) { float d = x[j] - c; s += d * d; }
     return s;
@@ -649,18 +662,20 @@ void sac_actor_grad(const float *q, const float *logp, const float *log_alpha, f
     }
 }
 
-/* A dropout mask drawn as the gaps of a Bernoulli(rate) process (`networks.drop_positions`): each
-   of the `count` gaps g (whole numbers >= 0, as float64) puts the next dropped unit g units after
-   the first unit after the last drop, counting from `start`. start == 0 first sets all n units to
-   `keep`. Drops are set to +0 until one would fall at or past n: then -1 is returned; otherwise
-   every gap was used and the next start is returned. */
+/* A dropout mask drawn as the gaps of a Bernoulli(rate) process (`networks.drop_positions`): with
+   from = start, each of the `count` gaps g (whole numbers >= 0, as float64) drops unit
+   from + g, then from = that unit + 1. start == 0 first sets all n units to `keep`. Drops are set
+   to +0 until one would fall at or past n: then -1 is returned; otherwise every gap was used and
+   the next start (from) is returned. A gap that is negative or NaN returns -2, writing no drop. */
 long sparse_mask(float *mask, long n, const double *gaps, long count, long start, float keep) {
     if (start == 0)
         for (long j = 0; j < n; j++) mask[j] = keep;
     long from = start;
     for (long i = 0; i < count; i++) {
-        long drop = from + (long)gaps[i];
-        if (drop >= n) return -1;
+        double g = gaps[i];
+        if (!(g >= 0.0)) return -2;
+        if (g >= (double)(n - from)) return -1;  /* Compared in double: a huge gap cannot overflow. */
+        long drop = from + (long)g;
         mask[drop] = 0.f;
         from = drop + 1;
     }
@@ -1315,7 +1330,8 @@ def sparse_mask(mask: torch.Tensor, gaps: torch.Tensor, rate: float, start: int)
     that many units after the first unit following the last one, counting from `start`; start 0
     first sets every unit to 1/(1 − rate). Drops are +0. Returns the next chunk's start, or -1 once
     a drop falls past the end (the mask is then whole). mask: contiguous float32 on the CPU,
-    written as a flat vector."""
+    written as a flat vector. A negative or NaN gap raises ValueError (the drops before it are
+    written)."""
     if not (mask.is_cpu and mask.dtype is _F32 and mask.is_contiguous()) or gaps.dtype is not torch.float64 \
             or not (gaps.is_cpu and gaps.is_contiguous() and gaps.dim() == 1):
         raise ValueError(f"sparse_mask: mask {mask.dtype} {tuple(mask.shape)} on {mask.device}, gaps "
@@ -1323,8 +1339,14 @@ def sparse_mask(mask: torch.Tensor, gaps: torch.Tensor, rate: float, start: int)
                          "float64 vector on the CPU)")
     if not 0.0 < rate < 1.0 or not 0 <= start <= mask.numel():
         raise ValueError(f"sparse_mask: rate {rate} (in (0, 1)), start {start} (in [0, {mask.numel()}])")
-    return library().sparse_mask_v(_ARGS[5](mask.data_ptr(), mask.numel(), gaps.data_ptr(),  # type: ignore[union-attr]
-                                            gaps.numel(), start), 1.0 / (1.0 - rate))
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"sparse_mask: the C kernel is unavailable ({_load_error})")
+    nxt = lib.sparse_mask_v(_ARGS[5](mask.data_ptr(), mask.numel(), gaps.data_ptr(), gaps.numel(), start),
+                            1.0 / (1.0 - rate))
+    if nxt == -2:
+        raise ValueError("sparse_mask: a gap is negative or NaN (gaps are whole numbers >= 0)")
+    return nxt
 
 
 def fma_peak(rounds: int, threads: int) -> tuple[float, float]:

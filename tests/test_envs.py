@@ -113,3 +113,5 @@ def test_an_observation_space_that_does_not_flatten_to_a_box_is_named() -> None:
 
     with pytest.raises(ValueError, match="does not flatten to a Box"):
         FlatFloat32(Varying())
+    with pytest.raises(ValueError, match="spaces without a shape"):
+        env_dims(Varying())

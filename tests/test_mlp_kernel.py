@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from avtd_dist import native
-from avtd_dist.networks import SPARSE_RATE, EnsembleCritic, drop_positions, fill_sparse_mask, keep_mask
+from avtd_dist.networks import SPARSE_RATE, EnsembleCritic, drop_positions, keep_mask
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, B = 5, 2, 12
@@ -216,49 +216,8 @@ def test_dropped_positions_do_not_depend_on_the_chunk_size() -> None:
     for seed in range(20):
         few = drop_positions(10, 1e-3, torch.Generator().manual_seed(seed))
         assert few.numel() <= 1 and bool((few < 10).all())
-
-
-@pytest.mark.parametrize(("n", "rate", "chunk"), [(5000, 0.03, None), (5000, 0.03, 1), (5000, 0.03, 7),
-                                                  (2 * 256 * 256, 0.01, None), (10, 1e-3, None),
-                                                  (4096, SPARSE_RATE, 64)])
-def test_the_c_sparse_mask_is_the_fill_and_index_fill_of_the_dropped_positions(n: int, rate: float,
-                                                                               chunk: int | None) -> None:
-    # The C pass writes the mask from the gaps; torch's path fills, then zeroes drop_positions.
-    # Both take the same draws: the generators end in the same state.
-    for seed in range(4):
-        ours, ref = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
-        got, want = torch.full((n,), -7.0), torch.full((n,), -7.0)  # -7: a unit left unwritten shows.
-        fill_sparse_mask(got, rate, ours, chunk)
-        with native.disabled():
-            fill_sparse_mask(want, rate, ref, chunk)
-        assert torch.equal(got, want) and not torch.signbit(got).any()
-        assert torch.equal(want == 0, torch.zeros(n, dtype=torch.bool).index_fill_(
-            0, drop_positions(n, rate, torch.Generator().manual_seed(seed), chunk), True))
-        assert torch.equal(torch.rand(4, generator=ours), torch.rand(4, generator=ref))
-    # float64 masks take torch's path, with the same units.
-    wide = torch.empty(n, dtype=torch.float64)
-    fill_sparse_mask(wide, rate, torch.Generator().manual_seed(0), chunk)
-    narrow = torch.empty(n)
-    fill_sparse_mask(narrow, rate, torch.Generator().manual_seed(0), chunk)
-    assert torch.equal(wide.float(), narrow)
-
-
-def test_the_c_sparse_mask_names_what_it_cannot_take() -> None:
-    gaps = torch.zeros(4, dtype=torch.float64)
-    with pytest.raises(ValueError, match="sparse_mask: mask torch.float64"):
-        native.sparse_mask(torch.empty(8, dtype=torch.float64), gaps, 0.1, 0)
-    with pytest.raises(ValueError, match="gaps torch.float32"):
-        native.sparse_mask(torch.empty(8), gaps.float(), 0.1, 0)
-    with pytest.raises(ValueError, match="start 9"):
-        native.sparse_mask(torch.empty(8), gaps, 0.1, 9)
-    with pytest.raises(ValueError, match="rate 1.0"):
-        native.sparse_mask(torch.empty(8), gaps, 1.0, 0)
-    # Gaps of 0 drop consecutive units; the mask ends at its last unit.
-    mask = torch.empty(3)
-    assert native.sparse_mask(mask, gaps, 0.5, 0) == -1 and torch.equal(mask, torch.zeros(3))
-    mask = torch.empty(6)
-    assert native.sparse_mask(mask, torch.tensor([1.0, 0.0], dtype=torch.float64), 0.5, 0) == 3
-    assert mask[:3].tolist() == [2.0, 0.0, 0.0] and mask[3:].tolist() == [2.0] * 3
+    with pytest.raises(ValueError, match="chunk must be at least 1"):
+        drop_positions(n, rate, torch.Generator(), chunk=0)
 
 
 @pytest.mark.parametrize("rate", [0.01, 0.03, SPARSE_RATE])

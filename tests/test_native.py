@@ -17,7 +17,7 @@ import torch
 from avtd_dist import native
 from avtd_dist.agent import SACGroup
 from avtd_dist.config import SACConfig
-from avtd_dist.networks import EnsembleCritic
+from avtd_dist.networks import SPARSE_RATE, EnsembleCritic, drop_positions, fill_sparse_mask
 from avtd_dist.specs import PAPER_AGENTS, parse_agent_spec
 from avtd_dist.types import Batch
 
@@ -267,18 +267,21 @@ def test_the_relu_backward_kernel_matches_torch_with_and_without_a_mask() -> Non
         torch.testing.assert_close(native.relu_backward(grad.clone(), out, m, None), ref, atol=0, rtol=0)
 
 
-@pytest.mark.parametrize("width", [8, 32, 40, 256])  # Within one block of 32, one block, a block and 8, eight.
-@pytest.mark.parametrize("with_bias_and_mask", [False, True])
-def test_the_layer_norm_kernel_matches_float64_and_a_row_is_the_same_anywhere(width: int,
-                                                                               with_bias_and_mask: bool) -> None:
+# Widths: within one 32-wide block (8, 13), one block, a block and 8, a block, 24 and 7 (63), eight blocks.
+@pytest.mark.parametrize("width", [8, 13, 32, 40, 63, 256])
+@pytest.mark.parametrize(("with_bias", "with_mask"), [(False, False), (True, False), (False, True), (True, True)])
+def test_the_layer_norm_kernel_matches_float64_and_a_row_is_the_same_anywhere(width: int, with_bias: bool,
+                                                                               with_mask: bool) -> None:
     g = torch.Generator().manual_seed(width)
     h = torch.randn(5, 19, width, generator=g) * 3 + 1
-    bias = torch.randn(5, 1, width, generator=g) if with_bias_and_mask else None
-    mask = (torch.rand(5, 19, width, generator=g) > 0.1).float() / 0.9 if with_bias_and_mask else None
+    bias = torch.randn(5, 1, width, generator=g) if with_bias else None
+    mask = (torch.rand(5, 19, width, generator=g) > 0.1).float() / 0.9 if with_mask else None
     scale, shift = torch.rand(5, 1, width, generator=g) + 0.5, torch.randn(5, 1, width, generator=g) * 0.1
     x = h.double()
-    if bias is not None and mask is not None:
-        x = (x + bias.double()) * mask.double()
+    if bias is not None:
+        x = x + bias.double()
+    if mask is not None:
+        x = x * mask.double()
     mean = x.mean(-1, keepdim=True)
     rstd_ref = 1 / (x.var(-1, unbiased=False, keepdim=True) + 1e-5).sqrt()
     n_ref = (x - mean) * rstd_ref
@@ -293,6 +296,67 @@ def test_the_layer_norm_kernel_matches_float64_and_a_row_is_the_same_anywhere(wi
                                        None if mask is None else mask[3:4].clone(), scale[3:4].clone(),
                                        shift[3:4].clone(), 1e-5)
     assert torch.equal(alone, out[3:4]) and torch.equal(n3, n[3:4]) and torch.equal(rstd3, rstd[3:4])
+
+
+@pytest.mark.parametrize(("n", "rate", "chunk"), [(5000, 0.03, None), (5000, 0.03, 1), (5000, 0.03, 7),
+                                                  (2 * 256 * 256, 0.01, None), (10, 1e-3, None),
+                                                  (4096, SPARSE_RATE, 64)])
+def test_the_c_sparse_mask_is_the_fill_and_index_fill_of_the_dropped_positions(n: int, rate: float,
+                                                                               chunk: int | None) -> None:
+    # The C pass writes the mask from the gaps; torch's path fills, then zeroes drop_positions.
+    # Both take the same draws: the generators end in the same state.
+    got0 = torch.empty(n)
+    assert native.usable(got0)  # The C path runs (the kernel built: test_the_kernel_builds_on_this_machine).
+    for seed in range(4):
+        ours, ref = torch.Generator().manual_seed(seed), torch.Generator().manual_seed(seed)
+        got, want = torch.full((n,), -7.0), torch.full((n,), -7.0)  # -7: a unit left unwritten shows.
+        fill_sparse_mask(got, rate, ours, chunk)
+        with native.disabled():
+            fill_sparse_mask(want, rate, ref, chunk)
+        assert torch.equal(got, want) and not torch.signbit(got).any()
+        assert set(got.unique().tolist()) <= {0.0, float(torch.tensor(1 / (1 - rate)))}
+        assert torch.equal(torch.rand(4, generator=ours), torch.rand(4, generator=ref))
+    # float64 masks take torch's path, with the same units.
+    wide = torch.empty(n, dtype=torch.float64)
+    fill_sparse_mask(wide, rate, torch.Generator().manual_seed(0), chunk)
+    narrow = torch.empty(n)
+    fill_sparse_mask(narrow, rate, torch.Generator().manual_seed(0), chunk)
+    assert torch.equal(wide.float(), narrow)
+    assert torch.equal(narrow == 0, torch.zeros(n, dtype=torch.bool).index_fill_(
+        0, drop_positions(n, rate, torch.Generator().manual_seed(0), chunk), True))
+
+
+def test_the_c_sparse_mask_keeps_its_contract_and_names_what_it_cannot_take() -> None:
+    zeros = torch.zeros(4, dtype=torch.float64)
+    with pytest.raises(ValueError, match="sparse_mask: mask torch.float64"):
+        native.sparse_mask(torch.empty(8, dtype=torch.float64), zeros, 0.1, 0)
+    with pytest.raises(ValueError, match="gaps torch.float32"):
+        native.sparse_mask(torch.empty(8), zeros.float(), 0.1, 0)
+    with pytest.raises(ValueError, match="start 9"):
+        native.sparse_mask(torch.empty(8), zeros, 0.1, 9)
+    with pytest.raises(ValueError, match="rate 1.0"):
+        native.sparse_mask(torch.empty(8), zeros, 1.0, 0)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="negative or NaN"):
+            native.sparse_mask(torch.empty(8), torch.tensor([1.0, bad], dtype=torch.float64), 0.1, 0)
+    with pytest.raises(ValueError, match="chunk must be at least 1"):
+        fill_sparse_mask(torch.empty(8), 0.1, torch.Generator(), chunk=0)
+    # Gaps of 0 drop consecutive units: four of them end a mask of 3.
+    mask = torch.empty(3)
+    assert native.sparse_mask(mask, zeros, 0.5, 0) == -1 and torch.equal(mask, torch.zeros(3))
+    # Three end exactly at its last unit: the next start is 3, and a later chunk ends the mask
+    # without writing.
+    mask = torch.empty(3)
+    assert native.sparse_mask(mask, zeros[:3], 0.5, 0) == 3
+    assert native.sparse_mask(mask, torch.tensor([0.0, 5.0], dtype=torch.float64), 0.5, 3) == -1
+    assert torch.equal(mask, torch.zeros(3))
+    mask = torch.empty(6)
+    assert native.sparse_mask(mask, torch.tensor([1.0, 0.0], dtype=torch.float64), 0.5, 0) == 3
+    assert mask[:3].tolist() == [2.0, 0.0, 0.0] and mask[3:].tolist() == [2.0] * 3
+    # A gap past any long ends the mask, without overflow.
+    mask = torch.empty(6)
+    assert native.sparse_mask(mask, torch.tensor([1e300], dtype=torch.float64), 0.5, 0) == -1
+    assert mask.tolist() == [2.0] * 6
 
 
 def test_float64_and_strided_tensors_are_not_the_kernels() -> None:
