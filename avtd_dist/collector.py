@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import typing
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -54,7 +53,8 @@ class Collector:
         self.env, self.schedule, self.seed = env, schedule, seed
         self.rng = np.random.default_rng([seed, 3])
         self.obs: np.ndarray | None = None
-        self.episode, self.split = -1, typing.cast(Split, "train")
+        self.episode = -1
+        self.split: Split = "train"
         self.episode_return, self.episode_length = 0.0, 0
         self.nan_rejections = 0
         self.finished: list[tuple[Split, float, int]] = []  # (split, return, length) of ended episodes.

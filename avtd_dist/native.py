@@ -84,7 +84,7 @@ void bias_mask_relu(float *h, const float *bias, const float *mask, long m, long
 }
 
 /* Row reductions in four 8-lane partial sums (one chain of vector adds waits on the add's latency
-   at every step: a LayerNorm row took 1.35x as long with it), added in a fixed order, so a row
+   at every step: a LayerNorm row took 1.36x as long with it), added in a fixed order, so a row
    gives the same bits wherever it is. H need not be a multiple of 32: the rest goes 8 wide into
    the first partial sum, then one by one after the 8-lane sum. */
 typedef float v8r __attribute__((vector_size(32), aligned(4), may_alias));

@@ -62,7 +62,7 @@ def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int |
     n·rate plus six standard deviations) until the marks pass n; a chunk's uniforms are the
     generator's next ones, so the positions do not depend on the chunk size.
     """
-    chunk = _drop_chunk(n, rate) if chunk is None else _check_chunk(chunk)
+    chunk = _drop_chunk(n, rate, chunk)
     parts: list[torch.Tensor] = []
     start = 0  # The first position the next gap counts from.
     while True:
@@ -76,16 +76,15 @@ def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int |
         start = last + 1
 
 
-def _drop_chunk(n: int, rate: float) -> int:
-    """The uniforms drawn at a time for n units' dropped positions: n·rate plus six standard deviations."""
+def _drop_chunk(n: int, rate: float, chunk: int | None = None) -> int:
+    """The uniforms drawn at a time for n units' dropped positions: `chunk` where given (at least
+    1), else n·rate plus six standard deviations."""
+    if chunk is not None:
+        if chunk < 1:
+            raise ValueError(f"chunk must be at least 1 (the uniforms drawn at a time); got {chunk}")
+        return chunk
     mean = n * rate
     return int(mean + 6 * math.sqrt(mean * (1 - rate))) + 16
-
-
-def _check_chunk(chunk: int) -> int:
-    if chunk < 1:
-        raise ValueError(f"chunk must be at least 1 (the uniforms drawn at a time); got {chunk}")
-    return chunk
 
 
 def _gaps(count: int, rate: float, generator: torch.Generator) -> torch.Tensor:
@@ -103,7 +102,7 @@ def fill_sparse_mask(into: torch.Tensor, rate: float, generator: torch.Generator
     if not native.usable(into):
         into.fill_(1.0 / (1.0 - rate)).view(-1).index_fill_(0, drop_positions(n, rate, generator, chunk), 0.0)
         return
-    chunk = _drop_chunk(n, rate) if chunk is None else _check_chunk(chunk)
+    chunk = _drop_chunk(n, rate, chunk)
     start = 0
     while start >= 0:
         start = native.sparse_mask(into, _gaps(chunk, rate, generator), rate, start)
