@@ -189,3 +189,30 @@ def test_bench_without_a_case_lists_every_case(capsys: pytest.CaptureFixture[str
     assert code == 2
     for case in ("update", "fused", "flops", "e2e", "parity", "gpu", "scale", "act"):
         assert f"  {case}" in out
+
+
+def test_the_sb3_peer_leaves_nothing_in_the_temp_dir(tmp_path, monkeypatch: pytest.MonkeyPatch,  # noqa: ANN001
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """SB3's default logger makes a SB3-<time> directory per model; the benches' SB3 writes none."""
+    import tempfile
+
+    import gymnasium as gym
+
+    from avtd_dist.bench.common import sb3_sac
+    from avtd_dist.bench.workloads import SB3Workload
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    model = sb3_sac(gym.make("Pendulum-v1"), 0, (8,), 8, learning_starts=10)
+    model.learn(total_timesteps=20)  # Past learning_starts: train() records into the logger.
+    assert model.num_timesteps == 20 and model._n_updates > 0
+    SB3Workload(3, 1, (8,), 8).full()
+
+    def sb3_dirs() -> list[str]:
+        return [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")]
+
+    assert sb3_dirs() == []
+    loud = sb3_sac(gym.make("Pendulum-v1", max_episode_steps=5), 0, (8,), 8, learning_starts=10, verbose=1)
+    loud.learn(total_timesteps=20, log_interval=1)
+    assert sb3_dirs() == []
+    assert "n_updates" in capsys.readouterr().out  # verbose still logs to stdout.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 
@@ -85,12 +86,17 @@ def sb3_sac(env, seed: int, hidden: Sequence[int], batch: int, learning_starts: 
     of the same hidden sizes, one gradient step per env step (or `gradient_steps`).
     """
     from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import HumanOutputFormat, Logger
 
     act_dim = int(np.prod(env.action_space.shape))
-    return SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=buffer_size, learning_starts=learning_starts,
-               batch_size=batch, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=gradient_steps,
-               ent_coef="auto_1.0", target_entropy=-act_dim / 2, policy_kwargs={"net_arch": list(hidden)},
-               seed=seed, device="cpu", verbose=verbose)
+    model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=buffer_size, learning_starts=learning_starts,
+                batch_size=batch, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=gradient_steps,
+                ent_coef="auto_1.0", target_entropy=-act_dim / 2, policy_kwargs={"net_arch": list(hidden)},
+                seed=seed, device="cpu", verbose=verbose)
+    # SB3's default logger makes a directory under the system's temp dir for every model (SB3-<time>),
+    # even with no output; a logger of our own, set before learn, writes nothing (or stdout when verbose).
+    model.set_logger(Logger(None, [HumanOutputFormat(sys.stdout)] if verbose else []))
+    return model
 
 
 def fill_sb3_buffer(model, n: int, rng: np.random.Generator) -> None:  # noqa: ANN001
