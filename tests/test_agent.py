@@ -22,10 +22,20 @@ from avtd_dist.types import Batch
 OBS_DIM, ACT_DIM = 3, 2
 
 
-def group_of(specs: list[str], seeds: list[int] | None = None, **sac: object) -> SACGroup:
+# The equivalence tests below run on every device here: the CPU, and CUDA where there is one (a GPU
+# machine runs them with `pytest tests/test_agent.py -k cuda`).
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
+                                                                reason="needs a CUDA device"))]
+
+
+def group_of(specs: list[str], seeds: list[int] | None = None, device: str = "cpu", **sac: object) -> SACGroup:
     cfg = SACConfig(hidden_dims=(16, 16), batch_size=8, **sac)  # type: ignore[arg-type]
     return SACGroup([parse_agent_spec(s) for s in specs], OBS_DIM, ACT_DIM, cfg,
-                    seeds if seeds is not None else list(range(len(specs))))
+                    seeds if seeds is not None else list(range(len(specs))), device)
+
+
+def on(batch: Batch, device: str) -> Batch:
+    return Batch(*(t.to(device) for t in batch))
 
 
 # ----------------------------------------------------------------- a forward pass written out by hand
@@ -73,7 +83,8 @@ def hand_td(group: SACGroup, m: int, batch: Batch, noise: torch.Tensor | None) -
 
 def _train(group: SACGroup, make_batch, n: int = 5) -> None:  # noqa: ANN001
     for i in range(n):
-        group.update(Batch.stack([make_batch(8, seed=100 * i + m) for m in range(group.k)]), update_actor=i % 2 == 0)
+        batch = on(Batch.stack([make_batch(8, seed=100 * i + m) for m in range(group.k)]), group.device.type)
+        group.update(batch, update_actor=i % 2 == 0)
 
 
 # ----------------------------------------------------------------- the update
@@ -321,12 +332,13 @@ def test_reset_reinitializes_the_whole_agent_but_not_the_buffer_nor_the_other_ag
 
 
 # ----------------------------------------------------------------- fused group = separate agents
-def test_fused_group_computes_what_separate_agents_compute(make_batch) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("device", DEVICES)
+def test_fused_group_computes_what_separate_agents_compute(device: str, make_batch) -> None:  # noqa: ANN001
     specs, seeds = ["ln+wd0.01", "droq0.01"], [11, 12]
-    fused = group_of(specs, seeds)
-    alone = [group_of([s], [sd]) for s, sd in zip(specs, seeds, strict=True)]
+    fused = group_of(specs, seeds, device)
+    alone = [group_of([s], [sd], device) for s, sd in zip(specs, seeds, strict=True)]
     for i in range(4):
-        batches = [make_batch(8, seed=10 * i + m) for m in range(2)]
+        batches = [on(make_batch(8, seed=10 * i + m), device) for m in range(2)]
         fused.update(Batch.stack(batches), update_actor=i % 2 == 0)
         for g, b in zip(alone, batches, strict=True):
             g.update(b, update_actor=i % 2 == 0)
@@ -358,8 +370,8 @@ def test_group_needs_one_seed_per_agent() -> None:
 MIXED = ["ln+wd0.01", "droq0.2", "sn", "fn+ln", "do0.1", "none"]
 
 
-def _trained_mixed(make_batch, specs: list[str]) -> SACGroup:  # noqa: ANN001
-    group = group_of(specs, seeds=[3 + i for i in range(len(specs))])
+def _trained_mixed(make_batch, specs: list[str], device: str = "cpu") -> SACGroup:  # noqa: ANN001
+    group = group_of(specs, [3 + i for i in range(len(specs))], device)
     _train(group, make_batch, n=3)  # Away from init: non-trivial LN affine, SN vectors, biases.
     return group
 
@@ -371,12 +383,13 @@ def _stale(views: list[torch.Tensor]) -> list[torch.Tensor]:
     return views
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
 @pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool,
+def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool, device: str,
                                                                   make_batch) -> None:  # noqa: ANN001
-    group = _trained_mixed(make_batch, specs)
-    batch = Batch.stack([make_batch(8, seed=70 + m) for m in range(group.k)]).grouped()
+    group = _trained_mixed(make_batch, specs, device)
+    batch = on(Batch.stack([make_batch(8, seed=70 + m) for m in range(group.k)]).grouped(), device)
     dropout = group.generators if group.dropout_on else None
     group.critic.power_iteration()
     target = group._target(batch, dropout, group.generators)
@@ -399,15 +412,16 @@ def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[st
         assert torch.allclose(info[k], v, atol=1e-6), k
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
 @pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool,
+def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool, device: str,
                                                                  make_batch) -> None:  # noqa: ANN001
-    group = _trained_mixed(make_batch, specs)
+    group = _trained_mixed(make_batch, specs, device)
     with torch.no_grad():  # A log σ head that clips some units at both bounds exercises the clip's backward.
-        group.actor.head.bias[:, :, ACT_DIM:] = torch.tensor([3.0, -12.0])
+        group.actor.head.bias[:, :, ACT_DIM:] = torch.tensor([3.0, -12.0], device=device)
         group.actor.head.bias[0, 0, ACT_DIM] = 1.9
-    obs = torch.stack([make_batch(8, seed=90 + m).obs for m in range(group.k)])
+    obs = torch.stack([make_batch(8, seed=90 + m).obs for m in range(group.k)]).to(device)
     dropout = group.generators if group.dropout_on else None
     states = [g.get_state() for g in group.generators]
     out = _stale(group.actor_opt.grads) if into_optimizer else None
@@ -433,18 +447,19 @@ def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str
 
 
 @pytest.mark.slow
-def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch, caplog) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_compiled_group_computes_what_the_eager_group_computes(device: str, make_batch, caplog) -> None:  # noqa: ANN001
     """torch.compile (what a learner on CUDA uses) keeps the arithmetic, dropout draws and SN included."""
     specs, seeds = [parse_agent_spec(s) for s in ("droq0.2", "sn+ln")], [5, 6]
     cfg = SACConfig(hidden_dims=(16, 16), batch_size=8)
-    eager = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds)
-    compiled = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, compile=True)
+    eager = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, device)
+    compiled = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, device, compile=True)
     for net in (compiled.critic, compiled.target_critic, compiled.actor):
         assert "kernel_forward" in vars(net)  # The compiled computation is in place.
     assert "kernel_forward" not in vars(eager.critic)
     with caplog.at_level("WARNING", logger="avtd_dist.agent"):
         for i in range(3):
-            batch = Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)])
+            batch = on(Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)]), device)
             eager.update(batch, update_actor=True)
             compiled.update(batch, update_actor=True)
     assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]  # Compiled, not fallen back.
@@ -452,7 +467,7 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(make_batch, cap
     for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)
-    assert not torch.equal(eager.critic_params[0], group_of(["droq0.2", "sn+ln"], seeds).critic_params[0])
+    assert not torch.equal(eager.critic_params[0], group_of(["droq0.2", "sn+ln"], seeds, device).critic_params[0])
 
 
 def test_a_compiler_failure_falls_back_to_eager_and_says_why(caplog: pytest.LogCaptureFixture) -> None:

@@ -142,6 +142,22 @@ def test_gpu_says_no_cuda_and_exits_zero_on_a_cpu_machine(capsys: pytest.Capture
     assert code == 0 and "no CUDA" in out
 
 
+def test_the_gpu_check_script_refuses_a_machine_without_cuda(tmp_path) -> None:  # noqa: ANN001
+    """deploy/gpu-check.sh stops before any part runs where there is no CUDA device, and says why."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA; the script then runs the checks")
+    script = Path(__file__).resolve().parents[1] / "deploy" / "gpu-check.sh"
+    done = subprocess.run(["bash", str(script), str(tmp_path / "out")], capture_output=True, text=True,
+                          env={"PATH": "/usr/bin:/bin", "PYTHON": sys.executable}, timeout=120)
+    assert done.returncode == 2, done
+    assert f"no CUDA device here (torch {torch.__version__})" in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.slow
 def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "e2e", "--env", "Pendulum-v1", "--warmup", "60", "--steps", "2", "--utd", "1",
