@@ -23,7 +23,7 @@ OBS_DIM, ACT_DIM = 3, 2
 
 
 # The equivalence tests below run on every device here: the CPU, and CUDA where there is one (a GPU
-# machine runs them with `pytest tests/test_agent.py -k cuda`).
+# machine runs them with deploy/gpu-check.sh).
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(),
                                                                 reason="needs a CUDA device"))]
 
@@ -34,7 +34,7 @@ def group_of(specs: list[str], seeds: list[int] | None = None, device: str = "cp
                     seeds if seeds is not None else list(range(len(specs))), device)
 
 
-def on(batch: Batch, device: str) -> Batch:
+def on(batch: Batch, device: str | torch.device) -> Batch:
     return Batch(*(t.to(device) for t in batch))
 
 
@@ -83,7 +83,7 @@ def hand_td(group: SACGroup, m: int, batch: Batch, noise: torch.Tensor | None) -
 
 def _train(group: SACGroup, make_batch, n: int = 5) -> None:  # noqa: ANN001
     for i in range(n):
-        batch = on(Batch.stack([make_batch(8, seed=100 * i + m) for m in range(group.k)]), group.device.type)
+        batch = on(Batch.stack([make_batch(8, seed=100 * i + m) for m in range(group.k)]), group.device)
         group.update(batch, update_actor=i % 2 == 0)
 
 

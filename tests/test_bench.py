@@ -158,6 +158,40 @@ def test_the_gpu_check_script_refuses_a_machine_without_cuda(tmp_path) -> None: 
     assert not (tmp_path / "out").exists()
 
 
+def test_the_gpu_check_script_runs_every_part_and_fails_if_one_fails(tmp_path) -> None:  # noqa: ANN001
+    """The script's plumbing, with an interpreter standing in for a CUDA machine's (none runs here):
+    every part runs from the checkout with its output kept, and one failing part fails the whole."""
+    import subprocess
+    from pathlib import Path
+
+    log = tmp_path / "calls"
+    fake = tmp_path / "python"
+    fake.write_text(f"""#!/bin/bash
+echo "$PWD|$PYTHONPATH|${{*//$'\\n'/ }}" >> {log}
+case "$*" in
+  -c*) echo "gpu-check: cuda-stand-in";;
+  *pytest*) echo "15 passed"; exit "${{FAIL_TESTS:-0}}";;
+  *) echo "bench ran";;
+esac
+""")
+    fake.chmod(0o755)
+    repo = Path(__file__).resolve().parents[1]
+    script = repo / "deploy" / "gpu-check.sh"
+    for fail, expected in (("0", 0), ("1", 1)):
+        log.write_text("")
+        done = subprocess.run(["bash", str(script), "out"], capture_output=True, text=True, cwd=tmp_path,
+                              env={"PATH": "/usr/bin:/bin", "PYTHON": "./python", "FAIL_TESTS": fail}, timeout=60)
+        assert done.returncode == expected, done
+        calls = log.read_text().splitlines()
+        assert len(calls) == 4 and all(c.startswith(f"{repo}|{repo}|") for c in calls), calls
+        assert "-m pytest" in calls[1] and "-k cuda tests/test_agent.py tests/test_mlp_kernel.py" in calls[1]
+        assert calls[2].endswith("-m avtd_dist.cli bench gpu --compile")
+        assert calls[3].endswith("-m avtd_dist.cli bench gpu --matmul-precision high")
+        out = tmp_path / "out"  # Relative to the caller's directory, not the checkout's.
+        assert (out / "tests.txt").read_text() == "15 passed\n"
+        assert (out / "bench.txt").read_text() == (out / "bench-tf32.txt").read_text() == "bench ran\n"
+
+
 @pytest.mark.slow
 def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "e2e", "--env", "Pendulum-v1", "--warmup", "60", "--steps", "2", "--utd", "1",
