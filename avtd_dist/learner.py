@@ -58,10 +58,7 @@ class Learner:
 
     def sample(self, buffer: ReplayBuffer) -> Batch:
         """One minibatch per agent, each from its own stream."""
-        b = self.config.sac.batch_size
-        if len(self.rngs) == 1:
-            return buffer.sample(b, self.rngs[0], self.group.device).grouped()
-        return Batch.stack([buffer.sample(b, rng, self.group.device) for rng in self.rngs])
+        return buffer.sample_stacked(self.config.sac.batch_size, self.rngs, self.group.device)
 
     def update(self, buffer: ReplayBuffer, n: int) -> None:
         """n critic updates (actor and temperature every `actor_update_period`)."""

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -10,6 +12,28 @@ import torch
 from avtd_dist.types import Batch
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode")
+
+
+class Sampled(Protocol):
+    """What `stacked_sample` reads: a buffer's seeded indices and its rows (ReplayBuffer, BlockBuffer)."""
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray: ...
+
+    def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch: ...
+
+
+def stacked_sample(buffer: Sampled, batch_size: int, rngs: Sequence[np.random.Generator],
+                   device: torch.device | str = "cpu") -> Batch:
+    """One uniform sample per generator, stacked [len(rngs), batch_size, ·].
+
+    The same transitions, and the same generator states after, as stacking `buffer.sample(batch_size,
+    rng)` over `rngs`, but gathered in one pass per field (a fused learner's K minibatches).
+    """
+    if not rngs:
+        raise ValueError("stacked_sample needs at least one generator")
+    idx = np.concatenate([buffer.sample_indices(batch_size, rng) for rng in rngs])
+    k = len(rngs)
+    return Batch(*(t.view(k, batch_size, *t.shape[1:]) for t in buffer.batch(idx, device)))
 
 
 class ReplayBuffer:
@@ -75,13 +99,18 @@ class ReplayBuffer:
     def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch:
         """The transitions at storage indices `idx` as a torch Batch."""
         def t(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(a[idx]).to(device)
+            return torch.from_numpy(np.take(a, idx, axis=0)).to(device)  # take: half a[idx]'s time on rows.
 
         return Batch(t(self.obs), t(self.action), t(self.reward), t(self.next_obs), t(self.terminated))
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
         """A uniform sample with replacement."""
         return self.batch(self.sample_indices(batch_size, rng), device)
+
+    def sample_stacked(self, batch_size: int, rngs: Sequence[np.random.Generator],
+                       device: torch.device | str = "cpu") -> Batch:
+        """One uniform sample per generator, stacked [len(rngs), batch_size, ·]: `stacked_sample`."""
+        return stacked_sample(self, batch_size, rngs, device)
 
     def all(self, device: torch.device | str = "cpu") -> Batch:
         return self.batch(np.arange(len(self)), device)

@@ -6,8 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from avtd_dist.replay import FIELDS, ReplayBuffer
+from avtd_dist.types import Batch
 
 
 def _add(buf: ReplayBuffer, seq: int, terminated: bool = False, truncated: bool = False) -> None:
@@ -79,6 +81,27 @@ def test_seeded_sampling_is_reproducible_and_uniform() -> None:
     assert counts.min() > 800 and counts.max() < 1200  # Mean 1000, sd ≈ 31.
     with pytest.raises(ValueError):
         ReplayBuffer(2, 1, 5).sample(1, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_stacked_sample_is_each_generators_own_sample(k: int) -> None:
+    """K minibatches gathered at once: what sampling each stream alone gives, the streams left alike."""
+    buf = ReplayBuffer(2, 1, 40)
+    for s in range(55):  # Wrapped: storage order is not sequence order.
+        _add(buf, s, terminated=s % 4 == 0)
+    one_by_one = [np.random.default_rng([7, m]) for m in range(k)]
+    at_once = [np.random.default_rng([7, m]) for m in range(k)]
+    for _ in range(2):  # The second round starts from the states the first left.
+        ref = Batch.stack([buf.sample(16, rng) for rng in one_by_one])
+        got = buf.sample_stacked(16, at_once)
+        for name, x, y in zip(Batch._fields, ref, got, strict=True):
+            assert x.shape == y.shape and x.shape[:2] == (k, 16), name
+            assert torch.equal(x, y), name
+    assert [r.bit_generator.state for r in one_by_one] == [r.bit_generator.state for r in at_once]
+    with pytest.raises(ValueError, match="at least one generator"):
+        buf.sample_stacked(16, [])
+    with pytest.raises(ValueError, match="empty"):
+        ReplayBuffer(2, 1, 5).sample_stacked(1, [np.random.default_rng(0)])
 
 
 def test_truncation_is_not_termination_in_the_batch() -> None:

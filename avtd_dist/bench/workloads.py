@@ -50,9 +50,7 @@ class AVTDWorkload:
         self.batch, self.device = batch, device
 
     def sample(self) -> Batch:
-        if len(self.rngs) == 1:
-            return self.buffer.sample(self.batch, self.rngs[0], self.device).grouped()
-        return Batch.stack([self.buffer.sample(self.batch, r, self.device) for r in self.rngs])
+        return self.buffer.sample_stacked(self.batch, self.rngs, self.device)  # As Learner.sample.
 
     def step(self, update_actor: bool) -> Callable[[], object]:
         return lambda: self.group.update(self.sample(), update_actor)
@@ -78,7 +76,7 @@ class SB3Workload:
                 return np.zeros(obs_dim, np.float32), 0.0, False, False, {}
 
         self.model = sb3_sac(Dummy(), seed, hidden, batch, buffer_size=BUFFER)
-        self.model._setup_learn(total_timesteps=1)  # Sets up the logger that `train` records into.
+        self.model._setup_learn(total_timesteps=1)  # What `train` reads besides its logger (sb3_sac set that).
         fill_sb3_buffer(self.model, 2 * batch, np.random.default_rng(seed))
         self.batch = batch
 

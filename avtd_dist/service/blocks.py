@@ -9,13 +9,13 @@ replica draws the same minibatches as the serial runner on its buffer.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from avtd_dist.replay import FIELDS
+from avtd_dist.replay import FIELDS, stacked_sample
 from avtd_dist.types import Batch
 
 Arrays = dict[str, np.ndarray]
@@ -119,7 +119,7 @@ class BlockBuffer:
     def field(self, name: str, idx: np.ndarray) -> np.ndarray:
         """Rows `idx` (sequence numbers < available) of one field, in the order of `idx`."""
         if not self.blocks:
-            return self.tail[name][idx]
+            return np.take(self.tail[name], idx, axis=0)
         src = self.tail[name]
         out = np.empty((len(idx), *src.shape[1:]), src.dtype)
         which, offset = np.divmod(idx, self.block_size)
@@ -135,11 +135,20 @@ class BlockBuffer:
 
         return Batch(t("obs"), t("action"), t("reward"), t("next_obs"), t("terminated"))
 
-    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
-        """As ReplayBuffer.sample: uniform with replacement over the visible transitions."""
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """As ReplayBuffer.sample_indices: uniform with replacement over the visible transitions."""
         if self.inserted == 0:
             raise ValueError("cannot sample from an empty buffer")
-        return self.batch(rng.integers(0, self.inserted, size=batch_size), device)
+        return rng.integers(0, self.inserted, size=batch_size)
+
+    def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
+        """As ReplayBuffer.sample: uniform with replacement over the visible transitions."""
+        return self.batch(self.sample_indices(batch_size, rng), device)
+
+    def sample_stacked(self, batch_size: int, rngs: Sequence[np.random.Generator],
+                       device: torch.device | str = "cpu") -> Batch:
+        """As ReplayBuffer.sample_stacked."""
+        return stacked_sample(self, batch_size, rngs, device)
 
     def chunk(self, start: int, stop: int) -> Arrays:
         """Transitions [start, stop) as arrays (snapshots and export)."""

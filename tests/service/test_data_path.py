@@ -41,6 +41,14 @@ def test_blocks_sample_exactly_like_the_replay_buffer():
     b = blocks.sample(128, np.random.default_rng(1))
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.numpy(), y.numpy())
+    # A fused learner's K minibatches at once: the same rows, sealed blocks and open tail alike.
+    a = ref.sample_stacked(128, [np.random.default_rng([2, m]) for m in range(3)])
+    b = blocks.sample_stacked(128, [np.random.default_rng([2, m]) for m in range(3)])
+    assert a.obs.shape == (3, 128, OBS)
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.numpy(), y.numpy())
+    with pytest.raises(ValueError, match="empty"):
+        BlockBuffer(OBS, ACT, 64).sample_stacked(1, [np.random.default_rng(0)])
 
 
 def test_replica_follows_the_replay_incrementally():
