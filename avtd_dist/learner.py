@@ -14,7 +14,7 @@ import torch
 from avtd_dist.agent import SACGroup
 from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.config import ExperimentConfig
-from avtd_dist.replay import ReplayBuffer
+from avtd_dist.replay import ReplayBuffer, Sampled, stacked_sample
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
 
@@ -56,11 +56,11 @@ class Learner:
     def updates(self) -> int:
         return self.group.critic_updates
 
-    def sample(self, buffer: ReplayBuffer) -> Batch:
+    def sample(self, buffer: Sampled) -> Batch:
         """One minibatch per agent, each from its own stream."""
-        return buffer.sample_stacked(self.config.sac.batch_size, self.rngs, self.group.device)
+        return stacked_sample(buffer, self.config.sac.batch_size, self.rngs, self.group.device)
 
-    def update(self, buffer: ReplayBuffer, n: int) -> None:
+    def update(self, buffer: Sampled, n: int) -> None:
         """n critic updates (actor and temperature every `actor_update_period`)."""
         period = self.config.actor_update_period
         for _ in range(n):

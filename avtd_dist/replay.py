@@ -107,11 +107,6 @@ class ReplayBuffer:
         """A uniform sample with replacement."""
         return self.batch(self.sample_indices(batch_size, rng), device)
 
-    def sample_stacked(self, batch_size: int, rngs: Sequence[np.random.Generator],
-                       device: torch.device | str = "cpu") -> Batch:
-        """One uniform sample per generator, stacked [len(rngs), batch_size, ·]: `stacked_sample`."""
-        return stacked_sample(self, batch_size, rngs, device)
-
     def all(self, device: torch.device | str = "cpu") -> Batch:
         return self.batch(np.arange(len(self)), device)
 

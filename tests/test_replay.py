@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from avtd_dist.replay import FIELDS, ReplayBuffer
+from avtd_dist.replay import FIELDS, ReplayBuffer, stacked_sample
 from avtd_dist.types import Batch
 
 
@@ -93,15 +93,15 @@ def test_a_stacked_sample_is_each_generators_own_sample(k: int) -> None:
     at_once = [np.random.default_rng([7, m]) for m in range(k)]
     for _ in range(2):  # The second round starts from the states the first left.
         ref = Batch.stack([buf.sample(16, rng) for rng in one_by_one])
-        got = buf.sample_stacked(16, at_once)
+        got = stacked_sample(buf, 16, at_once)
         for name, x, y in zip(Batch._fields, ref, got, strict=True):
             assert x.shape == y.shape and x.shape[:2] == (k, 16), name
             assert torch.equal(x, y), name
     assert [r.bit_generator.state for r in one_by_one] == [r.bit_generator.state for r in at_once]
     with pytest.raises(ValueError, match="at least one generator"):
-        buf.sample_stacked(16, [])
+        stacked_sample(buf, 16, [])
     with pytest.raises(ValueError, match="empty"):
-        ReplayBuffer(2, 1, 5).sample_stacked(1, [np.random.default_rng(0)])
+        stacked_sample(ReplayBuffer(2, 1, 5), 1, [np.random.default_rng(0)])
 
 
 def test_truncation_is_not_termination_in_the_batch() -> None:

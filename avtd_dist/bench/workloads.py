@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from avtd_dist.agent import SACGroup
 from avtd_dist.config import SACConfig
-from avtd_dist.replay import ReplayBuffer
+from avtd_dist.replay import ReplayBuffer, stacked_sample
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
 
@@ -50,7 +50,7 @@ class AVTDWorkload:
         self.batch, self.device = batch, device
 
     def sample(self) -> Batch:
-        return self.buffer.sample_stacked(self.batch, self.rngs, self.device)  # As Learner.sample.
+        return stacked_sample(self.buffer, self.batch, self.rngs, self.device)  # As Learner.sample.
 
     def step(self, update_actor: bool) -> Callable[[], object]:
         return lambda: self.group.update(self.sample(), update_actor)

@@ -9,13 +9,13 @@ replica draws the same minibatches as the serial runner on its buffer.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-from avtd_dist.replay import FIELDS, stacked_sample
+from avtd_dist.replay import FIELDS
 from avtd_dist.types import Batch
 
 Arrays = dict[str, np.ndarray]
@@ -144,11 +144,6 @@ class BlockBuffer:
     def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
         """As ReplayBuffer.sample: uniform with replacement over the visible transitions."""
         return self.batch(self.sample_indices(batch_size, rng), device)
-
-    def sample_stacked(self, batch_size: int, rngs: Sequence[np.random.Generator],
-                       device: torch.device | str = "cpu") -> Batch:
-        """As ReplayBuffer.sample_stacked."""
-        return stacked_sample(self, batch_size, rngs, device)
 
     def chunk(self, start: int, stop: int) -> Arrays:
         """Transitions [start, stop) as arrays (snapshots and export)."""

@@ -102,7 +102,7 @@ class LearnerCore:
     # ----------------------------------------------------------------- the work, one unit at a time
     def _update(self) -> None:
         t = time.perf_counter()
-        self.learner.update(self.train, 1)  # type: ignore[arg-type]  # BlockBuffer samples as ReplayBuffer.
+        self.learner.update(self.train, 1)
         self.update_time += time.perf_counter() - t
 
     def step_once(self) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avtd_dist.replay import FIELDS, ReplayBuffer
+from avtd_dist.replay import FIELDS, ReplayBuffer, stacked_sample
 from avtd_dist.service.blocks import BlockBuffer
 from avtd_dist.service.replay_store import ReplayStore
 from avtd_dist.service.resend import ResendBuffer
@@ -42,13 +42,13 @@ def test_blocks_sample_exactly_like_the_replay_buffer():
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.numpy(), y.numpy())
     # A fused learner's K minibatches at once: the same rows, sealed blocks and open tail alike.
-    a = ref.sample_stacked(128, [np.random.default_rng([2, m]) for m in range(3)])
-    b = blocks.sample_stacked(128, [np.random.default_rng([2, m]) for m in range(3)])
+    a = stacked_sample(ref, 128, [np.random.default_rng([2, m]) for m in range(3)])
+    b = stacked_sample(blocks, 128, [np.random.default_rng([2, m]) for m in range(3)])
     assert a.obs.shape == (3, 128, OBS)
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.numpy(), y.numpy())
     with pytest.raises(ValueError, match="empty"):
-        BlockBuffer(OBS, ACT, 64).sample_stacked(1, [np.random.default_rng(0)])
+        stacked_sample(BlockBuffer(OBS, ACT, 64), 1, [np.random.default_rng(0)])
 
 
 def test_replica_follows_the_replay_incrementally():
