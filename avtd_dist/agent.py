@@ -1,9 +1,13 @@
 """SAC agents, one or a fused group: `update(batch) -> info`, diagnostics, resets, save/restore.
 
-A group of K agents (each with its own critic regularizer) is updated as one batched computation;
-K = 1 is the ordinary single SAC agent. Every agent draws its randomness (init, action noise,
-dropout masks) from its own torch.Generator seeded from its seed, so a fused group and K separate
-agents with the same seeds compute the same numbers.
+A group of K agents (each with its own critic regularizers) is updated as one batched computation
+over stacked parameters; K = 1 is the ordinary single SAC agent. The update differentiates
+`losses.critic_loss`, `losses.actor_loss` and `losses.temperature_loss` with autograd; with
+`compile=True` the loss computations (forward and backward) run through torch.compile.
+
+Every agent draws its randomness (init, action noise, dropout noise) from its own torch.Generator,
+outside the compiled code, so a fused group and K separate agents with the same seeds compute the
+same numbers (to float rounding).
 """
 
 from __future__ import annotations
@@ -11,22 +15,24 @@ from __future__ import annotations
 import copy
 import logging
 import math
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 
-from avtd_dist import losses, mlp_kernel, native
+from avtd_dist import losses
 from avtd_dist.config import SACConfig
 from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
-from avtd_dist.nograd import no_grad
 from avtd_dist.optim import EnsembleAdam, flatten_
 from avtd_dist.specs import RegularizerSpec
 from avtd_dist.types import Batch
 
 NUM_CRITICS = 2  # Twin critics (clipped double Q).
 log = logging.getLogger(__name__)
+
+Noise = list[list[torch.Tensor | None]] | None
 
 
 class CompiledOrEager:
@@ -35,18 +41,28 @@ class CompiledOrEager:
     `fn` must be pure (no randomness, no input changed), so that a call whose compilation failed
     part-way can run again eagerly. If the eager call succeeds where the compiled one failed, the
     failure is logged once with its cause and every later call runs eagerly (`eager` turns True);
-    if it fails too, its error propagates and nothing changes.
+    if it fails too, its error propagates and nothing changes. `compile_seconds` holds the wall
+    time of the first call (tracing and code generation).
     """
 
-    def __init__(self, fn: Callable[..., Any], backend: str | Callable[..., Any] = "inductor") -> None:
-        self.fn, self.compiled, self.eager = fn, torch.compile(fn, backend=backend), False
+    def __init__(self, fn: Callable[..., Any], mode: str | None = None,
+                 backend: str | Callable[..., Any] = "inductor") -> None:
+        self.fn, self.eager = fn, False
+        self.compile_seconds: float | None = None
+        self.compiled = torch.compile(fn, mode=mode, backend=backend, dynamic=False)
+        self.cudagraphs = mode == "reduce-overhead"
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self.eager:
             return self.fn(*args, **kwargs)
+        start = time.perf_counter() if self.compile_seconds is None else None
         try:
-            return self.compiled(*args, **kwargs)
-        except torch._dynamo.exc.TorchDynamoException as e:  # BackendCompilerFailed and the like.
+            if self.cudagraphs:
+                torch.compiler.cudagraph_mark_step_begin()  # The previous step's outputs are consumed.
+            out = self.compiled(*args, **kwargs)
+        except Exception as e:  # BackendCompilerFailed (no C++ compiler, …) and the like.
+            if not _is_compile_error(e):
+                raise
             out = self.fn(*args, **kwargs)  # An error of the computation itself is raised here.
             cause = getattr(e, "inner_exception", None) or e.__cause__ or e
             reason = next((line for line in str(cause).splitlines() if line.strip()), "")
@@ -54,19 +70,45 @@ class CompiledOrEager:
                         getattr(self.fn, "__qualname__", self.fn), type(cause).__name__, reason)
             self.eager = True
             return out
+        if start is not None:
+            self.compile_seconds = time.perf_counter() - start
+        return out
 
+
+def _is_compile_error(e: Exception) -> bool:
+    from torch._dynamo import exc  # torch.compile's error types have no public module.
+
+    return isinstance(e, exc.TorchDynamoException)
+
+
+def compile_mode(device: torch.device) -> str | None:
+    """CUDA: CUDA graphs ("reduce-overhead": an update is many small kernels); CPU: inductor's default."""
+    return "reduce-overhead" if device.type == "cuda" else None
+
+
+class MemberControl:
+    """`regularizers.AgentControl` for member m of a group (what reset rules may do)."""
+
+    def __init__(self, group: SACGroup, m: int) -> None:
+        self.group, self.m = group, m
+
+    def reset(self) -> None:
+        self.group.reset_member(self.m)
+
+    def shrink_perturb(self, shrink: float) -> None:
+        self.group.shrink_perturb_member(self.m, shrink)
 
 
 class SACGroup:
     """K SAC agents updated together.
 
     Args:
-        specs: one critic regularizer per agent.
+        specs: one agent spec (its critic regularizers) per agent.
         obs_dim, act_dim: environment dimensions; actions live in [-1, 1].
         config: SAC hyperparameters.
         seeds: one seed per agent.
         device: torch device.
-        compile: run the networks' forward computation (`kernel_forward`) through torch.compile.
+        compile: run the update's loss computations through torch.compile.
     """
 
     def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int, config: SACConfig,
@@ -81,56 +123,75 @@ class SACGroup:
         # Diagnostics draw from their own streams, so measuring never changes training.
         self.diag_generators = [torch.Generator(device=self.device).manual_seed(int(s) + 7919) for s in seeds]
         self.actor = TanhGaussianActor(self.k, obs_dim, act_dim, config.hidden_dims).to(self.device)
-        self.critic = EnsembleCritic(specs, obs_dim, act_dim, config.hidden_dims, NUM_CRITICS).to(self.device)
+        self.critic = EnsembleCritic([s.regs for s in specs], obs_dim, act_dim, config.hidden_dims,
+                                     NUM_CRITICS).to(self.device)
         self.log_alpha = torch.nn.Parameter(torch.zeros(self.k, device=self.device))
         for m in range(self.k):
             self._init_member(m)
         self.target_critic = copy.deepcopy(self.critic)
         self.target_critic.requires_grad_(False)
-        if compile:
-            for net in (self.critic, self.target_critic, self.actor):
-                net.kernel_forward = CompiledOrEager(mlp_kernel.forward)
         self.critic_params = list(self.critic.parameters())
-        self.target_params = list(self.target_critic.parameters())
         self.actor_params = list(self.actor.parameters())
-        names = [n for n, _ in self.critic.named_parameters()]
-        decay = self.critic.decay_mask()
+        decay = self.critic.decay_coefficients()
         self.critic_opt = EnsembleAdam(self.critic_params, self.critic.members, config.critic_lr,
-                                       weight_decay={names.index(n): wd for n, wd in decay.items()})
+                                       weight_decay={i: decay[p] for i, p in enumerate(self.critic_params)
+                                                     if p in decay})
         self.actor_opt = EnsembleAdam(self.actor_params, self.k, config.actor_lr)
         self.alpha_opt = EnsembleAdam([self.log_alpha], self.k, config.temperature_lr)
         # The target critic in the online critic's flat layout: the Polyak step is one pass.
+        self.target_params = list(self.target_critic.parameters())
         self.target_flat = flatten_(self.target_params)
         assert [p.shape for p in self.target_params] == [p.shape for p in self.critic_params]
         self.critic_updates = 0
         self.actor_updates = 0
         self.resets = [0] * self.k
-        self.dropout_on = any(s.dropout > 0 for s in specs)
+        self.dropout_on = self.critic.dropout_on
+        self.compiled = compile
+        mode = compile_mode(self.device)
+        self._critic_loss: Callable[..., Any] = CompiledOrEager(self.critic_loss, mode) if compile else self.critic_loss
+        # The actor loss compiles on CUDA only: on the CPU its compiled graph ran slower than eager
+        # (see `actor_loss`), while the critic loss's ran faster (docs/performance.md).
+        compile_actor = compile and self.device.type == "cuda"
+        self._actor_loss: Callable[..., Any] = (CompiledOrEager(self.actor_loss, mode) if compile_actor
+                                                else self.actor_loss)
 
     def runs_compiled(self) -> bool:
-        """Whether every network's forward computation runs compiled (compile=True, none fell back)."""
-        kernels = [vars(net).get("kernel_forward") for net in (self.critic, self.target_critic, self.actor)]
-        return all(isinstance(k, CompiledOrEager) and not k.eager for k in kernels)
+        """Whether the update's compiled losses run compiled (compile=True and none fell back to eager)."""
+        fns = [f for f in (self._critic_loss, self._actor_loss) if isinstance(f, CompiledOrEager)]
+        return bool(fns) and not any(f.eager for f in fns)
+
+    def compile_seconds(self) -> dict[str, float | None]:
+        """Wall time of each compiled loss's first call (tracing and code generation), where compiled."""
+        return {name: f.compile_seconds if isinstance(f, CompiledOrEager) else None
+                for name, f in (("critic", self._critic_loss), ("actor", self._actor_loss))}
+
+    def member(self, m: int) -> MemberControl:
+        return MemberControl(self, m)
 
     # ----------------------------------------------------------------- initialization and resets
-    def _init_member(self, m: int) -> None:
+    def _cpu_generator(self, m: int) -> torch.Generator:
         g = self.generators[m]
+        # Init runs on the CPU generator's stream when the device is CPU; on CUDA the generator
+        # lives on the device, so draw on a CPU generator seeded from it.
+        if g.device.type == "cpu":
+            return g
+        return torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g, device=g.device)))
+
+    def _init_member(self, m: int) -> None:
+        g = self._cpu_generator(m)
         with torch.no_grad():
-            # Init runs on the CPU generator's stream when the device is CPU; on CUDA the
-            # generator lives on the device, so draw on a CPU generator seeded from it.
-            if g.device.type == "cpu":
-                cpu_g = g
-            else:
-                cpu_g = torch.Generator().manual_seed(int(torch.randint(2**62, (1,), generator=g, device=g.device)))
-            self.actor.init_member(m, cpu_g)
+            self.actor.init_member(m, g)
             for c in range(NUM_CRITICS):
-                self.critic.init_member(m * NUM_CRITICS + c, cpu_g)
+                self.critic.init_member(m * NUM_CRITICS + c, g)
             self.log_alpha[m] = math.log(self.config.init_temperature)
+
+    def _critic_rows(self, m: int) -> slice:
+        return slice(m * NUM_CRITICS, (m + 1) * NUM_CRITICS)
 
     def reset_member(self, m: int) -> None:
         """Re-initializes agent m from scratch: actor, critics, targets, α, optimizer states (Reset)."""
         self._init_member(m)
-        sl = slice(m * NUM_CRITICS, (m + 1) * NUM_CRITICS)
+        sl = self._critic_rows(m)
         with torch.no_grad():
             for t, o in zip(self.target_critic.state_dict().values(), self.critic.state_dict().values()):
                 if t.dim() and t.shape[0] == self.critic.members:
@@ -141,40 +202,93 @@ class SACGroup:
         self.alpha_opt.reset_member(m)
         self.resets[m] += 1
 
-    # ----------------------------------------------------------------- the update
+    @torch.no_grad()
+    def shrink_perturb_member(self, m: int, shrink: float) -> None:
+        """θ ← shrink·θ + (1 − shrink)·θ₀′ for agent m's critics and their targets, θ₀′ a fresh
+        initialization drawn from the agent's stream; buffers (spectral norm's vectors) stay."""
+        sl = self._critic_rows(m)
+        params = dict(self.critic.named_parameters())
+        old = {n: p[sl].clone() for n, p in params.items()}
+        buffers = {n: b[sl].clone() for n, b in self.critic.named_buffers()
+                   if b.dim() and b.shape[0] == self.critic.members}
+        g = self._cpu_generator(m)
+        for c in range(NUM_CRITICS):
+            self.critic.init_member(m * NUM_CRITICS + c, g)
+        targets = dict(self.target_critic.named_parameters())
+        for n, p in params.items():
+            fresh = p[sl].clone()
+            p[sl] = torch.lerp(fresh, old[n], shrink)
+            targets[n][sl] = torch.lerp(fresh, targets[n][sl], shrink)
+        own = dict(self.critic.named_buffers())
+        for n, b in buffers.items():
+            own[n][sl] = b
+        self.resets[m] += 1
+
+    # ----------------------------------------------------------------- the losses
     def _noise(self, shape: tuple[int, ...], generators: Sequence[torch.Generator]) -> torch.Tensor:
         draws = [torch.randn(shape, generator=g, device=self.device) for g in generators]
         return draws[0].unsqueeze(0) if len(draws) == 1 else torch.stack(draws)
 
     def _pairs(self, x: torch.Tensor) -> torch.Tensor:
         """[K, B, d] → [2K, B, d]: each agent's input to both of its critics."""
-        return x.repeat_interleave(NUM_CRITICS, dim=0) if self.k > 1 else x.expand(NUM_CRITICS, -1, -1)
+        return x.repeat_interleave(NUM_CRITICS, dim=0)
 
-    def _q(self, critic: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor,
-           generators: Sequence[torch.Generator] | None) -> torch.Tensor:
+    def _q(self, critic: EnsembleCritic, obs: torch.Tensor, act: torch.Tensor, noise: Noise) -> torch.Tensor:
         """Q of every critic, [K, 2, B]."""
-        q = critic(self._pairs(obs), self._pairs(act), generators)
-        return q.view(self.k, NUM_CRITICS, -1)
+        return critic(self._pairs(obs), self._pairs(act), noise).view(self.k, NUM_CRITICS, -1)
 
-    @no_grad
-    def _target(self, batch: Batch, dropout: Sequence[torch.Generator] | None,
-                noise: Sequence[torch.Generator]) -> torch.Tensor:
-        """The critic target y, [K, B] (no gradient); a′ noise drawn from `noise`."""
-        head, _ = self.actor.run_head(batch.next_obs)
-        if self.config.backup == "deterministic":
-            next_act, next_logp = torch.tanh(head[..., : self.act_dim]), None
-        else:
-            eps = self._noise((head.shape[1], self.act_dim), noise)
-            next_act, next_logp = self.actor.sample(head, eps)
-        next_q = self._q(self.target_critic, batch.next_obs, next_act, dropout)
-        if native.usable(batch.reward, batch.terminated, next_q, next_logp, self.log_alpha):
-            return native.sac_target(batch.reward, batch.terminated, next_q, next_logp, self.log_alpha,
-                                     self.config.gamma)
-        alpha = self.log_alpha.exp().unsqueeze(-1)
-        return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, alpha, self.config.gamma)
+    def _alpha(self) -> torch.Tensor:
+        return self.log_alpha.detach().exp().unsqueeze(-1)
+
+    def target(self, batch: Batch, next_noise: torch.Tensor, target_noise: Noise) -> torch.Tensor:
+        """The critic target y, [K, B] (no gradient), from the actor's a′ ~ π(·|s′) with noise ε."""
+        with torch.no_grad():
+            mean, log_std = self.actor(batch.next_obs)
+            if self.config.backup == "deterministic":
+                next_act, next_logp = torch.tanh(mean), None
+            else:
+                next_act, next_logp = losses.tanh_gaussian_sample(mean, log_std, next_noise)
+            next_q = self._q(self.target_critic, batch.next_obs, next_act, target_noise)
+            return losses.critic_target(batch.reward, batch.terminated, next_q, next_logp, self._alpha(),
+                                        self.config.gamma)
+
+    def critic_loss(self, batch: Batch, next_noise: torch.Tensor, target_noise: Noise, noise: Noise,
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """J_Q of every agent (`losses.critic_loss`), summed, against `target`; pure in its inputs."""
+        target = self.target(batch, next_noise, target_noise)
+        return losses.critic_loss(self._q(self.critic, batch.obs, batch.action, noise), target)
+
+    def actor_loss(self, obs: torch.Tensor, noise: torch.Tensor, critic_noise: Noise,
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """J_π + J(α) of every agent (`losses.actor_loss`, `losses.temperature_loss`), summed.
+
+        α enters J_π as a constant and log π enters J(α) as one, so one backward pass gives each
+        loss's own gradients; the update takes them for the actor and log α only (the critics'
+        gradient is the critic loss's alone).
+
+        Eagerly, autograd computes no gradient that is not asked for. Compiled (CUDA), the backward
+        graph also computes the critics' weight gradients, which the update drops. On the CPU this
+        loss runs eagerly: compiled with detached critics, the graph saves the ReLUs' masks as bool
+        tensors, whose stores inductor's CPU code makes about 20x slower than float ones (1.1 ms
+        per [2, 256, 256] mask, measured); compiled without, the dropped weight gradients cost more
+        than compiling saves.
+        """
+        mean, log_std = self.actor(obs)
+        act, logp = losses.tanh_gaussian_sample(mean, log_std, noise)
+        # DroQ keeps dropout on in the critic pass of the actor loss too.
+        q = self._q(self.critic, obs, act, critic_noise)
+        pi_loss, info = losses.actor_loss(q, logp, self._alpha())
+        t_loss, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
+        return pi_loss + t_loss, {**info, **t_info}
+
+    # ----------------------------------------------------------------- the update
+    def _dropout_noise(self, batch: int, generators: Sequence[torch.Generator] | None) -> Noise:
+        if generators is None or not self.dropout_on:
+            return None
+        return self.critic.draw_noise(batch, generators, self.device)
 
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, torch.Tensor]:
-        """One critic update (and, every `actor_update_period`, one actor and temperature update).
+        """One critic update (and, when `update_actor`, one actor and temperature update).
 
         Args:
             batch: [K, B, ·] (one batch per agent) or [B, ·] for K = 1.
@@ -185,81 +299,34 @@ class SACGroup:
             after an actor step `actor/loss`, `actor/entropy`, `alpha/value`, `alpha/loss`.
         """
         batch = batch.grouped()
-        dropout = self.generators if self.dropout_on else None
-        # No autograd graph: the losses' gradients are closed-form and the networks' backward
-        # passes are chained by hand (critic_grads, actor_grads).
+        n, gens = batch.reward.shape[-1], self.generators
+        self.critic.refresh()  # Spectral norm's power iteration (no gradient).
+        # Each agent's stream, in order: a′ noise, the target critics' dropout, the critics' dropout
+        # (DroQ: dropout stays on in the target computation).
+        next_noise = self._noise((n, self.act_dim), gens)
+        target_noise = self._dropout_noise(n, gens)
+        noise = self._dropout_noise(n, gens)
+        loss, info = self._critic_loss(batch, next_noise, target_noise, noise)
+        self.critic_opt.step(_grads(loss, self.critic_params))
+        losses.polyak_update(self.target_flat, self.critic_opt.flat, self.config.tau)
         with torch.no_grad():
-            self.critic.power_iteration()
-            # DroQ: dropout stays on in the target computation.
-            target = self._target(batch, dropout, self.generators)
-            # The gradients go straight into the optimizers' flat buffers (`out`).
-            grads, info = self.critic_grads(batch, target, dropout, out=self.critic_opt.grads)
-            self.critic_opt.step(grads)
-            losses.polyak_update([self.target_flat], [self.critic_opt.flat], self.config.tau)
-            if self.critic.sn_mode != "none":
-                self.target_critic.sn_u.copy_(self.critic.sn_u)
-                self.target_critic.sn_v.copy_(self.critic.sn_v)
-            self.critic_updates += 1
-            if update_actor:
-                info.update(self._update_actor(batch.obs, dropout))
-        return info
-
-    @no_grad
-    def critic_grads(self, batch: Batch, target: torch.Tensor, dropout: Sequence[torch.Generator] | None,
-                     out: Sequence[torch.Tensor] | None = None) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
-        """d J_Q / d(critic parameters) against `target` ([K, B]), and the loss's info.
-
-        dJ_Q/dQ is closed-form (losses.critic_loss_grad; losses.critic_loss is the loss it
-        differentiates), then back-propagated by the critic's hand-written backward. `out`: where
-        to write the gradients (shaped as the parameters), else new tensors.
-        """
-        q, tape = self.critic.run(self._pairs(batch.obs), self._pairs(batch.action), dropout)
-        qs = q.view(self.k, NUM_CRITICS, -1)
-        # The losses' arithmetic in the C kernel where it runs (native.sac_*), else as torch operations.
-        if native.usable(qs, target):
-            grad_q, info = native.sac_critic_grad(qs, target)
-        else:
-            grad_q, info = losses.critic_loss_grad(qs, target)
-        return self.critic.grads(tape, grad_q.view(q.shape), out=out), info
-
-    @no_grad
-    def actor_grads(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None,
-                    out: Sequence[torch.Tensor] | None = None,
-                    ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
-        """d J_π / d(actor parameters) (losses.actor_loss), log π of the sampled actions, and the info.
-
-        Draws the actions' noise, then (DroQ) the critics' dropout masks, from the agents' streams.
-        `out`: where to write the gradients (shaped as the parameters), else new tensors.
-        """
-        head, actor_tape = self.actor.run_head(obs)
-        noise = self._noise((head.shape[1], self.act_dim), self.generators)
-        act, logp = self.actor.sample(head, noise)
-        # DroQ keeps dropout on in the critic pass of the actor loss too.
-        q, critic_tape = self.critic.run(self._pairs(obs), self._pairs(act), dropout)
-        qs = q.view(self.k, NUM_CRITICS, -1)
-        if native.usable(qs, logp, self.log_alpha):
-            grad_q, grad_logp, info = native.sac_actor_grad(qs, logp, self.log_alpha)
-        else:
-            grad_q, grad_logp, info = losses.actor_loss_grads(qs, logp, self.log_alpha.exp().unsqueeze(-1))
-        # Each agent's action feeds both of its critics: their gradients add up.
-        grad_act = self.critic.action_grad(critic_tape, grad_q.view(q.shape))
-        grad_act = grad_act.view(self.k, NUM_CRITICS, *grad_act.shape[1:]).sum(1)
-        grad_head = self.actor.sample_grad(head, noise, act, grad_act, grad_logp)
-        return self.actor.grads(actor_tape, grad_head, out=out), logp, info
-
-    def _update_actor(self, obs: torch.Tensor, dropout: Sequence[torch.Generator] | None) -> dict[str, torch.Tensor]:
-        grads, logp, info = self.actor_grads(obs, dropout, out=self.actor_opt.grads)
-        self.actor_opt.step(grads)
-        # The entropy the actor's info holds is the temperature loss's (-mean log π of these actions).
-        _, t_info = losses.temperature_loss_of_entropy(self.log_alpha, info["actor/entropy"], self.target_entropy)
-        # J(α) = α·(H − H̄) per agent with α = exp(log α), so dJ/d log α is J itself.
-        self.alpha_opt.step([t_info["alpha/loss"]])
-        self.actor_updates += 1
-        info.update(t_info)
-        return info
+            for t, o in zip(self.target_critic.buffers(), self.critic.buffers()):
+                t.copy_(o)  # The weight hooks' running state (spectral norm's u, v) is the online critic's.
+        self.critic_updates += 1
+        info = dict(info)
+        if update_actor:
+            act_noise = self._noise((n, self.act_dim), gens)
+            critic_noise = self._dropout_noise(n, gens)
+            loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise)
+            grads = _grads(loss, [*self.actor_params, self.log_alpha])
+            self.actor_opt.step(grads[:-1])
+            self.alpha_opt.step(grads[-1:])
+            self.actor_updates += 1
+            info.update(a_info)
+        return {k: v.clone() for k, v in info.items()} if self.device.type == "cuda" and self.compiled else info
 
     # ----------------------------------------------------------------- acting and diagnostics
-    @no_grad
+    @torch.no_grad()
     def act(self, m: int, obs: np.ndarray, deterministic: bool, generator: torch.Generator | None = None) -> np.ndarray:
         """Agent m's action for one observation or a batch [B, obs_dim]."""
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
@@ -275,7 +342,7 @@ class SACGroup:
         out = a.cpu().numpy()
         return out[0] if single else out
 
-    @no_grad
+    @torch.no_grad()
     def td_error(self, batch: Batch, dropout: bool = False) -> torch.Tensor:
         """Mean squared TD error of each agent's critics against its own target, [K].
 
@@ -283,19 +350,21 @@ class SACGroup:
         deterministic function it has become, and a′ is drawn from the diagnostics streams.
         """
         batch = self.broadcast(batch)
-        gens = self.diag_generators if dropout and self.dropout_on else None
-        target = self._target(batch, gens, self.diag_generators)
-        q = self._q(self.critic, batch.obs, batch.action, gens)
+        n = batch.reward.shape[-1]
+        gens = self.diag_generators if dropout else None
+        next_noise = self._noise((n, self.act_dim), self.diag_generators)
+        target = self.target(batch, next_noise, self._dropout_noise(n, gens))
+        q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
         return (q - target.unsqueeze(1)).pow(2).mean(dim=(1, 2))
 
-    @no_grad
+    @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Mean of the twin critics (dropout off), [K, B], for one shared set of (s, a)."""
         o = obs.unsqueeze(0).expand(self.k, -1, -1)
         a = act.unsqueeze(0).expand(self.k, -1, -1) if act.dim() == 2 else act
         return self._q(self.critic, o, a, None).mean(dim=1)
 
-    @no_grad
+    @torch.no_grad()
     def q_gap(self, batch: Batch) -> torch.Tensor:
         """ΔQ = E_{s~D, a~π}[Q(s, a)] − E_{(s,a)~D}[Q(s, a)] per agent, [K] (paper, Section 3.1)."""
         mean, log_std = self.actor(self.broadcast(batch).obs)
@@ -343,3 +412,9 @@ class SACGroup:
             g.set_state(s)
         self.critic_updates, self.actor_updates = state["critic_updates"], state["actor_updates"]
         self.resets = list(state["resets"])
+
+
+def _grads(loss: torch.Tensor, params: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """d loss / d params by autograd; zeros for a parameter the loss does not reach."""
+    grads = torch.autograd.grad(loss, params, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g for p, g in zip(params, grads)]

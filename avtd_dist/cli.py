@@ -205,12 +205,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:
         return _fail(f"unknown command {command!r}; allowed: {', '.join(COMMANDS)}")
-    from avtd_dist import runtime
-
-    try:
-        runtime.gemm_mode()  # A bad AVTD_GEMM fails here, before anything starts.
-    except ValueError as e:
-        return _fail(str(e))
     try:
         return COMMANDS[command](rest)
     except (ConfigError, SpecError, UsageError) as e:

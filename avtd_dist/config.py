@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
+from avtd_dist.regularizers import load_plugins
 from avtd_dist.runtime import MATMUL_PRECISIONS
 from avtd_dist.specs import PAPER_AGENTS, SpecError, parse_agent_spec
 
@@ -62,6 +63,9 @@ class SACConfig:
         _require(0 < self.tau <= 1, "sac.tau", f"must be in (0, 1]; got {self.tau}")
         _require(self.batch_size > 0, "sac.batch_size", f"must be > 0; got {self.batch_size}")
 
+
+# On the 2-core CPU compiling the critic update takes about 25 s and saves about 1-2 ms per update.
+AUTO_COMPILE_UPDATES = 50_000
 
 SELECTION_METRICS = ("valid_td", "train_td", "q_gap", "random")
 
@@ -149,6 +153,9 @@ class ExperimentConfig:
     """Gymnasium id (Hopper-v5) or a Shimmy DMC id (dm_control/fish-swim-v0)."""
     agents: tuple[str, ...] = PAPER_AGENTS
     """Agent specs (critic regularizers), e.g. ln+wd0.01 ln wd0.01 droq0.03 droq0.01."""
+    plugins: tuple[str, ...] = ()
+    """Modules (my_pkg.regs) or .py files that register more regularizer tokens; every process that
+    builds this config (Ray actors, serve) imports them before the agents are parsed."""
     utd: int = 1
     """Critic updates per training transition, per agent."""
     actor_update_period: int = 1
@@ -177,7 +184,8 @@ class ExperimentConfig:
     device: str = "cpu"
     """torch device of the learners (cpu, cuda)."""
     compile: Literal["auto", "on", "off"] = "auto"
-    """torch.compile the learners' networks; auto: on CUDA only (on a CPU it measured no faster)."""
+    """torch.compile the learners' update; auto: on CUDA, and on a CPU when each agent's planned updates
+    (utd × (steps − warmup)) reach AUTO_COMPILE_UPDATES, enough to repay the compile time (tens of seconds)."""
     torch_threads: int | None = None
     """torch intra-op threads; None: the CPU share of the process (all cores for serial)."""
     matmul_precision: Literal["highest", "high", "medium"] = "highest"
@@ -191,6 +199,11 @@ class ExperimentConfig:
     service: ServiceConfig = ServiceConfig()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "plugins", tuple(self.plugins))
+        try:
+            load_plugins(self.plugins)
+        except SpecError as e:
+            raise ConfigError("plugins", str(e)) from None
         agents = tuple(a.strip() for item in self.agents for a in item.split(",") if a.strip())
         object.__setattr__(self, "agents", agents)
         _require(len(agents) >= 1, "agents", "needs at least one agent spec")
@@ -215,10 +228,9 @@ class ExperimentConfig:
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
         _require(self.matmul_precision in MATMUL_PRECISIONS, "matmul_precision",
                  f"must be one of {', '.join(MATMUL_PRECISIONS)}; got {self.matmul_precision!r}")
-        if len(self.sac.hidden_dims) < 2:
-            sn = [a for a in agents if parse_agent_spec(a).spectral_norm]
-            _require(not sn, "sac.hidden_dims", f"agents {', '.join(sn)} use spectral norm, which normalizes the "
-                     f"hidden→hidden matrix and needs two hidden layers; got {self.sac.hidden_dims}")
+        for spec in agents:
+            message = parse_agent_spec(spec).check(tuple(self.sac.hidden_dims))
+            _require(message is None, "sac.hidden_dims", f"{message}; got {self.sac.hidden_dims}")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):
             _require(sel[len("fixed:"):] in agents, "avtd.selection",
@@ -226,8 +238,10 @@ class ExperimentConfig:
 
     @property
     def compiles(self) -> bool:
-        """Whether the learners torch.compile their networks."""
-        return self.compile == "on" or (self.compile == "auto" and self.device.startswith("cuda"))
+        """Whether the learners torch.compile their update."""
+        if self.compile != "auto":
+            return self.compile == "on"
+        return self.device.startswith("cuda") or self.utd * max(0, self.steps - self.warmup) >= AUTO_COMPILE_UPDATES
 
     @property
     def epsilon(self) -> float:
@@ -251,8 +265,9 @@ class ExperimentConfig:
                 if key == "sac" and "hidden_dims" in fields:
                     fields["hidden_dims"] = tuple(fields["hidden_dims"])
                 data[key] = cls(**fields)
-        if "agents" in data:
-            data["agents"] = tuple(data["agents"])
+        for key in ("agents", "plugins"):
+            if key in data:
+                data[key] = tuple(data[key])
         known = {f.name for f in dataclasses.fields(ExperimentConfig)}
         unknown = set(data) - known
         _require(not unknown, "config", f"unknown fields {sorted(unknown)}")

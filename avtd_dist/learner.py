@@ -12,7 +12,6 @@ import numpy as np
 import torch
 
 from avtd_dist.agent import SACGroup
-from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.replay import ReplayBuffer, Sampled, stacked_sample
 from avtd_dist.specs import parse_agent_spec
@@ -24,6 +23,19 @@ DIAG_CHUNK = 4096  # Transitions per forward pass when measuring on a whole buff
 def agent_seed(seed: int, index: int) -> int:
     """The seed of agent `index` (its networks, noise and minibatch streams)."""
     return seed * 1_000 + 17 + index
+
+
+def learner_groups(config: ExperimentConfig) -> list[list[int]]:
+    """The agents of each learner: up to `service.agents_per_learner` consecutive agents, a new group
+    wherever the critic body changes (a fused group stacks critics of one shape)."""
+    bodies = [parse_agent_spec(a).architecture for a in config.agents]
+    groups: list[list[int]] = []
+    for i, body in enumerate(bodies):
+        if groups and len(groups[-1]) < config.service.agents_per_learner and bodies[groups[-1][0]] == body:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return groups
 
 
 def allowed_updates(train_transitions: int, warmup: int, utd: int, tolerance: int = 0) -> int:
@@ -41,7 +53,6 @@ class Learner:
     """
 
     def __init__(self, config: ExperimentConfig, indices: Sequence[int], obs_dim: int, act_dim: int) -> None:
-        keep_freed_memory()
         self.config, self.indices = config, list(indices)
         self.names = [config.agents[i] for i in self.indices]
         specs = [parse_agent_spec(n) for n in self.names]
@@ -49,7 +60,7 @@ class Learner:
         self.group = SACGroup(specs, obs_dim, act_dim, config.sac, seeds, config.device, compile=config.compiles)
         self.rngs = [np.random.default_rng([s, 1]) for s in seeds]
         self.diag_rng = np.random.default_rng([config.seed, 2, *self.indices])
-        self.reset_every = [s.reset_every for s in specs]
+        self.specs = specs
         self.last_info: dict[str, torch.Tensor] = {}
 
     @property
@@ -68,11 +79,12 @@ class Learner:
             self.last_info = self.group.update(self.sample(buffer), update_actor)
 
     def maybe_reset(self, env_steps: int) -> list[str]:
-        """Resets the agents whose period divides `env_steps`; returns their names."""
+        """Runs every agent's regularizer rules for env step `env_steps` (resets, shrink-and-perturb);
+        returns the names of the agents a rule changed."""
         done = []
-        for m, every in enumerate(self.reset_every):
-            if every and env_steps % every == 0:
-                self.group.reset_member(m)
+        for m, spec in enumerate(self.specs):
+            acted = [r.after_env_step(self.group.member(m), env_steps) for r in spec.regs]
+            if any(a is not None for a in acted):
                 done.append(self.names[m])
         return done
 

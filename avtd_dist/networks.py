@@ -2,26 +2,27 @@
 
 Every network holds M members along a leading dimension and runs them with one batched matmul.
 A single SAC agent has one actor member and two critic members (the twin critics); a fused group
-of K agents has K actor members and 2K critic members. Each critic member carries its own
-regularizer settings (LayerNorm, dropout, spectral norm, feature norm), so agents with different
-regularizers run as one computation (paper, Appendix "Implementation Details").
+of K agents has K actor members and 2K critic members. Everything here is plain torch: autograd
+differentiates it, torch.compile fuses it.
+
+A critic is a *body* (the trunk from (s, a) to the last feature: an MLP, or any registered body
+such as the residual one) plus the hooks of each agent's regularizers (`avtd_dist.regularizers`),
+applied to the contiguous slice of members of the agents that use them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import typing
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from avtd_dist import losses, mlp_kernel, native
-from avtd_dist.mlp_kernel import FN_EPS, LN_EPS, MLPStack, Plan, Run
-from avtd_dist.nograd import no_grad
-from avtd_dist.specs import RegularizerSpec
+from avtd_dist.regularizers.base import Regularizer, Site, WeightSite
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
 HIDDEN_GAIN = math.sqrt(2.0)  # Orthogonal init gain, as in the Reset paper's code.
@@ -39,75 +40,6 @@ def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -
         weight.copy_((gain * q).to(weight.dtype))
 
 
-def keep_mask(bits: torch.Tensor, kept: int, out: torch.Tensor) -> torch.Tensor:
-    """The inverted-dropout mask of int16 draws: 2¹⁶/kept where bits < kept − 2¹⁵, else 0, into `out`.
-
-    Kept exactly where (kept − 2¹⁵ − ½) − bits ≥ ½, which the clamp makes ½ (dropped: +0); all
-    exact in float. Three vectorized passes: a comparison and a bool-to-float conversion cost more
-    than twice that on the CPU.
-    """
-    torch.sub(torch.tensor(kept - 32768.5), bits, out=out)
-    return out.clamp_(0.0, 0.5).mul_(2 * 65536 / kept)
-
-
-SPARSE_RATE = 1 / 16  # At or below this dropout rate a CPU mask is drawn as its dropped units' positions.
-
-
-def drop_positions(n: int, rate: float, generator: torch.Generator, chunk: int | None = None) -> torch.Tensor:
-    """The sorted positions in [0, n) that a Bernoulli(`rate`) process marks: the units a mask drops.
-
-    The gaps between successive marks of a Bernoulli process are geometric on {1, 2, …}; each is
-    drawn by inversion from a float64 uniform U on [0, 1), ⌊log(1 − U) / log(1 − rate)⌋ + 1, so the
-    work is proportional to the units dropped rather than to n. Gaps come in chunks (by default
-    n·rate plus six standard deviations) until the marks pass n; a chunk's uniforms are the
-    generator's next ones, so the positions do not depend on the chunk size.
-    """
-    chunk = _drop_chunk(n, rate, chunk)
-    parts: list[torch.Tensor] = []
-    start = 0  # The first position the next gap counts from.
-    while True:
-        gaps = _gaps(chunk, rate, generator)
-        pos = gaps.to(torch.int64).add_(1).cumsum_(0).add_(start - 1)
-        last = int(pos[-1])
-        if last >= n:
-            parts.append(pos[: int(torch.searchsorted(pos, n))])
-            return parts[0] if len(parts) == 1 else torch.cat(parts)
-        parts.append(pos)
-        start = last + 1
-
-
-def _drop_chunk(n: int, rate: float, chunk: int | None = None) -> int:
-    """The uniforms drawn at a time for n units' dropped positions: `chunk` where given (at least
-    1), else n·rate plus six standard deviations."""
-    if chunk is not None:
-        if chunk < 1:
-            raise ValueError(f"chunk must be at least 1 (the uniforms drawn at a time); got {chunk}")
-        return chunk
-    mean = n * rate
-    return int(mean + 6 * math.sqrt(mean * (1 - rate))) + 16
-
-
-def _gaps(count: int, rate: float, generator: torch.Generator) -> torch.Tensor:
-    """The generator's next `count` geometric gaps, ⌊log(1 − U) / log(1 − rate)⌋ (float64, whole numbers)."""
-    gaps = torch.rand(count, dtype=torch.float64, generator=generator, device=generator.device)
-    return gaps.neg_().log1p_().mul_(1.0 / math.log1p(-rate)).floor_()
-
-
-def fill_sparse_mask(into: torch.Tensor, rate: float, generator: torch.Generator, chunk: int | None = None) -> None:
-    """A contiguous `into` <- the inverted dropout mask whose dropped units are `drop_positions`
-    (into.numel(), rate, generator, chunk): 1/(1 − rate) where kept, +0 where dropped, from the
-    same draws of the generator. Float32 CPU masks are written by the C kernel in one pass from
-    the gaps (`native.sparse_mask`); others by a fill and an index_fill_ of the positions."""
-    n = into.numel()
-    if not native.usable(into):
-        into.fill_(1.0 / (1.0 - rate)).view(-1).index_fill_(0, drop_positions(n, rate, generator, chunk), 0.0)
-        return
-    chunk = _drop_chunk(n, rate, chunk)
-    start = 0
-    while start >= 0:
-        start = native.sparse_mask(into, _gaps(chunk, rate, generator), rate, start)
-
-
 class EnsembleLinear(nn.Module):
     """M independent affine maps: x [M, B, in] → [M, B, out] by one `baddbmm`."""
 
@@ -120,78 +52,23 @@ class EnsembleLinear(nn.Module):
         orthogonal_(self.weight.data[m], gain, generator)
         self.bias.data[m].zero_()
 
-    def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight if weight is None else weight)
+    def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None, rows: slice = slice(None)) -> torch.Tensor:
+        """x [m, B, in] → [m, B, out] for members `rows` (all by default), with `weight` in place of theirs."""
+        return torch.baddbmm(self.bias[rows], x, self.weight[rows] if weight is None else weight)
 
 
-class _HotParams(nn.Module):
-    """A network that keeps plain lists of the parameters its update reads (`_refresh`).
-
-    nn.Module resolves a submodule or parameter attribute through `__getattr__` (about 2 µs) and a
-    ModuleList index in about 4 µs; an update reads dozens. The lists are rebuilt wherever
-    nn.Module can put new parameter objects in place: `_apply` (`.to()`, `.cuda()`, …) and
-    `load_state_dict`; a deepcopy copies them along with the parameters they hold.
-    """
-
-    def _refresh(self) -> None:
-        raise NotImplementedError
-
-    def _apply(self, fn, recurse=True):  # noqa: ANN001, ANN202
-        out = super()._apply(fn, recurse)
-        self._refresh()
-        return out
-
-    def load_state_dict(self, state_dict, strict=True, assign=False):  # noqa: ANN001, ANN201
-        out = super().load_state_dict(state_dict, strict, assign)
-        self._refresh()
-        return out
-
-
-def _c_sample(head: torch.Tensor, *contiguous: torch.Tensor) -> bool:
-    """Whether the tanh-Gaussian sample runs in the C kernel: a float32 CPU head of any strides
-    and contiguous float32 CPU tensors beside it (`native.usable`)."""
-    return head.dim() == 3 and head.is_cpu and head.dtype is torch.float32 and native.usable(*contiguous)
-
-
-def stack_params(weights: Sequence[torch.Tensor], hidden: Sequence[EnsembleLinear],
-                 ln: Sequence[torch.Tensor], out: EnsembleLinear) -> list[torch.Tensor]:
-    """MLPStack's parameter order: W_i, b_i per hidden layer, the LN scales and biases, the last layer."""
-    params: list[torch.Tensor] = []
-    for weight, layer in zip(weights, hidden):
-        params += [weight, layer.bias]
-    return [*params, *ln, out.weight, out.bias]
-
-
-class CriticTape(NamedTuple):
-    kernel: mlp_kernel.Tape
-    sigma: torch.Tensor | None  # The SN layer's divisors [M] (1 for members without SN), or None.
-    obs_dim: int
-
-
-class TanhGaussianActor(_HotParams):
+class TanhGaussianActor(nn.Module):
     """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
 
-    # The forward computation `run` calls: pure (no randomness, no input changed), so an instance
-    # may replace it by a compiled version (SACGroup(compile=True)).
-    kernel_forward = staticmethod(mlp_kernel.forward)
-    # For the type checker (nn.Module resolves these through __getattr__): hidden is an nn.ModuleList.
-    hidden: Sequence[EnsembleLinear]
-    _stack: list[torch.Tensor]
+    hidden: Sequence[EnsembleLinear]  # An nn.ModuleList (typed for the checker, which sees Module | Tensor).
 
     def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
         super().__init__()
         dims = [obs_dim, *hidden]
-        self.members = members
+        self.members, self.act_dim = members, act_dim
         self.hidden = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
             EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:])))
-        # Mean and log-std come from one head of 2·|A| outputs.
-        self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)
-        self.act_dim = act_dim
-        self.plan = Plan((Run(0, members, False, False, False),), len(self.hidden), False, members)
-        self._refresh()
-
-    def _refresh(self) -> None:
-        self.__dict__["_stack"] = stack_params([layer.weight for layer in self.hidden], self.hidden, [], self.head)
+        self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)  # Mean and log-std from one head.
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
@@ -199,68 +76,8 @@ class TanhGaussianActor(_HotParams):
         # jaxrl initializes the policy head with gain 1 (final_fc_init_scale).
         self.head.init_member(m, 1.0, generator)
 
-    def _params(self) -> list[torch.Tensor]:
-        return self._stack
-
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim] (one autograd node, `MLPStack`)."""
-        if not torch.is_grad_enabled():
-            return self.run(obs)
-        out = MLPStack.apply(self.plan, self._no_masks(), obs, *self._params())
-        mean, log_std = out.chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-
-    def _no_masks(self) -> list[list[None]]:
-        return [[None]] * self.plan.layers
-
-    @no_grad
-    def run(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`forward` without autograd."""
-        mean, raw = self.run_head(obs)[0].chunk(2, dim=-1)
-        return mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
-
-    @no_grad
-    def run_head(self, obs: torch.Tensor) -> tuple[torch.Tensor, mlp_kernel.Tape]:
-        """The head's output [M, B, 2·|A|] (μ, then log σ before its clip) and the tape `grads` takes."""
-        return self.kernel_forward(self.plan, self._no_masks(), obs, self._params())
-
-    @no_grad
-    def sample(self, head: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """a = tanh(μ + σ·ε) [M, B, |A|] and log π(a|s) [M, B] from a `run_head` output and ε.
-
-        On the CPU in the C kernel (`native.tanh_gaussian_forward`), else
-        `losses.tanh_gaussian_forward`: the same arithmetic (the tests hold them to each other).
-        """
-        if _c_sample(head, noise):
-            return native.tanh_gaussian_forward(head, noise, LOG_STD_MIN, LOG_STD_MAX)
-        mean, raw = head.chunk(2, dim=-1)
-        return losses.tanh_gaussian_forward(mean, raw.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)[:2]
-
-    @no_grad
-    def sample_grad(self, head: torch.Tensor, noise: torch.Tensor, act: torch.Tensor, grad_act: torch.Tensor,
-                    grad_logp: torch.Tensor) -> torch.Tensor:
-        """dL/d(head) [M, B, 2·|A|] of `sample` from dL/da and dL/d log π: through the sample, then
-        the log σ clip (which passes the gradient where min ≤ log σ ≤ max, as torch.clamp's backward)."""
-        if _c_sample(head, noise, act, grad_act) and grad_logp.is_cpu and grad_logp.dtype is torch.float32:
-            return native.tanh_gaussian_backward(head, noise, act, grad_act, grad_logp, LOG_STD_MIN, LOG_STD_MAX)
-        mean, raw = head.chunk(2, dim=-1)
-        std = raw.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
-        grad_mean, grad_log_std = losses.tanh_gaussian_backward((act, std, noise), grad_act, grad_logp)
-        inside = (raw >= LOG_STD_MIN) & (raw <= LOG_STD_MAX)
-        return torch.cat([grad_mean, grad_log_std * inside], dim=-1)
-
-    @no_grad
-    def grads(self, tape: mlp_kernel.Tape, grad_head: torch.Tensor,
-              out: Sequence[torch.Tensor] | None = None) -> list[torch.Tensor]:
-        """d/d(parameters), in `parameters()` order, from dL/d(head) of a `run_head`.
-
-        out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
-        """
-        _, grads = mlp_kernel.backward(tape, grad_head, out=out)
-        return grads  # type: ignore[return-value]  # stack_params' order is the registration order.
-
-    def reference_forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`forward` layer by layer under autograd (the reference the tests hold it to)."""
+        """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim]."""
         x = obs
         for layer in self.hidden:
             x = F.relu(layer(x))
@@ -268,7 +85,7 @@ class TanhGaussianActor(_HotParams):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def forward_member(self, m: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One member on obs [B, obs_dim] (acting): avoids running the other members."""
+        """One member on obs [B, obs_dim] (acting): does not run the other members."""
         x = obs
         for layer in self.hidden:
             x = F.relu(torch.addmm(layer.bias[m], x, layer.weight[m]))
@@ -276,297 +93,322 @@ class TanhGaussianActor(_HotParams):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
 
-class EnsembleCritic(_HotParams):
-    """Critic members Q_m(s, a), each with its own regularizer.
+# ---------------------------------------------------------------------------------- critic bodies
+class Hooks(Protocol):
+    """What a body calls at its sites (the critic provides it, for one run of members)."""
 
-    Layer order per hidden layer: Linear → Dropout → LayerNorm → ReLU (DroQ's order); SN on the
-    penultimate hidden→hidden matrix; FN divides the last feature by its L2 norm.
+    rows: slice
+    """The members this pass computes: a body slices its parameters with it."""
+
+    def weight(self, j: int, w: torch.Tensor) -> torch.Tensor:
+        """Hidden weight matrix j (its `rows`) as the forward pass uses it (spectral norm, …)."""
+        ...
+
+    def activate(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        """The regularizers' pre-activation hooks at site i, then the ReLU."""
+        ...
+
+
+class Body(nn.Module):
+    """A critic trunk for M members: x = (s ⊕ a) [m, B, in] → the last feature [m, B, feature_dim]
+    for the members `hooks.rows` (a contiguous run of members that share their hooks).
+
+    A body lists its pre-activation `sites` and its hidden `weight_sites` (which the regularizers'
+    hooks see), and which of its parameters weight decay applies to (`decayed`).
     """
 
-    kernel_forward = staticmethod(mlp_kernel.forward)  # As TanhGaussianActor's: masks are drawn before.
-    # For the type checker (nn.Module resolves these through __getattr__): hidden is an nn.ModuleList.
-    hidden: Sequence[EnsembleLinear]
-    sn_mask: torch.Tensor
-    out_bias_keep: torch.Tensor
-    sn_u: torch.Tensor
-    sn_v: torch.Tensor
-    _hidden_weights: list[torch.Tensor]
-    _stack_fixed: list[torch.Tensor]
+    sites: tuple[Site, ...]
+    weight_sites: tuple[WeightSite, ...]
+    feature_dim: int
 
-    def __init__(self, specs: Sequence[RegularizerSpec], obs_dim: int, act_dim: int,
-                 hidden: Sequence[int], members_per_spec: int = 2) -> None:
-        super().__init__()
-        if len(hidden) < 1:
-            raise ValueError("critic needs at least one hidden layer")
-        self.specs = [s for s in specs for _ in range(members_per_spec)]
-        m = len(self.specs)
-        self.members = m
-        self.members_per_spec = members_per_spec
-        dims = [obs_dim + act_dim, *hidden]
-        self.hidden = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
-            EnsembleLinear(m, i, o) for i, o in zip(dims[:-1], dims[1:])))
-        self.out = EnsembleLinear(m, dims[-1], 1)
-        def mode(values: list[float]) -> str:
-            return "all" if all(values) else "none" if not any(values) else "some"
+    def weights(self) -> list[nn.Parameter]:
+        """The hidden weight matrices [M, in, out], in `weight_sites` order."""
+        raise NotImplementedError
 
-        self.ln_mode = mode([float(s.layer_norm) for s in self.specs])
-        # LayerNorm's learned scale and bias exist only where some member uses LN.
-        ln_dims = hidden if self.ln_mode != "none" else []
-        self.ln_scale = nn.ParameterList(nn.Parameter(torch.ones(m, 1, d)) for d in ln_dims)
-        self.ln_bias = nn.ParameterList(nn.Parameter(torch.zeros(m, 1, d)) for d in ln_dims)
-        self.fn_mode = mode([float(s.feature_norm) for s in self.specs])
-        self.do_mode = mode([s.dropout for s in self.specs])
-        self.sn_mode = mode([float(s.spectral_norm) for s in self.specs])
-        self.register_buffer("sn_mask", torch.tensor([s.spectral_norm for s in self.specs]), persistent=False)
-        # FN members have no output bias (Q = wᵀ f / ‖f‖₂ exactly): theirs is multiplied by 0 wherever
-        # it enters, so it gets no gradient and stays at its initial 0.
-        self.register_buffer("out_bias_keep", torch.tensor([0.0 if s.feature_norm else 1.0 for s in self.specs])
-                             .view(-1, 1, 1), persistent=False)
-        # Spectral norm: running left/right singular vectors of the penultimate matrix [in, out].
-        self.sn_layer = len(hidden) - 1 if len(hidden) >= 2 else None
-        if self.sn_mode != "none" and self.sn_layer is None:
-            raise ValueError("spectral norm needs two hidden layers (it normalizes the hidden→hidden matrix)")
-        sn_in = dims[-2] if self.sn_layer is not None else 1
-        sn_out = dims[-1]
-        self.register_buffer("sn_u", torch.zeros(m, sn_in))
-        self.register_buffer("sn_v", torch.zeros(m, sn_out))
-        self.plan = self._plan()
-        # Where each of `parameters()` sits in MLPStack's parameter order.
-        stacked = {id(p): i for i, p in enumerate(self._stacked([layer.weight for layer in self.hidden]))}
-        self._order = [stacked[id(p)] for p in self.parameters()]
-        # Its inverse: which of `parameters()` each MLPStack parameter is (for `grads`' `out`).
-        self._stack_order = sorted(range(len(self._order)), key=self._order.__getitem__)
-        self._refresh()
-
-    def _refresh(self) -> None:
-        self.__dict__["_hidden_weights"] = [layer.weight for layer in self.hidden]
-        self.__dict__["_stack_fixed"] = self._stacked(self._hidden_weights)  # The weights as they are stored.
+    def decayed(self) -> list[nn.Parameter]:
+        """The parameters weight decay applies to: the hidden weight matrices."""
+        return self.weights()
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
-        for layer in self.hidden:
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, hooks: Hooks) -> torch.Tensor:
+        raise NotImplementedError
+
+
+BODIES: dict[str, Callable[[int, int, Sequence[int]], Body]] = {}
+
+
+def register_body(name: str) -> Callable[[type[Body]], type[Body]]:
+    """Class decorator: a critic body that a regularizer can ask for by `architecture = name`."""
+
+    def decorate(cls: type[Body]) -> type[Body]:
+        BODIES[name] = cls
+        return cls
+
+    return decorate
+
+
+@register_body("mlp")
+class MLPBody(Body):
+    """Linear → (hooks) → ReLU per hidden layer: the paper's critic."""
+
+    layers: Sequence[EnsembleLinear]
+
+    def __init__(self, members: int, in_dim: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        dims = [in_dim, *hidden]
+        self.layers = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
+            EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:])))
+        n = len(hidden)
+        self.sites = tuple(Site(i, n, w) for i, w in enumerate(hidden))
+        self.weight_sites = tuple(WeightSite(i, n, dims[i], dims[i + 1]) for i in range(n))
+        self.feature_dim = dims[-1]
+
+    def weights(self) -> list[nn.Parameter]:
+        return [layer.weight for layer in self.layers]
+
+    def init_member(self, m: int, generator: torch.Generator) -> None:
+        for layer in self.layers:
             layer.init_member(m, HIDDEN_GAIN, generator)
-        self.out.init_member(m, HIDDEN_GAIN, generator)
-        for scale, bias in zip(self.ln_scale, self.ln_bias):
-            scale.data[m].fill_(1.0)
-            bias.data[m].zero_()
-        if self.sn_layer is not None:
-            u = torch.randn(self.sn_u.shape[1], generator=generator)
-            v = torch.randn(self.sn_v.shape[1], generator=generator)
-            self.sn_u[m] = F.normalize(u, dim=0)
-            self.sn_v[m] = F.normalize(v, dim=0)
 
-    @no_grad
-    def power_iteration(self) -> None:
-        """One power-iteration step of the running singular vectors (Gogianu et al., 2021)."""
-        if self.sn_mode == "none" or self.sn_layer is None:
-            return
-        w = self._hidden_weights[self.sn_layer]  # [M, in, out]
-        self.sn_u.copy_(F.normalize(torch.bmm(w, self.sn_v.unsqueeze(-1)).squeeze(-1), dim=-1))
-        self.sn_v.copy_(F.normalize(torch.bmm(self.sn_u.unsqueeze(1), w).squeeze(1), dim=-1))
+    def forward(self, x: torch.Tensor, hooks: Hooks) -> torch.Tensor:
+        rows = hooks.rows
+        for i, layer in enumerate(self.layers):
+            x = hooks.activate(i, layer(x, hooks.weight(i, layer.weight[rows]), rows))
+        return x
 
-    def sigma(self) -> torch.Tensor:
-        """σ_m = uᵀ W v per member, differentiable in W (the gradient flows through the norm)."""
-        w = self._hidden_weights[self.sn_layer]  # type: ignore[index]
-        return torch.einsum("mi,mio,mo->m", self.sn_u, w, self.sn_v)
 
-    def _plan(self) -> Plan:
-        """Maximal runs of consecutive members that share (LN, dropout on, FN).
+# ---------------------------------------------------------------------------------- the critic
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """Consecutive critic members [start, stop) whose agents' tokens share one forward computation."""
 
-        A fused group applies each regularizer to the runs that use it, on contiguous slices,
-        instead of computing it for every member and selecting with torch.where: the slices cost
-        no copy, and members without LN or dropout pay nothing for them.
-        """
+    start: int
+    stop: int
+    regs: tuple[Regularizer, ...]
+    dropout: float
+
+    @property
+    def size(self) -> int:
+        return self.stop - self.start
+
+
+def body_name(regs: Sequence[Regularizer]) -> str:
+    """The critic body an agent's tokens ask for ("mlp" unless one names another)."""
+    names = {r.architecture for r in regs if r.architecture is not None}
+    if len(names) > 1:
+        raise ValueError(f"tokens {', '.join(r.token for r in regs)} ask for different critic bodies {sorted(names)}")
+    return names.pop() if names else "mlp"
+
+
+class EnsembleCritic(nn.Module):
+    """Critic members Q_m(s, a), each with its agent's regularizers.
+
+    Args:
+        agents: one parsed spec (specs.RegularizerSpec) or tuple of Regularizers per agent.
+        obs_dim, act_dim: environment dimensions.
+        hidden: hidden sizes of the body.
+        members_per_agent: critics per agent (2: the twin critics).
+    """
+
+    out_bias_keep: torch.Tensor  # A buffer (typed for the checker).
+
+    def __init__(self, agents: Sequence[Any], obs_dim: int, act_dim: int,
+                 hidden: Sequence[int], members_per_agent: int = 2) -> None:
+        super().__init__()
+        agents = [tuple(getattr(a, "regs", a)) for a in agents]
+        bodies = {body_name(regs) for regs in agents}
+        if len(bodies) != 1:
+            raise ValueError(f"agents of one fused critic need one body; these ask for {sorted(bodies)} "
+                             "(run them in different groups)")
+        name = bodies.pop()
+        if name not in BODIES:
+            raise ValueError(f"no critic body {name!r} is registered; known: {', '.join(sorted(BODIES))}")
+        self.per = members_per_agent
+        self.agents = [tuple(sorted(regs, key=lambda r: r.order)) for regs in agents]
+        m = self.members = len(agents) * members_per_agent
+        self.body = BODIES[name](m, obs_dim + act_dim, hidden)
+        self.out = EnsembleLinear(m, self.body.feature_dim, 1)
+        self.runs = self._runs()
+        # Each site's learned vectors (LayerNorm's scale and bias, …): one [M, 1, width] tensor per
+        # name any agent declares; members whose tokens do not declare a name never read it.
+        self.site_params = nn.ParameterDict()
+        self._site_inits: list[dict[str, list[float]]] = []
+        for site in self.body.sites:
+            inits: dict[str, list[float]] = {}
+            for a, regs in enumerate(self.agents):
+                for r in regs:
+                    for pname, value in r.site_parameters(site).items():
+                        inits.setdefault(pname, [0.0] * len(self.agents))[a] = value
+            self._site_inits.append(inits)
+            for pname, values in inits.items():
+                init = torch.tensor(values).repeat_interleave(self.per).view(-1, 1, 1).expand(m, 1, site.width)
+                self.site_params[f"s{site.index}_{pname}"] = nn.Parameter(init.clone())
+        # Per-member buffers of the weight hooks (spectral norm's singular vectors), one [M, n] each.
+        self._buffer_names: list[list[str]] = []
+        for ws in self.body.weight_sites:
+            names: dict[str, int] = {}
+            for regs in self.agents:
+                for r in regs:
+                    names.update(r.weight_buffers(ws))
+            for bname, size in names.items():
+                self.register_buffer(f"w{ws.index}_{bname}", torch.zeros(m, size))
+            self._buffer_names.append(list(names))
+        keep = [0.0 if any(not r.output_bias for r in regs) else 1.0 for regs in self.agents]
+        self.register_buffer("out_bias_keep", torch.tensor(keep).repeat_interleave(self.per).view(-1, 1, 1),
+                             persistent=False)
+
+    def _runs(self) -> tuple[Run, ...]:
         runs: list[Run] = []
-        for m, s in enumerate(self.specs):
-            kind = (s.layer_norm, s.dropout > 0, s.feature_norm)
-            if runs and (runs[-1].layer_norm, runs[-1].dropout, runs[-1].feature_norm) == kind:
-                runs[-1] = Run(runs[-1].start, m + 1, *kind)
+        for a, regs in enumerate(self.agents):
+            fwd = tuple(r for r in regs if r.changes_forward())
+            dropout = max((r.dropout for r in regs), default=0.0)
+            key = (tuple((type(r), r.token) for r in fwd), dropout)
+            start, stop = a * self.per, (a + 1) * self.per
+            last = runs[-1] if runs else None
+            if last is not None and (tuple((type(r), r.token) for r in last.regs), last.dropout) == key:
+                runs[-1] = Run(last.start, stop, last.regs, dropout)
             else:
-                runs.append(Run(m, m + 1, *kind))
-        return Plan(tuple(runs), len(self.hidden), self.ln_mode != "none", self.members)
+                runs.append(Run(start, stop, fwd, dropout))
+        return tuple(runs)
 
-    def draw_masks(self, batch: int, generators: Sequence[torch.Generator] | None,
-                   ) -> list[list[torch.Tensor | None]]:
-        """Inverted-dropout masks (0 or 1/keep) per hidden layer and run: [stop − start, B, H_i] or None.
+    @staticmethod
+    def _weight_regs(run: Run, ws: WeightSite) -> list[Regularizer]:
+        return [r for r in run.regs if r.touches_weight(ws)]
 
-        Each agent draws its own masks from its own generator, layer by layer, so a fused group
-        draws exactly the masks that separate agents would (torch's F.dropout uses the global RNG).
-        Agents without dropout draw nothing, so their streams match an agent run alone.
+    def _hook_buffers(self, j: int, sl: slice) -> dict[str, torch.Tensor]:
+        return {b: getattr(self, f"w{j}_{b}")[sl] for b in self._buffer_names[j]}
 
-        On the CPU, at rates up to SPARSE_RATE (DroQ's 0.01, the paper's 0.03), an agent's mask is
-        drawn as the positions of its dropped units (`drop_positions`): kept units are 1/keep and
-        dropped ones 0, with the spec's probability. At a rate of 0.01 that costs about a third of
-        the dense draw below, which touches every unit. Otherwise a unit is kept when a uniform
-        16-bit integer falls below round(keep·2¹⁶): four per 64-bit draw, a fraction of the cost
-        of a float draw per unit. That mask scales kept units by 2¹⁶/round(keep·2¹⁶), the inverse
-        of that keep probability, so its mean is exactly 1; the probability is the spec's to
-        within 2⁻¹⁷ (8·10⁻⁶).
+    @property
+    def dropout_on(self) -> bool:
+        return any(run.dropout > 0 for run in self.runs)
+
+    # ------------------------------------------------------------------ init
+    def init_member(self, m: int, generator: torch.Generator) -> None:
+        """Member m from scratch (its body, output layer, site parameters and buffers)."""
+        self.body.init_member(m, generator)
+        self.out.init_member(m, HIDDEN_GAIN, generator)
+        a = m // self.per
+        with torch.no_grad():
+            for site, inits in zip(self.body.sites, self._site_inits):
+                for pname, values in inits.items():
+                    self.site_params[f"s{site.index}_{pname}"][m].fill_(values[a])
+            for ws in self.body.weight_sites:
+                bufs = self._hook_buffers(ws.index, slice(m, m + 1))
+                for r in self.agents[a]:
+                    if r.weight_buffers(ws):
+                        r.init_buffers(ws, {k: v[0] for k, v in bufs.items()}, generator)
+
+    def decay_coefficients(self) -> dict[nn.Parameter, torch.Tensor]:
+        """Per-member AdamW coefficients [M, 1, 1] for each decayed parameter (the body's hidden
+        weight matrices; paper: not biases, LayerNorm scale/bias or the output layer)."""
+        wd = torch.tensor([sum(r.weight_decay for r in regs) for regs in self.agents])
+        if not wd.any():
+            return {}
+        coef = wd.repeat_interleave(self.per).view(-1, 1, 1)
+        return {p: coef for p in self.body.decayed()}
+
+    @torch.no_grad()
+    def refresh(self) -> None:
+        """The weight hooks' buffer updates (spectral norm's power iteration), before an update."""
+        for ws, w in zip(self.body.weight_sites, self.body.weights()):
+            for run in self.runs:
+                for r in self._weight_regs(run, ws):
+                    r.refresh(w[run.start : run.stop], ws, self._hook_buffers(ws.index, slice(run.start, run.stop)))
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, obs: torch.Tensor, act: torch.Tensor,
+                noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
+        """obs [M, B, d] and act [M, B, a] → Q [M, B].
+
+        Each run of members that share their hooks is computed on its own (its slice of every
+        parameter, batched over its members), so no activation is split or joined between layers.
+
+        Args:
+            noise: random bits per site and run ([run members, B, width] int16, or None for runs
+                without dropout), drawn by the caller from the agents' generators (`draw_noise`);
+                None turns dropout off.
         """
-        layers = len(self._hidden_weights)
-        if generators is None or self.do_mode == "none":
-            return [[None] * len(self.plan.runs) for _ in range(layers)]
-        per = self.members_per_spec
+        qs = []
+        for (rows, f) in self._features(obs, act, noise):
+            bias = self.out.bias[rows] * self.out_bias_keep[rows]
+            qs.append(torch.baddbmm(bias, f, self.out.weight[rows]).squeeze(-1))
+        return qs[0] if len(qs) == 1 else torch.cat(qs)
+
+    def features(self, obs: torch.Tensor, act: torch.Tensor,
+                 noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
+        """The last feature [M, B, H] each member's output layer reads (feature hooks applied)."""
+        parts = [f for _, f in self._features(obs, act, noise)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    def _features(self, obs: torch.Tensor, act: torch.Tensor,
+                  noise: Sequence[Sequence[torch.Tensor | None]] | None) -> list[tuple[slice, torch.Tensor]]:
+        x = torch.cat([obs, act], dim=-1)
+        out = []
+        for r, run in enumerate(self.runs):
+            rows = slice(run.start, run.stop)
+            part = x if len(self.runs) == 1 else x[rows]
+            out.append((rows, _apply(run.regs, "features", self.body(part, _CriticHooks(self, r, noise)))))
+        return out
+
+    def draw_noise(self, batch: int, generators: Sequence[torch.Generator], device: torch.device,
+                   ) -> list[list[torch.Tensor | None]]:
+        """Random bits for `forward`'s dropout: per site, per run, each agent's rows from its own
+        generator (so a fused group draws exactly what its agents would draw alone).
+
+        Each unit gets 16 random bits (four per 64-bit draw: a quarter of the generator's work for
+        float uniforms, which cost more than the update's dropout arithmetic); `forward` turns
+        them into uniforms on [0, 1) in steps of 2⁻¹⁶, which is what the hooks see.
+        """
         out: list[list[torch.Tensor | None]] = []
-        for weight in self._hidden_weights:
-            width = weight.shape[-1]
+        for site in self.body.sites:
             row: list[torch.Tensor | None] = []
-            for run in self.plan.runs:
-                if not run.dropout:
+            for run in self.runs:
+                if run.dropout <= 0:
                     row.append(None)
                     continue
-                masks = torch.empty(run.stop - run.start, batch, width, dtype=weight.dtype, device=weight.device)
-                for first in range(run.start, run.stop, per):
-                    rate, generator = self.specs[first].dropout, generators[first // per]
-                    into = masks[first - run.start : first - run.start + per]
-                    n = per * batch * width
-                    if rate <= SPARSE_RATE and masks.device.type == "cpu":
-                        fill_sparse_mask(into, rate, generator)  # A contiguous slice: the members' units in order.
-                        continue
-                    kept = round((1.0 - rate) * 65536)
-                    if not 0 < kept < 65536:  # The spec grammar keeps rates within the resolution.
-                        raise ValueError(f"dropout {rate} is below the masks' resolution")
-                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=weight.device)
-                    words.random_(-(2**63), None, generator=generator)  # All 64 bits.
-                    bits = words.view(torch.int16)[:n].view(per, batch, width)  # Uniform on [−2¹⁵, 2¹⁵).
-                    keep_mask(bits, kept, out=into)
-                row.append(masks)
+                n = self.per * batch * site.width
+                draws = []
+                for a in range(run.start // self.per, run.stop // self.per):
+                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
+                    words.random_(-(2**63), None, generator=generators[a])  # All 64 bits.
+                    draws.append(words.view(torch.int16)[:n].view(self.per, batch, site.width))
+                row.append(draws[0] if len(draws) == 1 else torch.cat(draws))
             out.append(row)
         return out
 
-    def _weights(self) -> tuple[list[torch.Tensor], torch.Tensor | None]:
-        """The hidden weight matrices as used (the SN layer's divided by σ for SN members), and σ."""
-        weights = list(self._hidden_weights)
-        if self.sn_layer is None or self.sn_mode == "none":
-            return weights, None
-        sigma = self.sigma()
-        if self.sn_mode == "some":
-            sigma = torch.where(self.sn_mask, sigma, torch.ones_like(sigma))
-        weights[self.sn_layer] = weights[self.sn_layer] / sigma.view(-1, 1, 1)
-        return weights, sigma
 
-    def _stacked(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        return stack_params(weights, self.hidden, [*self.ln_scale, *self.ln_bias], self.out)
+def _apply(regs: Sequence[Regularizer], hook: str, x: torch.Tensor) -> torch.Tensor:
+    for r in regs:
+        x = getattr(r, hook)(x)
+    return x
 
-    def _params(self, weights: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        """MLPStack's parameters: `_stacked` with the output bias as it enters Q."""
-        params = list(self._stack_fixed)
-        params[0 : 2 * len(weights) : 2] = weights
-        params[-1] = self._out_bias()
-        return params
 
-    def _out_bias(self) -> torch.Tensor:
-        """The last layer's bias as it enters Q: zero for FN members."""
-        bias = self._stack_fixed[-1]
-        return bias if self.fn_mode == "none" else bias * self.out_bias_keep
+class _CriticHooks:
+    """The regularizers' hooks of one run of members, as one critic forward pass calls them."""
 
-    def features(self, obs: torch.Tensor, act: torch.Tensor,
-                 dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
-        """The post-activation feature before the last layer, [M, B, hidden[-1]], FN applied.
+    def __init__(self, critic: EnsembleCritic, r: int, noise: Sequence[Sequence[torch.Tensor | None]] | None) -> None:
+        self.critic, self.r, self.noise = critic, r, noise
+        self.run = critic.runs[r]
+        self.rows = slice(self.run.start, self.run.stop)
 
-        Written layer by layer for autograd: the reference that `MLPStack` is held to.
-        """
-        x = torch.cat([obs, act], dim=-1)
-        masks = self.draw_masks(x.shape[1], dropout)
-        runs = self.plan.runs
-        sizes = [r.stop - r.start for r in runs]
-        for i, (layer, weight) in enumerate(zip(self.hidden, self._weights()[0])):
-            h = layer(x, weight)
-            # split (not slicing) so that autograd joins the runs' gradients with one cat.
-            hs = h.split(sizes) if len(runs) > 1 else (h,)
-            if self.ln_mode != "none":
-                scales = self.ln_scale[i].split(sizes) if len(runs) > 1 else (self.ln_scale[i],)
-                biases = self.ln_bias[i].split(sizes) if len(runs) > 1 else (self.ln_bias[i],)
-            parts = []
-            for r, run in enumerate(runs):
-                part = hs[r]
-                if masks[i][r] is not None:
-                    part = part * masks[i][r]
-                if run.layer_norm:
-                    part = torch.addcmul(biases[r], F.layer_norm(part, part.shape[-1:], eps=LN_EPS), scales[r])
-                parts.append(F.relu(part))
-            x = parts[0] if len(parts) == 1 else torch.cat(parts)
-        if self.fn_mode != "none":
-            # Q = wᵀ f / ‖f‖₂ (paper, Appendix "Feature Normalization"); eps guards a dead feature.
-            def fn(f: torch.Tensor) -> torch.Tensor:
-                return f / f.norm(dim=-1, keepdim=True).clamp_min(FN_EPS)
+    def weight(self, j: int, w: torch.Tensor) -> torch.Tensor:
+        c, ws = self.critic, self.critic.body.weight_sites[j]
+        regs = c._weight_regs(self.run, ws)
+        if regs:
+            bufs = c._hook_buffers(j, self.rows)
+            for reg in regs:
+                w = reg.weight(w, ws, bufs)
+        return w
 
-            if self.fn_mode == "all":
-                x = fn(x)
-            else:
-                x = torch.cat([fn(part) if run.feature_norm else part for run, part in zip(runs, x.split(sizes))])
-        return x
-
-    def reference_forward(self, obs: torch.Tensor, act: torch.Tensor,
-                          dropout: Sequence[torch.Generator] | None = None) -> torch.Tensor:
-        """`forward` computed layer by layer under autograd (for tests and as documentation)."""
-        return torch.baddbmm(self._out_bias(), self.features(obs, act, dropout), self.out.weight).squeeze(-1)
-
-    def forward(self, obs: torch.Tensor, act: torch.Tensor,
-                dropout: Sequence[torch.Generator] | None = None, weight_grads: bool = True) -> torch.Tensor:
-        """obs [M, B, d] and act [M, B, a] → Q [M, B].
-
-        Args:
-            dropout: one generator per agent to draw dropout masks with; None turns dropout off.
-            weight_grads: False detaches the critic's parameters, so a backward pass computes the
-                gradient with respect to the inputs only (the actor step's d Q / d a).
-        """
-        if not torch.is_grad_enabled():
-            return self.run(obs, act, dropout)[0]
-        x = torch.cat([obs, act], dim=-1)
-        masks = self.draw_masks(x.shape[1], dropout)
-        params = self._params(self._weights()[0])
-        if not weight_grads:
-            params = [p.detach() for p in params]
-        return MLPStack.apply(self.plan, masks, x, *params).squeeze(-1)
-
-    @no_grad
-    def run(self, obs: torch.Tensor, act: torch.Tensor, dropout: Sequence[torch.Generator] | None = None,
-            ) -> tuple[torch.Tensor, CriticTape]:
-        """`forward` without autograd, and the tape that `grads` and `action_grad` differentiate it with."""
-        x = torch.cat([obs, act], dim=-1)
-        masks = self.draw_masks(x.shape[1], dropout)
-        weights, sigma = self._weights()
-        q, tape = self.kernel_forward(self.plan, masks, x, self._params(weights))
-        return q.squeeze(-1), CriticTape(tape, sigma, obs.shape[-1])
-
-    @no_grad
-    def grads(self, tape: CriticTape, grad_q: torch.Tensor, out: Sequence[torch.Tensor] | None = None,
-              ) -> list[torch.Tensor]:
-        """d/d(parameters), in `parameters()` order, from dL/dQ [M, B] of a `run`.
-
-        out: tensors shaped as the parameters (their order) to write the gradients into; else new ones.
-        """
-        kernel_out = None if out is None else [out[k] for k in self._stack_order]
-        _, grads = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), out=kernel_out)
-        assert grads is not None
-        if self.fn_mode != "none":
-            grads[-1].mul_(self.out_bias_keep)  # d/d(out.bias) through its keep mask.
-        if tape.sigma is not None:
-            # W' = W/σ with σ = uᵀWv: dW = dW'/σ − ⟨dW', W⟩/σ² · u vᵀ (σ is 1, a constant, without SN).
-            i = 2 * self.sn_layer  # type: ignore[operator]
-            w = self._hidden_weights[self.sn_layer]  # type: ignore[index]
-            u, v, mask = self.sn_u, self.sn_v, self.sn_mask
-            d_sigma = (grads[i] * w).sum((1, 2)).div_(tape.sigma.square()).neg_()
-            if self.sn_mode == "some":
-                d_sigma.mul_(mask)
-            outer = d_sigma.view(-1, 1, 1) * u.unsqueeze(-1) * v.unsqueeze(1)
-            grads[i].div_(tape.sigma.view(-1, 1, 1)).add_(outer)
-        return [grads[i] for i in self._order]
-
-    @no_grad
-    def action_grad(self, tape: CriticTape, grad_q: torch.Tensor) -> torch.Tensor:
-        """dL/d(action) [M, B, act_dim] from dL/dQ [M, B] of a `run` (no weight gradients)."""
-        grad, _ = mlp_kernel.backward(tape.kernel, grad_q.unsqueeze(-1), params=False,
-                                      x_cols=slice(tape.obs_dim, None))
-        return grad  # type: ignore[return-value]
-
-    def decay_mask(self) -> dict[str, torch.Tensor]:
-        """Per-member weight-decay coefficients for each decayed parameter ([M, 1, 1]).
-
-        Only the hidden weight matrices decay: not biases, LayerNorm scale/bias, or the last layer
-        (paper, Appendix "Weight decay").
-        """
-        wd = torch.tensor([s.weight_decay for s in self.specs], dtype=torch.float32).view(-1, 1, 1)
-        if not wd.any():
-            return {}
-        return {f"hidden.{i}.weight": wd for i in range(len(self.hidden))}
+    def activate(self, i: int, h: torch.Tensor) -> torch.Tensor:
+        c = self.critic
+        site = c.body.sites[i]
+        params = {n: typing.cast(torch.Tensor, c.site_params[f"s{i}_{n}"])[self.rows] for n in c._site_inits[i]}
+        bits = None if self.noise is None else self.noise[i][self.r]
+        # Uniforms on [0, 1) in steps of 2⁻¹⁶ from the 16-bit draws.
+        noise = None if bits is None else (bits.to(h.dtype) + 32768.0) * (1.0 / 65536.0)
+        for reg in self.run.regs:
+            h = reg.pre_activation(h, site, params, noise)
+        return F.relu(h)

@@ -18,8 +18,6 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from avtd_dist.nograd import no_grad
-
 # torch's fused Adam kernel (CPU since torch 2.4, CUDA before); the explicit formula otherwise.
 FUSED = hasattr(torch, "_fused_adam_")
 
@@ -77,8 +75,7 @@ class EnsembleAdam:
         self._last = self.flat[self.flat.numel() - self.params[-1].numel():]  # Where the last parameter lives.
         self.exp_avg = views(self._exp_avg, self.params)
         self.exp_avg_sq = views(self._exp_avg_sq, self.params)
-        # Where `step` reads the gradients from: a backward pass that writes into these views
-        # (mlp_kernel.backward's `out`) spares the step its copy into the flat buffer.
+        # Gradients handed to `step` as these views (written in place) spare the step its copy.
         self.grads = views(self._grad, self.params)
         # Each member's step count: while they are equal, `_common` alone (a tensor op a step costs
         # more than the fused step itself at SAC's sizes); `_steps` holds them once they differ.
@@ -88,7 +85,7 @@ class EnsembleAdam:
         # Decay multipliers 1 − lr·λ, kept per decayed parameter (AdamW, Loshchilov & Hutter).
         self.decay = {i: (1.0 - lr * wd).to(self.params[i].device) for i, wd in (weight_decay or {}).items()}
 
-    @no_grad
+    @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor] | None = None) -> None:
         """One step with `grads` (one per parameter, in order), or with the parameters' `.grad`.
 

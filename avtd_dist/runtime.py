@@ -11,22 +11,6 @@ import typing
 
 MatmulPrecision = typing.Literal["highest", "high", "medium"]
 MATMUL_PRECISIONS: tuple[MatmulPrecision, ...] = typing.get_args(MatmulPrecision)
-GEMM_MODES = ("auto", "native", "torch")  # AVTD_GEMM: which implementation runs the wide CPU products.
-
-
-def gemm_mode() -> str:
-    """AVTD_GEMM's value (auto when unset); ValueError naming it for anything but auto, native, torch.
-
-    native.gemm_choice acts on it; the CLI checks it before anything starts.
-    """
-    import os
-
-    mode = os.environ.get("AVTD_GEMM", "auto")
-    if mode not in GEMM_MODES:
-        raise ValueError(f"AVTD_GEMM must be one of {', '.join(GEMM_MODES)}; got {mode!r}")
-    return mode
-
-
 def configure_torch(threads: int, matmul_precision: str = "highest") -> None:
     """Sets torch's intra-op threads and `torch.set_float32_matmul_precision`.
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# On a CUDA machine: the CUDA runs of the equivalence tests (tests/test_agent.py: the hand-written
-# update against autograd, the fused group against separate agents, compiled against eager;
-# tests/test_mlp_kernel.py: the network node's CUDA path against autograd), then `avtd-dist bench gpu`
+# On a CUDA machine: the CUDA runs of the equivalence tests (tests/test_agent.py: the update's
+# gradients against autograd of the losses, compiled against eager; tests/test_fused.py: the fused
+# group against separate agents), then `avtd-dist bench gpu`
 # in float32 with torch.compile and in TF32. Each part's output goes to OUT_DIR (default gpu-check/);
 # the exit status is 0 only if every part passed and no test was skipped, 2 if there is no CUDA device.
 # Needs a python3 with torch (a CUDA build, with its Triton), numpy, tqdm, pytest and pytest-timeout,
@@ -21,7 +21,7 @@ if not torch.cuda.is_available():
 print('gpu-check:', torch.__version__, torch.cuda.get_device_name())" || exit 2
 mkdir -p "$out" || exit 2
 rc=0
-"$py" -m pytest -q -rs -p no:cacheprovider -k cuda tests/test_agent.py tests/test_mlp_kernel.py \
+"$py" -m pytest -q -rs -p no:cacheprovider -k cuda tests/test_agent.py tests/test_fused.py \
     2>&1 | tee "$out/tests.txt" || rc=1
 if grep -q "skipped" "$out/tests.txt"; then echo "gpu-check: a CUDA test was skipped" >&2; rc=1; fi
 "$py" -m avtd_dist.cli bench gpu --compile 2>&1 | tee "$out/bench.txt" || rc=1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import math
 
@@ -47,10 +48,12 @@ def _ln(h: torch.Tensor) -> torch.Tensor:
 def hand_q(critic, c: int, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
     """Critic member c at (obs, act) [B, ·] from its raw parameters (no dropout, LN if its spec has it)."""
     x = torch.cat([obs, act], -1)
-    for i, layer in enumerate(critic.hidden):
+    spec = critic.agents[c // critic.per]
+    layer_norm = any(type(r).__name__ in ("LayerNorm", "DroQ") for r in spec)
+    for i, layer in enumerate(critic.body.layers):
         h = x @ layer.weight[c] + layer.bias[c]
-        if critic.specs[c].layer_norm:
-            h = _ln(h) * critic.ln_scale[i][c] + critic.ln_bias[i][c]
+        if layer_norm:
+            h = _ln(h) * critic.site_params[f"s{i}_ln_scale"][c] + critic.site_params[f"s{i}_ln_bias"][c]
         x = F.relu(h)
     return (x @ critic.out.weight[c] + critic.out.bias[c]).squeeze(-1)
 
@@ -188,17 +191,18 @@ def test_validation_td_of_the_learner_equals_a_direct_computation_on_the_heldout
 def _record_dropout(critic: EnsembleCritic, log: list[bool]) -> None:
     """Logs, for every pass of the critic, whether its output differs from the same pass with dropout off.
 
-    Every pass goes through `run` (the update calls it directly, `forward` without autograd too).
+    Every pass goes through `forward` (the group runs eagerly here).
     """
-    run = critic.run
+    forward = critic.forward
 
-    def logged(obs, act, dropout=None):  # noqa: ANN001, ANN202
-        q, tape = run(obs, act, dropout)
-        plain, _ = run(obs, act, None)
+    def logged(obs, act, noise=None):  # noqa: ANN001, ANN202
+        q = forward(obs, act, noise)
+        with torch.no_grad():
+            plain = forward(obs, act, None)
         log.append(not torch.allclose(q, plain))
-        return q, tape
+        return q
 
-    critic.run = logged  # type: ignore[method-assign]
+    critic.forward = logged  # type: ignore[method-assign]
 
 
 @pytest.mark.parametrize(("spec", "active"), [("droq0.2", True), ("do0.2", True), ("ln", False)])
@@ -311,11 +315,12 @@ def test_reset_reinitializes_the_whole_agent_but_not_the_buffer_nor_the_other_ag
         if key.startswith(("copt.", "aopt.", "alopt.")):
             assert torch.count_nonzero(new[mine]) == 0, f"{key}: optimizer state not reset"
     # Fresh networks: orthogonal weights (gain √2; the policy head gain 1), zero biases, LN (1, 0).
-    for layer in group.critic.hidden:
+    for layer in group.critic.body.layers:
         assert all(_orthogonal(layer.weight[c].detach(), math.sqrt(2)) for c in (0, 1))
         assert torch.count_nonzero(layer.bias[:2]) == 0
     assert all(_orthogonal(group.critic.out.weight[c].detach(), math.sqrt(2)) for c in (0, 1))
-    for scale, bias in zip(group.critic.ln_scale, group.critic.ln_bias, strict=True):
+    for i in range(2):
+        scale, bias = group.critic.site_params[f"s{i}_ln_scale"], group.critic.site_params[f"s{i}_ln_bias"]
         assert torch.all(scale[:2] == 1) and torch.count_nonzero(bias[:2]) == 0
     assert all(_orthogonal(layer.weight[0].detach(), math.sqrt(2)) for layer in group.actor.hidden)
     assert _orthogonal(group.actor.head.weight[0].detach(), 1.0)
@@ -366,7 +371,7 @@ def test_group_needs_one_seed_per_agent() -> None:
         SACGroup([parse_agent_spec("ln")], OBS_DIM, ACT_DIM, SACConfig(), [1, 2])
 
 
-# ----------------------------------------------------------------- the hand-chained gradients = autograd
+# ----------------------------------------------------------------- the update differentiates losses.py
 MIXED = ["ln+wd0.01", "droq0.2", "sn", "fn+ln", "do0.1", "none"]
 
 
@@ -376,74 +381,81 @@ def _trained_mixed(make_batch, specs: list[str], device: str = "cpu") -> SACGrou
     return group
 
 
-def _stale(views: list[torch.Tensor]) -> list[torch.Tensor]:
-    """An optimizer's gradient views, filled with NaN: what a backward pass writing into them leaves alone shows."""
-    for v in views:
-        v.fill_(float("nan"))
-    return views
-
-
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
-@pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_critic_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool, device: str,
-                                                                  make_batch) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("specs", [["none"], ["ln"], MIXED])
+def test_the_critic_step_is_adam_on_the_gradient_of_a_hand_written_critic_loss(specs: list[str], device: str,
+                                                                               make_batch) -> None:  # noqa: ANN001
+    """J_Q written out from the raw parameters (`hand_q`: LN and none; the SN, FN and dropout agents
+    of MIXED are left out), differentiated by autograd, is the gradient the update steps with: on
+    Adam's first step from a fresh state, Δθ = −lr·sign(g) wherever g is not tiny."""
     group = _trained_mixed(make_batch, specs, device)
     batch = on(Batch.stack([make_batch(8, seed=70 + m) for m in range(group.k)]).grouped(), device)
-    dropout = group.generators if group.dropout_on else None
-    group.critic.power_iteration()
-    target = group._target(batch, dropout, group.generators)
+    parsed = [parse_agent_spec(s) for s in specs]
+    checked = [m for m, p in enumerate(parsed) if not (p.spectral_norm or p.feature_norm or p.dropout)]
+    for c in range(group.critic.members):
+        group.critic_opt.reset_member(c)  # A fresh optimizer state: the first step's direction is sign(g).
+    snap = copy.deepcopy(group.critic)
     states = [g.get_state() for g in group.generators]
-    out = _stale(group.critic_opt.grads) if into_optimizer else None
-    grads, info = group.critic_grads(batch, target, dropout, out=out)
-    if into_optimizer:  # The update's path: every gradient is the optimizer's own view, which its step reads.
-        assert all(g is v for g, v in zip(grads, group.critic_opt.grads, strict=True))
-    for g, s in zip(group.generators, states, strict=True):
-        g.set_state(s)  # The reference draws the same dropout masks.
-    q = group.critic.reference_forward(group._pairs(batch.obs), group._pairs(batch.action), dropout)
-    loss, ref_info = losses.critic_loss(q.view(group.k, 2, -1), target)
-    ref = torch.autograd.grad(loss, group.critic_params)
+    next_noise = group._noise((8, ACT_DIM), group.generators)
+    for g, st in zip(group.generators, states, strict=True):
+        g.set_state(st)
+    before = [p.detach().clone() for p in group.critic_params]
+    with torch.no_grad():
+        targets = {m: _hand_target(group, m, batch, next_noise[m]) for m in checked}
+    group.update(batch, update_actor=False)
     names = [n for n, _ in group.critic.named_parameters()]
-    for name, g, r in zip(names, grads, ref, strict=True):
-        assert g.shape == r.shape, name
-        assert torch.allclose(g, r, atol=1e-6, rtol=1e-4), f"d/d{name} differs by {(g - r).abs().max()}"
-        assert torch.count_nonzero(r) > 0, name  # Not vacuous.
-    for k, v in ref_info.items():
-        assert torch.allclose(info[k], v, atol=1e-6), k
+    lr = group.config.critic_lr
+    for m in checked:
+        loss = sum(((hand_q(snap, 2 * m + j, batch.obs[m], batch.action[m]) - targets[m]) ** 2).mean()
+                   for j in range(2))
+        grads = torch.autograd.grad(loss, list(snap.parameters()), allow_unused=True)
+        rows = slice(2 * m, 2 * m + 2)
+        for i, (name, p, b, g) in enumerate(zip(names, group.critic_params, before, grads, strict=True)):
+            if g is None:
+                assert "site_params" in name and "ln" not in specs[m], name
+                continue
+            step = (p.detach() - b)[rows]
+            decay = group.critic_opt.decay.get(i)
+            if decay is not None:
+                step = step + (1 - decay[rows]) * b[rows]  # AdamW's decay, taken before the Adam step.
+            big = g[rows].abs() > 1e-4
+            assert big.any(), name
+            assert torch.allclose(step[big], -lr * g[rows][big].sign(), rtol=1e-2, atol=1e-7), (specs[m], name)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("into_optimizer", [False, True], ids=["new", "into-optimizer"])
-@pytest.mark.parametrize("specs", [["none"], ["droq0.2"], MIXED])
-def test_actor_grads_equal_autograd_over_the_layer_by_layer_loss(specs: list[str], into_optimizer: bool, device: str,
-                                                                 make_batch) -> None:  # noqa: ANN001
-    group = _trained_mixed(make_batch, specs, device)
-    with torch.no_grad():  # A log σ head that clips some units at both bounds exercises the clip's backward.
-        group.actor.head.bias[:, :, ACT_DIM:] = torch.tensor([3.0, -12.0], device=device)
-        group.actor.head.bias[0, 0, ACT_DIM] = 1.9
-    obs = torch.stack([make_batch(8, seed=90 + m).obs for m in range(group.k)]).to(device)
-    dropout = group.generators if group.dropout_on else None
-    states = [g.get_state() for g in group.generators]
-    out = _stale(group.actor_opt.grads) if into_optimizer else None
-    grads, logp, info = group.actor_grads(obs, dropout, out=out)
-    if into_optimizer:
-        assert all(g is v for g, v in zip(grads, group.actor_opt.grads, strict=True))
-    for g, s in zip(group.generators, states, strict=True):
-        g.set_state(s)  # Same action noise, then the same critic dropout masks.
-    mean, log_std = group.actor.reference_forward(obs)
-    noise = group._noise(tuple(mean.shape[1:]), group.generators)
-    act, ref_logp = losses.tanh_gaussian_sample_reference(mean, log_std, noise)
-    q = group.critic.reference_forward(group._pairs(obs), group._pairs(act), dropout)
-    alpha = group.log_alpha.detach().exp().unsqueeze(-1)
-    loss, ref_info = losses.actor_loss(q.view(group.k, 2, -1), ref_logp, alpha)
-    ref = torch.autograd.grad(loss, group.actor_params)
-    assert torch.allclose(logp, ref_logp.detach(), atol=1e-5)
-    names = [n for n, _ in group.actor.named_parameters()]
-    for name, g, r in zip(names, grads, ref, strict=True):
-        assert torch.allclose(g, r, atol=1e-6, rtol=1e-4), f"d/d{name} differs by {(g - r).abs().max()}"
-        assert torch.count_nonzero(r) > 0, name
-    for k, v in ref_info.items():
-        assert torch.allclose(info[k], v, atol=1e-5), k
+def _hand_target(group: SACGroup, m: int, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
+    mean, log_std = hand_actor(group.actor, m, batch.next_obs[m])
+    a_next, log_prob = losses.tanh_gaussian_sample(mean, log_std, noise)
+    qn = torch.stack([hand_q(group.target_critic, 2 * m + j, batch.next_obs[m], a_next) for j in range(2)])
+    alpha = group.log_alpha[m].exp()
+    return batch.reward[m] + group.config.gamma * (1 - batch.terminated[m]) * (qn.min(0).values - alpha * log_prob)
+
+
+def test_editing_losses_py_changes_what_trains(make_batch, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
+    """The update calls `losses.critic_loss` and `losses.actor_loss` as they are at call time: a term
+    added to either changes the gradients the optimizer steps with."""
+    batch = make_batch(8)
+    base = group_of(["ln"], [4])
+    base.update(batch, update_actor=True)
+
+    def with_l2(loss_fn):  # noqa: ANN001, ANN202
+        def edited(q, *args):  # noqa: ANN001, ANN002, ANN202
+            loss, info = loss_fn(q, *args)
+            return loss + 10.0 * q.pow(2).mean(), info
+        return edited
+
+    for name, nets in (("critic_loss", "critic_params"), ("actor_loss", "actor_params")):
+        edited = group_of(["ln"], [4])
+        monkeypatch.setattr(losses, name, with_l2(getattr(losses, name)))
+        edited.update(batch, update_actor=True)
+        monkeypatch.undo()
+        changed = [not torch.equal(a, b) for a, b in zip(getattr(base, nets), getattr(edited, nets), strict=True)]
+        assert any(changed), name
+        other = "actor_params" if nets == "critic_params" else "critic_params"
+        # Only the edited loss's networks move differently (the actor step comes after the critic step,
+        # so an edited critic loss reaches the actor's update too; an edited actor loss leaves the critic).
+        if name == "actor_loss":
+            assert all(torch.equal(a, b) for a, b in zip(getattr(base, other), getattr(edited, other), strict=True))
 
 
 @pytest.mark.slow
@@ -454,9 +466,6 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(device: str, ma
     cfg = SACConfig(hidden_dims=(16, 16), batch_size=8)
     eager = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, device)
     compiled = SACGroup(specs, OBS_DIM, ACT_DIM, cfg, seeds, device, compile=True)
-    for net in (compiled.critic, compiled.target_critic, compiled.actor):
-        assert "kernel_forward" in vars(net)  # The compiled computation is in place.
-    assert "kernel_forward" not in vars(eager.critic)
     with caplog.at_level("WARNING", logger="avtd_dist.agent"):
         for i in range(3):
             batch = on(Batch.stack([make_batch(8, seed=40 + 2 * i + m) for m in range(2)]), device)
@@ -464,6 +473,8 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(device: str, ma
             compiled.update(batch, update_actor=True)
     assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]  # Compiled, not fallen back.
     assert compiled.runs_compiled() and not eager.runs_compiled()
+    assert all(t is None or t > 0 for t in compiled.compile_seconds().values())
+    assert compiled.compile_seconds()["critic"] is not None
     for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)

@@ -27,46 +27,28 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
 
 
 def test_update_prints_critic_and_full_ratios_vs_sb3(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out = run(capsys, "update", *TINY)
+    code, out = run(capsys, "update", *TINY, "--eager")
     assert code == 0, out
     rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
-    assert len(rows) == 2 and all(RATIO.search(r) for r in rows), out
-    assert _products_line("the full update's wide products", "the update ran torch's bmm").search(out), out
-    assert _stores_line("the full update").search(out) or not _native_products(), out
+    assert len(rows) == 2 and all(len(RATIO.findall(r)) == 2 for r in rows), out
 
 
-def _products_line(what: str, otherwise: str) -> re.Pattern[str]:
-    """The product kernel's ablation line where it is in use, else the line saying why it is not."""
-    from avtd_dist import native
-
-    if native.gemm_on():
-        return re.compile(rf"C product kernel vs torch bmm \({re.escape(what)}\): \d+\.\d+x \(\d+\.\d+ ms")
-    return re.compile(rf"C product kernel not in use \({re.escape(native.gemm_choice()[1])}\): {re.escape(otherwise)}")
-
-
-def _native_products() -> bool:
-    from avtd_dist import native
-
-    return native.gemm_on()
-
-
-def _stores_line(what: str) -> re.Pattern[str]:
-    """The fused stores' ablation line (printed where the C products are in use)."""
-    return re.compile(rf"ReLU layers' row work in the products' stores vs in row passes \({re.escape(what)}\): "
-                      rf"\d+\.\d+x \(\d+\.\d+ ms with row passes\)")
+@pytest.mark.slow
+def test_update_compiles_and_prints_the_compile_time(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out = run(capsys, "update", *TINY)
+    assert code == 0, out
+    m = re.search(r"first-update compile time: critic (\d+\.\d+) s \(total (\d+\.\d+) s\); first update", out)
+    assert m and float(m.group(1)) > 0, out
+    assert "fell back" not in out, out
+    rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
+    assert len(rows) == 2 and all(len(RATIO.findall(r)) == 2 for r in rows), out
 
 
 def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out = run(capsys, "fused", *TINY, "--agents", "ln+wd0.01", "droq0.01", "sn")
+    code, out = run(capsys, "fused", *TINY, "--eager", "--agents", "ln+wd0.01", "droq0.01", "sn")
     assert code == 0, out
     assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
-    narrow = r"narrow products (in the C kernel|transposed) vs plain bmm \(the fused group\): \d+\.\d+x"
-    assert re.search(narrow, out), out
-    assert re.search(r"C row kernel vs torch row operations \(the fused group's hidden layers\): \d+\.\d+x", out), out
-    assert _products_line("the fused group's wide products", "the fused group ran torch's bmm").search(out), out
-    assert _stores_line("the fused group").search(out) or not _native_products(), out
-
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(
         capsys: pytest.CaptureFixture[str], bf16_matmuls: bool) -> None:
@@ -96,16 +78,12 @@ def test_the_matmul_precision_option_reaches_the_run_and_its_header(capsys: pyte
 
 
 def test_flops_reports_a_utilization_and_the_matmul_floor_for_both_updates(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out = run(capsys, "flops", *TINY)
+    code, out = run(capsys, "flops", *TINY, "--eager")
     assert code == 0, out
     rows = [line for line in out.splitlines() if line.startswith(("| critic update", "| full update"))]
-    assert len(rows) == 2 and all(len(re.findall(r"\| (\d+)% ", r)) == 3 for r in rows), out
+    assert len(rows) == 2 and all(len(re.findall(r"\| (\d+)%", r)) == 2 for r in rows), out
     rate = float(re.search(r"matmul rate .*: (\d+\.\d) GFLOP/s", out).group(1))  # type: ignore[union-attr]
-    peak = re.search(r"FMA peak \(12 chains of (\d+)-wide fp32 FMAs per thread, (\d) threads?, .*\): "
-                     r"(\d+\.\d) GFLOP/s; the matmul rate is (\d+)% of it", out)
-    assert peak, out
-    # The FMA loop is the hardware's limit: torch's matmul cannot run much above it (timing noise aside).
-    assert int(peak.group(1)) in (4, 8, 16) and 0 < rate < 1.5 * float(peak.group(3)), out
+    assert rate > 0, out
 
 
 @pytest.mark.parametrize("agents", [["none"], ["ln+wd0.01", "droq0.01", "fn"]])
@@ -117,10 +95,7 @@ def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: l
     work = AVTDWorkload(agents, 5, 2, [16, 12], 8)
     work.step(True)()
     calls = record_matmuls(work.step(actor))
-    # The analytic count has the critic's last-layer input gradient (an outer product with one
-    # output), which the update computes as a broadcast multiply: once per critic backward pass.
-    outer = 2.0 * (2 * len(agents)) * 8 * 12 * (2 if actor else 1)
-    assert calls and matmul_flops(calls) + outer == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents))
+    assert calls and matmul_flops(calls) == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents))
 
 
 def test_analytic_flops_count_every_matmul_of_the_update() -> None:
@@ -184,7 +159,7 @@ esac
         assert done.returncode == expected, done
         calls = log.read_text().splitlines()
         assert len(calls) == 4 and all(c.startswith(f"{repo}|{repo}|") for c in calls), calls
-        assert "-m pytest" in calls[1] and "-k cuda tests/test_agent.py tests/test_mlp_kernel.py" in calls[1]
+        assert "-m pytest" in calls[1] and "-k cuda tests/test_agent.py tests/test_fused.py" in calls[1]
         assert calls[2].endswith("-m avtd_dist.cli bench gpu --compile")
         assert calls[3].endswith("-m avtd_dist.cli bench gpu --matmul-precision high")
         out = tmp_path / "out"  # Relative to the caller's directory, not the checkout's.

@@ -66,15 +66,6 @@ def test_bad_input_exits_2_with_one_line_naming_the_field(args: list[str], field
     assert heavy_imports(*args, cwd=tmp_path) == []
 
 
-def test_a_bad_avtd_gemm_exits_2_before_anything_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("AVTD_GEMM", "fast")
-    rc, out, err, _ = avtd("train", "--steps", "10", cwd=tmp_path)
-    assert rc == 2, (out, err)
-    assert error_lines(err) == ["avtd-dist: error: AVTD_GEMM must be one of auto, native, torch; got 'fast'"]
-    assert not (tmp_path / "runs").exists()
-    assert heavy_imports("train", "--steps", "10", cwd=tmp_path) == []
-
-
 def test_unknown_command_exits_2() -> None:
     rc, _, err, _ = avtd("frobnicate")
     assert rc == 2 and "frobnicate" in err and "train" in err

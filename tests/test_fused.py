@@ -42,7 +42,7 @@ def member_params(g: SACGroup, m: int) -> dict[str, torch.Tensor]:
     for prefix, net, per in (("actor", g.actor, 1), ("critic", g.critic, NUM_CRITICS),
                              ("target", g.target_critic, NUM_CRITICS)):
         for name, t in [*net.named_parameters(), *net.named_buffers()]:
-            if name.startswith(("ln_", "sn_")) and not _uses(g, m, name):
+            if ("ln_" in name or "sn_" in name) and not _uses(g, m, name):
                 continue  # LN/SN state of a member that does not use it is inert.
             if t.is_floating_point() and t.dim() and t.shape[0] == net.members:
                 out[f"{prefix}.{name}"] = t.detach()[m * per : (m + 1) * per]
@@ -52,7 +52,7 @@ def member_params(g: SACGroup, m: int) -> dict[str, torch.Tensor]:
 
 def _uses(g: SACGroup, m: int, name: str) -> bool:
     spec = g.specs[m]
-    return spec.layer_norm if name.startswith("ln_") else spec.spectral_norm
+    return spec.layer_norm if "ln_" in name else spec.spectral_norm
 
 
 def assert_same_agent(fused: SACGroup, m: int, alone: SACGroup) -> None:
@@ -105,12 +105,17 @@ def test_dropout_masks_differ_between_agents_and_updates() -> None:
     critic = group(["do0.5", "do0.5"], [1, 1]).critic  # Same init seed for both agents.
     obs, act = torch.ones(critic.members, 64, OBS), torch.ones(critic.members, 64, ACT)
     gens = [torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)]
-    f1 = critic.features(obs, act, gens)
-    f2 = critic.features(obs, act, gens)
-    assert not torch.equal(f1[0], f1[2])  # Different agents' generators → different masks.
-    assert not torch.equal(f1, f2)  # The streams advance between calls.
-    frac = (f1 == 0).float().mean().item()  # Weight ≥ 0 inputs: dropped units are the zeros.
-    assert 0.3 < frac < 0.8, frac
+    n1 = critic.draw_noise(64, gens, torch.device("cpu"))
+    n2 = critic.draw_noise(64, gens, torch.device("cpu"))
+    q1, q2 = critic(obs, act, n1), critic(obs, act, n2)
+    assert not torch.equal(q1[0], q1[2])  # Different agents' generators → different masks.
+    assert not torch.equal(q1, q2)  # The streams advance between calls.
+    assert torch.equal(critic(obs, act, n1), q1)  # The same noise: the same function.
+    # The hooks see uniforms on [0, 1) in steps of 2⁻¹⁶: at rate 0.5 about half the units drop.
+    uniforms = (n1[0][0].float() + 32768) / 65536
+    assert uniforms.min() >= 0 and uniforms.max() < 1
+    frac = (uniforms < 0.5).float().mean().item()
+    assert 0.45 < frac < 0.55, frac
 
 
 @pytest.mark.parametrize("per_learner", [1, 2, 5])

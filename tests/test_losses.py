@@ -80,9 +80,9 @@ def test_temperature_loss_and_gradient_by_hand() -> None:
 
 
 def test_polyak_update_by_hand() -> None:
-    target, online = [torch.zeros(3)], [torch.tensor([1.0, 2.0, -4.0])]
+    target, online = torch.zeros(3), torch.tensor([1.0, 2.0, -4.0])
     losses.polyak_update(target, online, tau=0.25)
-    assert torch.allclose(target[0], torch.tensor([0.25, 0.5, -1.0]))
+    assert torch.allclose(target, torch.tensor([0.25, 0.5, -1.0]))
 
 
 def test_tanh_gaussian_log_prob_matches_torch_distributions() -> None:
@@ -122,26 +122,6 @@ def test_reparameterized_gradient_flows_to_mean_and_log_std() -> None:
     assert log_std.grad is not None and torch.all(log_std.grad != 0)
 
 
-@pytest.mark.parametrize("which", ["both", "logp", "action"])
-def test_tanh_gaussian_node_matches_the_formula_under_autograd(which: str) -> None:
-    g = torch.Generator().manual_seed(0)
-    mean = torch.randn(3, 7, 4, generator=g, requires_grad=True)
-    log_std = (0.5 * torch.randn(3, 7, 4, generator=g)).requires_grad_(True)
-    noise = torch.randn(3, 7, 4, generator=g)
-    wa, wl = torch.randn(3, 7, 4, generator=g), torch.randn(3, 7, generator=g)
-
-    def loss(a: torch.Tensor, lp: torch.Tensor) -> torch.Tensor:
-        return (0 if which == "logp" else (a * wa).sum()) + (0 if which == "action" else (lp * wl).sum())
-
-    a, lp = losses.tanh_gaussian_sample(mean, log_std, noise)
-    a_ref, lp_ref = losses.tanh_gaussian_sample_reference(mean, log_std, noise)
-    assert torch.allclose(a, a_ref, atol=1e-7) and torch.allclose(lp, lp_ref, atol=1e-5)
-    grads = torch.autograd.grad(loss(a, lp), [mean, log_std])
-    grads_ref = torch.autograd.grad(loss(a_ref, lp_ref), [mean, log_std])
-    for x, y in zip(grads, grads_ref, strict=True):
-        assert torch.allclose(x, y, atol=1e-5, rtol=1e-5), (x - y).abs().max()
-
-
 def test_tanh_gaussian_node_gradcheck() -> None:
     g = torch.Generator().manual_seed(1)
     args = (torch.randn(2, 5, 3, generator=g, dtype=torch.float64, requires_grad=True),
@@ -159,32 +139,3 @@ def test_temperature_gradient_is_the_temperature_loss_itself() -> None:
     assert torch.allclose(grad, info["alpha/loss"], atol=1e-7)
 
 
-def test_closed_form_critic_loss_gradient_is_autograds() -> None:
-    g = torch.Generator().manual_seed(3)
-    q = torch.randn(3, 2, 16, generator=g, requires_grad=True)
-    target = torch.randn(3, 16, generator=g)
-    loss, info = losses.critic_loss(q, target)
-    (expected,) = torch.autograd.grad(loss, q)
-    grad, info2 = losses.critic_loss_grad(q, target)
-    assert torch.allclose(grad, expected, atol=1e-7)
-    for key, value in info.items():
-        assert torch.allclose(info2[key], value), key
-
-
-def test_closed_form_actor_loss_gradients_are_autograds() -> None:
-    g = torch.Generator().manual_seed(4)
-    q = torch.randn(3, 2, 16, generator=g, requires_grad=True)
-    log_prob = torch.randn(3, 16, generator=g, requires_grad=True)
-    alpha = torch.rand(3, 1, generator=g)
-    loss, info = losses.actor_loss(q, log_prob, alpha)
-    expected = torch.autograd.grad(loss, [q, log_prob])
-    grad_q, grad_logp, info2 = losses.actor_loss_grads(q, log_prob, alpha)
-    assert torch.allclose(grad_q, expected[0], atol=1e-7) and torch.allclose(grad_logp, expected[1], atol=1e-7)
-    assert torch.count_nonzero(grad_q) == 3 * 16  # Only the smaller critic of each pair gets a gradient.
-    # A tie goes to the critic autograd's min picks.
-    tied = torch.zeros(1, 2, 4, requires_grad=True)
-    loss, _ = losses.actor_loss(tied, torch.zeros(1, 4), torch.ones(1, 1))
-    (expected,) = torch.autograd.grad(loss, tied)
-    assert torch.equal(losses.actor_loss_grads(tied, torch.zeros(1, 4), torch.ones(1, 1))[0], expected)
-    for key, value in info.items():
-        assert torch.allclose(info2[key], value), key

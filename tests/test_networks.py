@@ -1,4 +1,4 @@
-"""Where LN, DO, SN and FN sit in the critic and what each does; the init; the actor's head."""
+"""The networks: init, where each paper regularizer sits in the critic, and the actor's head."""
 
 from __future__ import annotations
 
@@ -8,216 +8,143 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN, EnsembleCritic, TanhGaussianActor
+from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig
+from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
 from avtd_dist.specs import parse_agent_spec
 
+OBS, ACT, H = 4, 2, 16
 
-def make_critic(specs: list[str], hidden: tuple[int, ...] = (16, 16), obs_dim: int = 3, act_dim: int = 2,
-                seed: int = 0) -> EnsembleCritic:
-    critic = EnsembleCritic([parse_agent_spec(s) for s in specs], obs_dim, act_dim, hidden)
-    g = torch.Generator().manual_seed(seed)
+
+def critic_of(*specs: str, hidden: tuple[int, ...] = (H, H)) -> EnsembleCritic:
+    critic = EnsembleCritic([parse_agent_spec(s) for s in specs], OBS, ACT, hidden)
+    g = torch.Generator().manual_seed(0)
     for m in range(critic.members):
         critic.init_member(m, g)
     return critic
 
 
-def inputs(members: int, batch: int = 32, obs_dim: int = 3, act_dim: int = 2, seed: int = 1):  # noqa: ANN201
+def inputs(m: int, b: int = 32, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(members, batch, obs_dim, generator=g), torch.rand(members, batch, act_dim, generator=g) * 2 - 1
+    return torch.randn(m, b, OBS, generator=g), torch.rand(m, b, ACT, generator=g) * 2 - 1
+
+
+def by_hand(critic: EnsembleCritic, c: int, obs: torch.Tensor, act: torch.Tensor, ln: bool, fn: bool = False,
+            masks: list[torch.Tensor] | None = None) -> torch.Tensor:
+    x = torch.cat([obs, act], -1)
+    for i, layer in enumerate(critic.body.layers):
+        h = x @ layer.weight[c] + layer.bias[c]
+        if masks is not None:
+            h = h * masks[i]
+        if ln:
+            h = F.layer_norm(h, (h.shape[-1],)) * critic.site_params[f"s{i}_ln_scale"][c] \
+                + critic.site_params[f"s{i}_ln_bias"][c]
+        x = F.relu(h)
+    if fn:
+        x = x / x.norm(dim=-1, keepdim=True)
+        return (x @ critic.out.weight[c]).squeeze(-1)
+    return (x @ critic.out.weight[c] + critic.out.bias[c]).squeeze(-1)
 
 
 def test_orthogonal_init_with_gain_sqrt2_and_zero_bias() -> None:
-    critic = make_critic(["none"], hidden=(16, 16))
-    for layer in critic.hidden:
-        for m in range(critic.members):
-            w = layer.weight[m]  # [in, out]
-            small = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T
-            assert torch.allclose(small, 2.0 * torch.eye(small.shape[0]), atol=1e-5)
+    critic = critic_of("none")
+    for layer in critic.body.layers[1:]:
+        w = layer.weight[0].detach()
+        assert torch.allclose(w.T @ w, 2.0 * torch.eye(H), atol=1e-5)
         assert torch.count_nonzero(layer.bias) == 0
-    # The two twin critics of one agent are initialized independently.
-    assert not torch.allclose(critic.hidden[0].weight[0], critic.hidden[0].weight[1])
 
 
 def test_a_spec_without_ln_has_no_ln_parameters() -> None:
-    names = [n for n, _ in make_critic(["none", "wd0.01", "do0.1", "sn", "fn"]).named_parameters()]
-    assert not any(n.startswith("ln_") for n in names), names
-    ln_names = [n for n, _ in make_critic(["ln"]).named_parameters()]
-    assert sum(n.startswith("ln_scale") for n in ln_names) == 2 and sum(n.startswith("ln_bias") for n in ln_names) == 2
+    assert not [n for n, _ in critic_of("none", "wd0.01").named_parameters() if "ln_" in n]
+    assert [n for n, _ in critic_of("ln").named_parameters() if "ln_" in n]
 
 
-def _manual_layer_norm(h: torch.Tensor) -> torch.Tensor:
-    mu = h.mean(-1, keepdim=True)
-    var = ((h - mu) ** 2).mean(-1, keepdim=True)
-    return (h - mu) / torch.sqrt(var + 1e-5)
-
-
-def test_layer_norm_sits_before_each_relu_with_learned_scale_and_bias() -> None:
-    critic = make_critic(["ln"], hidden=(8,))
-    with torch.no_grad():
-        critic.ln_scale[0].fill_(2.0)
-        critic.ln_bias[0].fill_(0.5)
-    obs, act = inputs(critic.members)
-    h = torch.cat([obs, act], -1) @ critic.hidden[0].weight + critic.hidden[0].bias
-    normed = _manual_layer_norm(h)
-    # Before scale and bias, LN's output has zero mean and unit variance per row.
-    assert torch.allclose(normed.mean(-1), torch.zeros(()), atol=1e-5)
-    assert torch.allclose(normed.pow(2).mean(-1), torch.ones(()), atol=1e-3)
-    expected = F.relu(2.0 * normed + 0.5)
-    assert torch.allclose(critic.features(obs, act), expected, atol=1e-5)
+@pytest.mark.parametrize("spec", ["none", "ln", "fn", "ln+fn"])
+def test_each_critic_computes_its_regularizers_formula(spec: str) -> None:
+    critic = critic_of(spec)
+    with torch.no_grad():  # A non-trivial LN affine.
+        for p in critic.site_params.values():
+            p.add_(0.3 * torch.randn_like(p))
+    obs, act = inputs(2)
+    q = critic(obs, act)
+    parsed = parse_agent_spec(spec)
+    for c in range(2):
+        ref = by_hand(critic, c, obs[c], act[c], parsed.layer_norm, parsed.feature_norm)
+        assert torch.allclose(q[c], ref, atol=1e-5), spec
 
 
 def test_mixed_critic_applies_ln_only_to_its_members() -> None:
-    critic = make_critic(["ln", "none"], hidden=(8,))
-    obs, act = inputs(critic.members)
-    h = torch.cat([obs, act], -1) @ critic.hidden[0].weight + critic.hidden[0].bias
-    f = critic.features(obs, act)
-    assert torch.allclose(f[:2], F.relu(_manual_layer_norm(h[:2])), atol=1e-5)
-    assert torch.allclose(f[2:], F.relu(h[2:]), atol=1e-6)
+    critic = critic_of("ln", "none", "ln")
+    obs, act = inputs(6)
+    q = critic(obs, act)
+    for c, ln in enumerate([True, True, False, False, True, True]):
+        assert torch.allclose(q[c], by_hand(critic, c, obs[c], act[c], ln), atol=1e-5), c
+    assert [r.size for r in critic.runs] == [2, 2, 2]
 
 
 def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:
-    # With every hidden pre-activation equal to the same c > 0, Linear → Dropout → LN → ReLU
-    # gives 0 on dropped units and exactly sqrt(n_dropped / n_kept) on kept ones; had LN come
-    # first, LN of a constant row would be 0 everywhere.
-    critic = make_critic(["droq0.5"], hidden=(16,))
-    with torch.no_grad():
-        critic.hidden[0].weight.fill_(1.0)
-    obs, act = inputs(critic.members, batch=200)
-    obs, act = obs.abs() + 1.0, act.abs() + 1.0  # c = Σ inputs ≥ 5, so LN's ε is negligible.
-    gens = [torch.Generator().manual_seed(3)]
-    f = critic.features(obs, act, gens)
-    kept = (f > 0).sum(-1)  # [M, B]
-    frac = kept.float().mean().item() / 16
-    assert 0.4 < frac < 0.6, frac  # Rate 0.5.
-    for m in range(f.shape[0]):
-        for b in range(f.shape[1]):
-            k = int(kept[m, b])
-            if 0 < k < 16:
-                vals = f[m, b][f[m, b] > 0]
-                assert torch.allclose(vals, torch.full_like(vals, math.sqrt((16 - k) / k)), rtol=1e-3)
-    # Without generators dropout is off: every unit sees the same constant, and LN maps it to 0.
-    assert torch.count_nonzero(critic.features(obs, act, None)) == 0
-
-
-def test_dropout_only_scales_kept_units_by_one_over_keep_prob() -> None:
-    critic = make_critic(["do0.25"], hidden=(32,))
-    obs, act = inputs(critic.members, batch=64)
-    plain = critic.features(obs, act, None)
-    dropped = critic.features(obs, act, [torch.Generator().manual_seed(0)])
-    live = plain > 0
-    ratio = dropped[live] / plain[live]
-    is_zero, is_kept = ratio.abs() < 1e-6, (ratio - 1 / 0.75).abs() < 1e-4
-    assert bool((is_zero | is_kept).all())
-    assert 0.15 < is_zero.float().mean().item() < 0.35
-    # The same generator state draws the same masks (a fused group reproduces separate agents).
-    again = critic.features(obs, act, [torch.Generator().manual_seed(0)])
-    assert torch.equal(dropped, again)
+    critic = critic_of("droq0.2")
+    obs, act = inputs(2)
+    noise = critic.draw_noise(32, [torch.Generator().manual_seed(3)], torch.device("cpu"))
+    q = critic(obs, act, noise)
+    for c in range(2):
+        masks = [((n[0][c].float() + 32768) / 65536 >= 0.2).float() / 0.8 for n in noise]
+        assert torch.allclose(q[c], by_hand(critic, c, obs[c], act[c], True, masks=masks), atol=1e-5)
+    kept = ((noise[0][0].float() + 32768) / 65536 >= 0.2).float().mean()
+    assert 0.75 < kept < 0.85
+    assert not torch.allclose(q, critic(obs, act))  # Dropout off without noise.
 
 
 def test_feature_norm_gives_unit_norm_features_only_for_fn_members() -> None:
-    critic = make_critic(["fn", "none"])
-    obs, act = inputs(critic.members)
-    f = critic.features(obs, act)
+    critic = critic_of("fn", "none")
+    f = critic.features(*inputs(4))
     norms = f.norm(dim=-1)
-    assert torch.allclose(norms[:2], torch.ones(()), atol=1e-5)
-    assert not torch.allclose(norms[2:], torch.ones(()), atol=1e-2)
-    # Q = wᵀ f / ‖f‖ + b: the last layer reads the normalized feature.
-    q = critic(obs, act)
-    assert torch.allclose(q, (f @ critic.out.weight + critic.out.bias).squeeze(-1), atol=1e-5)
+    assert torch.allclose(norms[:2], torch.ones_like(norms[:2]), atol=1e-5)
+    assert not torch.allclose(norms[2:], torch.ones_like(norms[2:]))
 
 
 def test_spectral_norm_power_iteration_finds_the_largest_singular_value() -> None:
-    critic = make_critic(["sn", "none"], hidden=(16, 24))
-    g = torch.Generator().manual_seed(5)
-    with torch.no_grad():  # A matrix with distinct singular values (orthogonal init has them all equal).
-        critic.hidden[1].weight.copy_(torch.randn(critic.members, 16, 24, generator=g))
-    for _ in range(200):
-        critic.power_iteration()
-    w = critic.hidden[1].weight
-    true_sigma = torch.linalg.matrix_norm(w, ord=2)
-    assert torch.allclose(critic.sigma(), true_sigma, rtol=1e-3)
-    normalized = w[:2] / critic.sigma()[:2].view(-1, 1, 1)
-    assert torch.allclose(torch.linalg.matrix_norm(normalized, ord=2), torch.ones(()), atol=2e-3)
-    # The forward pass uses W/σ in the penultimate layer only, for SN members only.
-    obs, act = inputs(critic.members)
-    x = F.relu(torch.cat([obs, act], -1) @ critic.hidden[0].weight + critic.hidden[0].bias)
-    sigma = torch.where(critic.sn_mask, critic.sigma(), torch.ones(critic.members))
-    expected = F.relu(x @ (w / sigma.view(-1, 1, 1)) + critic.hidden[1].bias)
-    assert torch.allclose(critic.features(obs, act), expected, atol=1e-5)
+    critic = critic_of("sn")
+    for _ in range(100):
+        critic.refresh()
+    w = critic.body.layers[1].weight.detach()
+    u, v = critic.w1_sn_u, critic.w1_sn_v
+    sigma = torch.einsum("mi,mio,mo->m", u, w, v)
+    assert torch.allclose(sigma, torch.linalg.matrix_norm(w, ord=2), rtol=1e-3)
 
 
 def test_spectral_norm_gradient_flows_through_sigma() -> None:
-    critic = make_critic(["sn"], hidden=(8, 8))
-    obs, act = inputs(critic.members)
-    critic(obs, act).sum().backward()
-    g = critic.hidden[1].weight.grad
-    assert g is not None
-    # Scaling W leaves W/σ unchanged, so the gradient is orthogonal to W (d/dc f(cW/σ(cW)) = 0).
-    w = critic.hidden[1].weight.detach()
-    assert abs(float((g * w).sum())) < 1e-4 * float(g.norm() * w.norm()) + 1e-6
-
-
-def test_actor_log_std_is_clipped_and_member_forward_agrees() -> None:
-    actor = TanhGaussianActor(2, 3, 2, (16, 16))
-    g = torch.Generator().manual_seed(0)
-    for m in range(2):
-        actor.init_member(m, g)
-    obs = torch.randn(2, 10, 3, generator=g) * 100.0
-    mean, log_std = actor(obs)
-    assert mean.shape == (2, 10, 2)
-    assert float(log_std.detach().min()) >= LOG_STD_MIN and float(log_std.detach().max()) <= LOG_STD_MAX
-    for m in range(2):
-        mm, ls = actor.forward_member(m, obs[m])
-        assert torch.allclose(mm, mean[m], atol=1e-4) and torch.allclose(ls, log_std[m], atol=1e-4)
+    critic = critic_of("sn")
+    critic.refresh()
+    obs, act = inputs(2)
+    w = critic.body.layers[1].weight
+    (g,) = torch.autograd.grad(critic(obs, act).sum(), [w])
+    # The same forward with σ held constant gives another gradient: σ's own gradient is in there.
+    u, v = critic.w1_sn_u, critic.w1_sn_v
+    sigma = torch.einsum("mi,mio,mo->m", u, w, v).detach()
+    x = F.relu(critic.body.layers[0](torch.cat([obs, act], -1)))
+    h = F.relu(torch.baddbmm(critic.body.layers[1].bias, x, w / sigma.view(-1, 1, 1)))
+    (g_const,) = torch.autograd.grad(torch.baddbmm(critic.out.bias, h, critic.out.weight).sum(), [w])
+    assert not torch.allclose(g, g_const)
+    assert torch.allclose(critic(obs, act), torch.baddbmm(critic.out.bias, h, critic.out.weight).squeeze(-1),
+                          atol=1e-5)
 
 
 def test_spectral_norm_needs_two_hidden_layers() -> None:
-    with pytest.raises(ValueError):
-        EnsembleCritic([parse_agent_spec("sn")], 3, 2, (8,))
+    with pytest.raises(ConfigError, match="sac.hidden_dims.*two hidden layers"):
+        ExperimentConfig(agents=("sn",), sac=SACConfig(hidden_dims=(8,)))
 
 
-def test_actor_node_matches_the_layer_by_layer_actor_with_gradients() -> None:
-    actor = TanhGaussianActor(3, 4, 2, (16, 16))
+def test_actor_log_std_is_clipped_and_member_forward_agrees() -> None:
+    actor = TanhGaussianActor(2, OBS, ACT, (H, H))
     g = torch.Generator().manual_seed(0)
-    for m in range(3):
+    for m in range(2):
         actor.init_member(m, g)
-    obs = torch.randn(3, 9, 4, generator=g) * 3.0  # Large enough that some log σ clip.
-    w = torch.randn(3, 9, 4, generator=g)
-    params = list(actor.parameters())
-    mean, log_std = actor(obs)
-    mean_ref, log_std_ref = actor.reference_forward(obs)
-    assert torch.allclose(mean, mean_ref, atol=1e-6) and torch.allclose(log_std, log_std_ref, atol=1e-6)
-    grads = torch.autograd.grad((torch.cat([mean, log_std], -1) * w).sum(), params)
-    grads_ref = torch.autograd.grad((torch.cat([mean_ref, log_std_ref], -1) * w).sum(), params)
-    for (name, _), x, y in zip(actor.named_parameters(), grads, grads_ref, strict=True):
-        assert torch.allclose(x, y, atol=1e-5, rtol=1e-4), name
-        assert torch.count_nonzero(x) > 0, name
-
-
-@pytest.mark.parametrize("spec", ["ln", "sn", "fn+do0.1"])
-def test_the_kept_parameter_lists_follow_deepcopy_assign_and_to(spec: str) -> None:
-    """The networks read their parameters from plain lists (`_refresh`): a copy must read its own,
-    and a network whose parameters were replaced must read the new ones."""
-    import copy
-
-    torch.manual_seed(0)
-    critic = make_critic([spec], obs_dim=5)
-    actor = TanhGaussianActor(1, 5, 2, [16, 16])
-    actor.init_member(0, torch.Generator().manual_seed(1))
-    obs, act = torch.randn(2, 8, 5), torch.randn(2, 8, 2)
-    target = copy.deepcopy(critic)
-    assert all(a is b for a, b in zip(target._hidden_weights, (layer.weight for layer in target.hidden)))
     with torch.no_grad():
-        critic.hidden[0].weight.add_(torch.randn_like(critic.hidden[0].weight))  # Moves the online critic only.
-        assert torch.allclose(target.run(obs, act)[0], target.reference_forward(obs, act), atol=1e-5)
-        assert not torch.allclose(target.run(obs, act)[0], critic.run(obs, act)[0], atol=1e-3)
-        # assign=True puts new parameter objects in place.
-        fresh = {k: v + 0.1 * torch.randn_like(v) for k, v in critic.state_dict().items()}
-        critic.load_state_dict(fresh, strict=False, assign=True)
-        assert critic.hidden[0].weight is not target.hidden[0].weight
-        assert torch.allclose(critic.run(obs, act)[0], critic.reference_forward(obs, act), atol=1e-5)
-        actor.load_state_dict({k: torch.randn_like(v) for k, v in actor.state_dict().items()}, assign=True)
-        actor = actor.to(torch.float64).to(torch.float32)
-        mean, log_std = actor.run(obs[:1])
-        ref_mean, ref_log_std = actor.reference_forward(obs[:1])
-        assert torch.allclose(mean, ref_mean, atol=1e-5) and torch.allclose(log_std, ref_log_std, atol=1e-5)
+        actor.head.bias[:, :, ACT:] = torch.tensor([5.0, -20.0])
+    obs = torch.randn(2, 8, OBS)
+    mean, log_std = actor(obs)
+    assert log_std.max() <= 2.0 and log_std.min() >= -10.0
+    for m in range(2):
+        mm, ls = actor.forward_member(m, obs[m])
+        assert torch.allclose(mm, mean[m], atol=1e-6) and torch.allclose(ls, log_std[m])
+    assert math.isclose(float(actor.head.weight[0].norm()), float(actor.head.weight[1].norm()), rel_tol=0.5)

@@ -140,8 +140,8 @@ def test_weight_decay_touches_hidden_weight_matrices_only() -> None:
     group = SACGroup([parse_agent_spec("ln+wd0.1"), parse_agent_spec("ln")], OBS_DIM, ACT_DIM, cfg, [0, 1])
     ratios = _decay_probe(group)
     shrink = 1 - 1e-2 * 0.1
-    decayed = {n for n in ratios if n.startswith("hidden.") and n.endswith(".weight")}
-    assert decayed == {"hidden.0.weight", "hidden.1.weight"}
+    decayed = {n for n in ratios if n.startswith("body.layers.") and n.endswith(".weight")}
+    assert decayed == {"body.layers.0.weight", "body.layers.1.weight"}
     for name, r in ratios.items():
         if name in decayed:
             # Critic members 0, 1 belong to the wd agent; 2, 3 to the plain LN agent.
@@ -149,7 +149,7 @@ def test_weight_decay_touches_hidden_weight_matrices_only() -> None:
             assert torch.equal(r[2:], torch.ones_like(r[2:])), name
         else:  # Biases, LayerNorm scale/bias and the last layer never decay.
             assert torch.equal(r, torch.ones_like(r)), name
-    assert any(n.startswith("ln_") for n in ratios) and "out.weight" in ratios and "out.bias" in ratios
+    assert any("_ln_" in n for n in ratios) and "out.weight" in ratios and "out.bias" in ratios
 
 
 def test_actor_and_temperature_do_not_decay() -> None:
@@ -168,7 +168,7 @@ def test_wd_critic_differs_from_plain_by_exactly_the_decay_after_one_update(make
     group.update(group.broadcast(make_batch(8)), update_actor=False)
     for n, p in zip(names, group.critic_params, strict=True):
         diff = p.detach()[2:] - p.detach()[:2]
-        if n in ("hidden.0.weight", "hidden.1.weight"):
+        if n in ("body.layers.0.weight", "body.layers.1.weight"):
             assert torch.allclose(diff, lr * wd * before[n][:2], atol=1e-7), n
         else:
             assert torch.allclose(diff, torch.zeros_like(diff), atol=1e-7), n

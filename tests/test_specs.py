@@ -51,8 +51,8 @@ def test_paper_set_parses_to_the_papers_regularizers() -> None:
 
 
 def test_with_feature_norm_skips_droq() -> None:
-    assert with_feature_norm(parse_agent_spec("ln")).feature_norm
-    assert not with_feature_norm(parse_agent_spec("droq0.01")).feature_norm
+    assert with_feature_norm("ln") == "ln+fn" and with_feature_norm("none") == "fn"
+    assert with_feature_norm("droq0.01") == "droq0.01" and with_feature_norm("sn+fn") == "sn+fn"
 
 
 def test_config_names_the_agents_field_for_a_bad_spec() -> None:

@@ -28,7 +28,7 @@ from avtd_dist.learner import Learner, allowed_updates
 from avtd_dist.replay import FIELDS as BUFFER_FIELDS
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch
-from avtd_dist.specs import parse_agent_spec, with_feature_norm
+from avtd_dist.specs import with_feature_norm
 
 LOG, HEADER = "tandem.jsonl", "tandem.json"
 
@@ -96,10 +96,7 @@ class TandemConfig:
 
 def offline_name(spec: str) -> str:
     """The agent spec with FN added, as the offline analysis trains it (DroQ keeps its LayerNorm only)."""
-    parsed = parse_agent_spec(spec)
-    if with_feature_norm(parsed).feature_norm == parsed.feature_norm:
-        return spec
-    return "fn" if spec.strip().lower() == "none" else f"{spec}+fn"
+    return with_feature_norm(spec)
 
 
 def _transition(split: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:

@@ -26,6 +26,7 @@ def base_parser(prog: str, description: str, precision_option: bool = True) -> a
     p.add_argument("--obs-dim", type=int, default=HOPPER_OBS)
     p.add_argument("--act-dim", type=int, default=HOPPER_ACT)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--eager", action="store_true", help="time the eager update only (no torch.compile)")
     if precision_option:
         add_precision_option(p)
     return p
@@ -143,3 +144,14 @@ def machine() -> str:
     precision = torch.get_float32_matmul_precision()
     return (f"{cpu}, {len(os.sched_getaffinity(0))} cores, torch {torch.__version__}, {torch.get_num_threads()} threads"
             + ("" if precision == "highest" else f", matmul precision {precision}"))
+
+
+def compile_report(group: object) -> str:
+    """One line: how long each compiled loss's first call took (tracing and code generation)."""
+    seconds = group.compile_seconds()  # type: ignore[attr-defined]
+    parts = [f"{name} {t:.1f} s" for name, t in seconds.items() if t is not None]
+    if not parts:
+        return "compile: none (eager)"
+    fell_back = "" if group.runs_compiled() else "; fell back to eager (see the log)"  # type: ignore[attr-defined]
+    total = sum(t for t in seconds.values() if t)
+    return f"first-update compile time: {', '.join(parts)} (total {total:.1f} s){fell_back}"

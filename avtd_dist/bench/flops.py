@@ -5,9 +5,7 @@ cannot avoid; elementwise work (ReLU, LayerNorm, Adam) is the overhead the utili
 The bench also records every matrix product one update really runs (shapes, from the dispatcher),
 checks their FLOPs against the analytic count, and times those products alone, interleaved with
 the updates: the matmul floor, and so how much of the update's time is not matmul work.
-Beside the matmul rate it times the machine's fused multiply-add peak (`native.fma_peak`, a C
-loop of independent FMA chains on the same threads), the rate no float32 product can beat: how far
-the matmul rate itself is from the hardware's limit.
+The update runs as `bench update` runs it by default (the critic loss compiled).
 """
 
 from __future__ import annotations
@@ -17,11 +15,9 @@ from collections.abc import Callable, Sequence
 
 import torch
 
-from avtd_dist import native
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 
 MM_PER_ITER = 10
-FMA_ROUNDS = 1_000_000  # Rounds of `native.fma_peak` per timed call (a few ms).
 MATMUL_OPS = ("bmm", "baddbmm", "mm", "addmm")
 
 
@@ -39,10 +35,9 @@ def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...],
                 calls.append((name, tuple(a.shape), tuple(b.shape)))
             return func(*args, **(kwargs or {}))
 
-    with Recorder(), native.recording() as c_calls:
+    with Recorder():
         fn()
-    # The C kernel's products (native.bmm, native.narrow) do not reach the dispatcher: they are recorded apart.
-    return calls + [(f"native {op}", a, b) for op, a, b in c_calls]
+    return calls
 
 
 def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> float:
@@ -54,23 +49,15 @@ def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) 
 
 
 def matmul_replay(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> Callable[[], None]:
-    """The same products on contiguous random operands of the same shapes, outputs preallocated,
-    each by the implementation that ran it (torch's, or the C kernel's)."""
+    """The same products on contiguous random operands of the same shapes, outputs preallocated."""
     operands = []
     for _, a, b in calls:
         x, y = torch.randn(a), torch.randn(b)
         operands.append((x, y, torch.empty(*a[:-1], b[-1])))
 
-    kinds = [name for name, _, _ in calls]
-
     def run() -> None:
-        for kind, (x, y, out) in zip(kinds, operands):
-            if kind == "native bmm":
-                native.bmm(x, y, out)
-            elif kind == "native narrow":
-                native.narrow(x, y)
-            else:
-                (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
+        for x, y, out in operands:
+            (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
 
     return run
 
@@ -107,7 +94,9 @@ def main(argv: list[str]) -> int:
     from avtd_dist.bench.workloads import AVTDWorkload
 
     set_threads(args.threads, args.matmul_precision)
-    work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch)
+    work = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch, compile=not args.eager)
+    # The products are recorded on an eager copy (the dispatcher sees each one; compiled code runs the same).
+    eager = AVTDWorkload(args.agents, args.obs_dim, args.act_dim, args.hidden, args.batch)
     k = len(args.agents)
     # The reference matmuls run interleaved with the updates, under the same load.
     n = max(args.hidden)
@@ -117,34 +106,11 @@ def main(argv: list[str]) -> int:
         for _ in range(MM_PER_ITER):
             torch.mm(a, b, out=out)
 
-    a3, b3, out3 = a.unsqueeze(0), b.unsqueeze(0), out.unsqueeze(0)
-
-    def c_mm() -> None:
-        for _ in range(MM_PER_ITER):
-            native.bmm(a3, b3, out3)
-
-    recorded = {name: record_matmuls(work.step(actor)) for name, actor in (("critic", False), ("full", True))}
+    recorded = {name: record_matmuls(eager.step(actor)) for name, actor in (("critic", False), ("full", True))}
     cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
-    c_products = native.gemm_usable(a3, b3, out3)
-    if native.gemm_on() and not c_products:
-        print(f"note: the C product kernel is on ({native.gemm_choice()[1]}) but takes only widths that are "
-              f"multiples of {native.GEMM_NR}; the reference product ({n} wide) runs in torch")
-    if c_products:
-        cases["c mm"] = c_mm
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
-    threads = torch.get_num_threads()
-    fma_flops = 0.0
-    if native.library() is not None:
-        def fma() -> None:
-            nonlocal fma_flops
-            fma_flops = native.fma_peak(FMA_ROUNDS, threads)[0]
-
-        cases["fma"] = fma
     times = interleaved(cases, args.reps, args.iters)
-    torch_rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
-    c_rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["c mm"] if c_products else 0.0
-    rate = max(torch_rate, c_rate)  # The machine's matmul rate: the faster implementation's.
-    peak = fma_flops / times["fma"] if "fma" in times else None
+    rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
     rows = []
     for name, actor in (("critic", False), ("full", True)):
         flops = update_flops(args.obs_dim, args.act_dim, args.hidden, args.batch, actor, agents=k)
@@ -152,29 +118,17 @@ def main(argv: list[str]) -> int:
         floor = times[f"{name} matmuls"]
         rows.append([f"{name} update ({k} agent{'s' if k > 1 else ''})", f"{flops / 1e6:.0f}",
                      f"{matmul_flops(recorded[name]) / 1e6:.0f}", f"{times[name] * 1e3:.2f}", f"{floor * 1e3:.2f}",
-                     f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}",
-                     "-" if peak is None else f"{achieved / peak:.0%}"])
-    print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}; "
-          f"{machine()}")
+                     f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
+    print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}, "
+          f"{'eager' if args.eager else 'critic loss compiled'}; {machine()}")
     kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
-    shape = f"{args.batch}x{n} @ {n}x{n} {kind}, median, interleaved"
-    if c_products:
-        print(f"machine matmul rate ({shape}): {rate / 1e9:.1f} GFLOP/s, the faster of torch.mm "
-              f"({torch_rate / 1e9:.1f}) and the C product kernel ({c_rate / 1e9:.1f}, in use for "
-              f"{native.gemm_choice()[1]})")
-    else:
-        print(f"machine matmul rate ({shape}): {rate / 1e9:.1f} GFLOP/s (torch.mm; the C product kernel is "
-              f"not in use: {native.gemm_choice()[1]})")
-    if peak is None:
-        print(f"FMA peak: not measured (the C kernel is unavailable: {native.unavailable_reason()})")
-    else:
-        print(f"FMA peak ({native.FMA_CHAINS} chains of {native.library().fma_width()}-wide fp32 FMAs per "  # type: ignore[union-attr]
-              f"thread, {threads} thread{'s' if threads > 1 else ''}, median, interleaved): {peak / 1e9:.1f} "
-              f"GFLOP/s; the matmul rate is {rate / peak:.0%} of it")
+    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, torch.mm, median, interleaved): "
+          f"{rate / 1e9:.1f} GFLOP/s")
     print(table(["case", "MFLOP", "MFLOP run", "ms", "matmuls alone ms", "matmul share", "GFLOP/s",
-                 "utilization", "of FMA peak"], rows))
-    print("MFLOP run: the products the update dispatched (recorded); matmuls alone: those products replayed "
-          "on their own, the floor the update's other work adds to")
+                 "utilization"], rows))
+    print("MFLOP run: the products the update dispatched (recorded; the compiled backward also forms the critics' "
+          "weight gradients of the actor step where it runs compiled); matmuls alone: those products replayed on "
+          "their own, the floor the update's other work adds to")
     return 0
 
 

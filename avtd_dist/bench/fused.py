@@ -8,9 +8,17 @@ time × K / the fused group's time.
 from __future__ import annotations
 
 import sys
+import time
 
-from avtd_dist import mlp_kernel, native
-from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
+from avtd_dist.bench.common import (
+    base_parser,
+    check_positive,
+    compile_report,
+    interleaved,
+    machine,
+    set_threads,
+    table,
+)
 from avtd_dist.specs import PAPER_AGENTS
 
 
@@ -28,8 +36,10 @@ def main(argv: list[str]) -> int:
     set_threads(args.threads, args.matmul_precision)
     k, actor = len(args.agents), not args.critic_only
     dims = (args.obs_dim, args.act_dim, args.hidden, args.batch)
-    fused = AVTDWorkload(args.agents, *dims)
-    separate = [AVTDWorkload([a], *dims, seeds=[i]) for i, a in enumerate(args.agents)]
+    compiled = not args.eager
+    fused = AVTDWorkload(args.agents, *dims, compile=compiled)
+    eager = AVTDWorkload(args.agents, *dims)
+    separate = [AVTDWorkload([a], *dims, seeds=[i], compile=compiled) for i, a in enumerate(args.agents)]
     sb3 = SB3Workload(*dims)
     fused_step = fused.step(actor)
     separate_steps = [w.step(actor) for w in separate]
@@ -38,62 +48,32 @@ def main(argv: list[str]) -> int:
         for s in separate_steps:
             s()
 
-    products_on = native.gemm_on()
-
-    def fused_torch_rows() -> None:  # The same group with its hidden layers' row work as torch kernels
-        with native.disabled(), native.gemm_override(products_on):  # (and its products as they were).
-            fused_step()
-
-    def fused_plain_heads() -> None:  # The same group with its narrow products (heads, d/da) as plain bmm.
-        narrow, mlp_kernel.NARROW = mlp_kernel.NARROW, 0
-        try:
-            fused_step()
-        finally:
-            mlp_kernel.NARROW = narrow
-
-    def fused_torch_products() -> None:  # The same group with its wide products in torch's bmm.
-        with native.gemm_override(False):
-            fused_step()
-
-    def fused_plain_stores() -> None:  # The same group with its ReLU layers' row work in their own passes.
-        with native.plain_stores():
-            fused_step()
-
-    cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic,
-             "fused, plain heads": fused_plain_heads}
-    if native.unavailable_reason() is None:
-        cases["fused, torch rows"] = fused_torch_rows
-    if products_on:
-        cases["fused, torch products"] = fused_torch_products
-        cases["fused, plain stores"] = fused_plain_stores
+    start = time.perf_counter()
+    fused_step()  # The first update compiles.
+    if compiled:
+        print(compile_report(fused.group) + f"; first update {time.perf_counter() - start:.1f} s")
+    cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
+    if compiled:
+        cases["fused eager"] = eager.step(actor)
     t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]
     rows = [
         ["fused group", f"{t['fused'] * 1e3:.2f}", f"{per_fused * 1e3:.2f}", f"{per_sb3 / per_fused:.2f}x"],
         [f"{k} separate agents", f"{t['separate'] * 1e3:.2f}", f"{per_sep * 1e3:.2f}", f"{per_sb3 / per_sep:.2f}x"],
-        ["sb3 (one agent)", f"{t['sb3'] * 1e3 * k:.2f} (x{k})", f"{per_sb3 * 1e3:.2f}", "1.00x"],
     ]
+    if compiled:
+        per_eager = t["fused eager"] / k
+        rows.append(["fused group, eager", f"{t['fused eager'] * 1e3:.2f}", f"{per_eager * 1e3:.2f}",
+                     f"{per_sb3 / per_eager:.2f}x"])
+    rows.append(["sb3 (one agent)", f"{t['sb3'] * 1e3 * k:.2f} (x{k})", f"{per_sb3 * 1e3:.2f}", "1.00x"])
     kind = "full" if actor else "critic"
     print(f"{k} agents ({', '.join(args.agents)}), {kind} update, batch {args.batch}, hidden {args.hidden}, "
-          f"dims {args.obs_dim}/{args.act_dim}, sampling included, median of {args.reps}x{args.iters}; {machine()}")
+          f"dims {args.obs_dim}/{args.act_dim}, {'critic loss compiled' if compiled else 'eager'}, sampling "
+          f"included, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["case", f"ms per update of all {k}", "ms per agent-update", "speed-up vs sb3"], rows))
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")
-    narrow = "in the C kernel" if products_on else "transposed"
-    print(f"narrow products {narrow} vs plain bmm (the fused group): {t['fused, plain heads'] / t['fused']:.2f}x "
-          f"({t['fused, plain heads'] * 1e3:.2f} ms with plain bmm)")
-    if "fused, torch rows" in t:
-        print(f"C row kernel vs torch row operations (the fused group's hidden layers): "
-              f"{t['fused, torch rows'] / t['fused']:.2f}x ({t['fused, torch rows'] * 1e3:.2f} ms with torch's)")
-    else:
-        print(f"C row kernel not in use ({native.unavailable_reason()}): the fused group ran torch row operations")
-    if "fused, torch products" in t:
-        print(f"C product kernel vs torch bmm (the fused group's wide products): "
-              f"{t['fused, torch products'] / t['fused']:.2f}x "
-              f"({t['fused, torch products'] * 1e3:.2f} ms with torch's)")
-        print(f"ReLU layers' row work in the products' stores vs in row passes (the fused group): "
-              f"{t['fused, plain stores'] / t['fused']:.2f}x ({t['fused, plain stores'] * 1e3:.2f} ms with row passes)")
-    else:
-        print(f"C product kernel not in use ({native.gemm_choice()[1]}): the fused group ran torch's bmm")
+    if compiled:
+        print(f"compiled vs eager (the fused group): {t['fused eager'] / t['fused']:.2f}x")
     return 0
 
 

@@ -11,11 +11,12 @@ import numpy as np
 import torch
 
 from avtd_dist import rundir
+from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
 from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
-from avtd_dist.learner import Learner, allowed_updates
+from avtd_dist.learner import Learner, allowed_updates, learner_groups
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch
 from avtd_dist.schedule import EpisodeSchedule
@@ -40,6 +41,7 @@ class SerialRunner:
     def __init__(self, config: ExperimentConfig, run_dir: Path) -> None:
         self.config, self.run_dir = config, Path(run_dir)
         configure_torch(config.torch_threads or max(1, torch.get_num_threads()), config.matmul_precision)
+        keep_freed_memory()  # The learners' activations stay mapped between updates (allocator.py).
         self.env = make_env(config.env, config.seed)
         self.eval_env = make_env(config.env, config.seed + 1)
         self.obs_dim, self.act_dim = env_dims(self.env)
@@ -47,10 +49,7 @@ class SerialRunner:
         self.heldout = ReplayBuffer(self.obs_dim, self.act_dim, config.steps)
         self.collector = Collector(self.env, EpisodeSchedule(config.avtd.heldout_every), config.seed)
         self.selector = Selector.from_config(config, np.random.default_rng([config.seed, 5]))
-        group = config.service.agents_per_learner
-        k = len(config.agents)
-        self.learners = [Learner(config, range(i, min(k, i + group)), self.obs_dim, self.act_dim)
-                         for i in range(0, k, group)]
+        self.learners = [Learner(config, g, self.obs_dim, self.act_dim) for g in learner_groups(config)]
         self.slots = [(learner, m) for learner in self.learners for m in range(len(learner.indices))]
         self.act_generator = torch.Generator().manual_seed(config.seed * 7 + 4)
         self.env_steps = 0

@@ -16,17 +16,12 @@ import torch
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
+from avtd_dist.learner import learner_groups
 from avtd_dist.networks import TanhGaussianActor
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
 from avtd_dist.service.resend import ResendBuffer
 from avtd_dist.service.timeline import HELDOUT, TRAIN, columns, eval_due
-
-
-def learner_groups(config: ExperimentConfig) -> list[list[int]]:
-    """The agents of each learner, as the serial runner groups them."""
-    k, g = len(config.agents), config.service.agents_per_learner
-    return [list(range(i, min(k, i + g))) for i in range(0, k, g)]
 
 
 class PolicyBank:

@@ -20,6 +20,7 @@ import ray
 import torch
 from ray.exceptions import GetTimeoutError, RayActorError
 
+from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.runtime import configure_torch, torch_settings
 from avtd_dist.service.learner_core import LearnerCore
@@ -72,6 +73,7 @@ class LearnerActor:
                  block_size: int, checkpoint_dir: str | None, replay: Any, threads: int) -> None:
         self.config = ExperimentConfig.from_dict(config)
         configure_torch(threads, self.config.matmul_precision)  # Threads: the CPU share Ray gave this actor.
+        keep_freed_memory()  # The learner's activations stay mapped between updates (allocator.py).
         self.core = LearnerCore(self.config, index, indices, obs_dim, act_dim, block_size,
                                 None if checkpoint_dir is None else Path(checkpoint_dir))
         self.replay = resolve(replay)
