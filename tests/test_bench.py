@@ -69,7 +69,7 @@ def test_precision_times_both_precisions_and_measures_drift_against_an_exact_con
 
 
 def test_the_matmul_precision_option_reaches_the_run_and_its_header(capsys: pytest.CaptureFixture[str]) -> None:
-    code, out = run(capsys, "update", *TINY, "--matmul-precision", "medium")
+    code, out = run(capsys, "update", *TINY, "--eager", "--matmul-precision", "medium")
     assert code == 0 and "matmul precision medium" in out.splitlines()[0], out
     assert torch.get_float32_matmul_precision() == "medium"  # Set for the process: both sides ran under it.
     with pytest.raises(SystemExit) as exit_:
@@ -95,7 +95,10 @@ def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: l
     work = AVTDWorkload(agents, 5, 2, [16, 12], 8)
     work.step(True)()
     calls = record_matmuls(work.step(actor))
-    assert calls and matmul_flops(calls) == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents))
+    # Autograd's actor step forms the critics' whole first-layer input gradient, the observation's
+    # columns too, where the analytic count takes the action's alone.
+    obs_part = 2.0 * (2 * len(agents)) * 8 * 5 * 16 if actor else 0.0
+    assert calls and matmul_flops(calls) == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents)) + obs_part
 
 
 def test_analytic_flops_count_every_matmul_of_the_update() -> None:

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping
-from typing import ClassVar, Protocol, TypeVar
+from typing import TYPE_CHECKING, ClassVar, Protocol, TypeVar
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 
 class SpecError(ValueError):

@@ -1,11 +1,16 @@
-"""The paper's regularizers (Appendix "Implementation Details"), written through the plug-in API."""
+"""The paper's regularizers (Appendix "Implementation Details"), written through the plug-in API.
+
+torch is imported inside the hooks: parsing an agent spec (a config check, the CLI's bad-input path)
+needs the tokens, not torch.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
-import torch
-import torch.nn.functional as F
+if TYPE_CHECKING:
+    import torch
 
 from avtd_dist.regularizers.base import AgentControl, Regularizer, Site, SpecError, WeightSite, register
 
@@ -33,6 +38,9 @@ class LayerNorm(Regularizer):
 
     def pre_activation(self, h: torch.Tensor, site: Site, params: Mapping[str, torch.Tensor],
                        noise: torch.Tensor | None) -> torch.Tensor:
+        import torch
+        import torch.nn.functional as F
+
         return torch.addcmul(params["ln_bias"], F.layer_norm(h, h.shape[-1:], eps=LN_EPS), params["ln_scale"])
 
 
@@ -53,6 +61,7 @@ def keep_mask(noise: torch.Tensor, rate: float) -> torch.Tensor:
     ⌊noise + 1 − rate⌋ is 1 exactly where noise ≥ rate (the sum stays below 2): the same mask as
     a comparison, without a bool tensor, whose stores inductor's CPU code makes slow.
     """
+    import torch
     return torch.floor(noise + (1.0 - rate)) * (1.0 / (1.0 - rate))
 
 
@@ -120,15 +129,20 @@ class SpectralNorm(Regularizer):
         return {"sn_u": site.fan_in, "sn_v": site.fan_out} if self._applies(site) else {}
 
     def init_buffers(self, site: WeightSite, buffers: Mapping[str, torch.Tensor], generator: torch.Generator) -> None:
+        import torch
+        import torch.nn.functional as F
         for name in ("sn_u", "sn_v"):
             b = buffers[name]
             b.copy_(F.normalize(torch.randn(b.shape, generator=generator, dtype=b.dtype), dim=0))
 
     def weight(self, w: torch.Tensor, site: WeightSite, buffers: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        import torch
         sigma = torch.einsum("mi,mio,mo->m", buffers["sn_u"], w, buffers["sn_v"])
         return w / sigma.view(-1, 1, 1)
 
     def refresh(self, w: torch.Tensor, site: WeightSite, buffers: Mapping[str, torch.Tensor]) -> None:
+        import torch
+        import torch.nn.functional as F
         u, v = buffers["sn_u"], buffers["sn_v"]
         u.copy_(F.normalize(torch.bmm(w, v.unsqueeze(-1)).squeeze(-1), dim=-1))
         v.copy_(F.normalize(torch.bmm(u.unsqueeze(1), w).squeeze(1), dim=-1))

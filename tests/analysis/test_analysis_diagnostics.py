@@ -35,7 +35,7 @@ def _known_group(policy_mean: float) -> SACGroup:
     with torch.no_grad():
         for p in [*g.critic.parameters(), *g.actor.parameters()]:
             p.zero_()
-        layer0, out = g.critic.hidden[0], g.critic.out
+        layer0, out = g.critic.body.layers[0], g.critic.out
         layer0.weight[:, 2, 0] = 1.0  # Input = (obs₀, obs₁, a): unit 0 carries a …
         layer0.bias[:, 0, 0] = 2.0  # … plus 2, positive for a ∈ [−1, 1], so the ReLU passes it.
         out.weight[:, 0, 0] = 1.0
