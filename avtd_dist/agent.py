@@ -142,6 +142,10 @@ class SACGroup:
         self.target_params = list(self.target_critic.parameters())
         self.target_flat = flatten_(self.target_params)
         assert [p.shape for p in self.target_params] == [p.shape for p in self.critic_params]
+        # The weight hooks' buffers (target, online), copied after each update; the output-bias mask is fixed.
+        self._hook_buffers = [(t, o) for (n, t), (_, o) in zip(self.target_critic.named_buffers(),
+                                                               self.critic.named_buffers(), strict=True)
+                              if n != "out_bias_keep"]
         self.critic_updates = 0
         self.actor_updates = 0
         self.resets = [0] * self.k
@@ -310,7 +314,7 @@ class SACGroup:
         self.critic_opt.step(_grads(loss, self.critic_params))
         losses.polyak_update(self.target_flat, self.critic_opt.flat, self.config.tau)
         with torch.no_grad():
-            for t, o in zip(self.target_critic.buffers(), self.critic.buffers()):
+            for t, o in self._hook_buffers:
                 t.copy_(o)  # The weight hooks' running state (spectral norm's u, v) is the online critic's.
         self.critic_updates += 1
         info = dict(info)

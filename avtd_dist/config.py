@@ -207,9 +207,10 @@ class ExperimentConfig:
         agents = tuple(a.strip() for item in self.agents for a in item.split(",") if a.strip())
         object.__setattr__(self, "agents", agents)
         _require(len(agents) >= 1, "agents", "needs at least one agent spec")
+        parsed = []
         for spec in agents:
             try:
-                parse_agent_spec(spec)
+                parsed.append(parse_agent_spec(spec))
             except SpecError as e:
                 raise ConfigError("agents", str(e)) from None
         _require(len(set(agents)) == len(agents), "agents", f"names must be distinct; got {agents}")
@@ -228,8 +229,8 @@ class ExperimentConfig:
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
         _require(self.matmul_precision in MATMUL_PRECISIONS, "matmul_precision",
                  f"must be one of {', '.join(MATMUL_PRECISIONS)}; got {self.matmul_precision!r}")
-        for spec in agents:
-            message = parse_agent_spec(spec).check(tuple(self.sac.hidden_dims))
+        for p in parsed:
+            message = p.check(tuple(self.sac.hidden_dims))
             _require(message is None, "sac.hidden_dims", f"{message}; got {self.sac.hidden_dims}")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):

@@ -61,6 +61,7 @@ class Learner:
         self.rngs = [np.random.default_rng([s, 1]) for s in seeds]
         self.diag_rng = np.random.default_rng([config.seed, 2, *self.indices])
         self.specs = specs
+        self.controls = [self.group.member(m) for m in range(len(specs))]  # What the reset rules act on.
         self.last_info: dict[str, torch.Tensor] = {}
 
     @property
@@ -83,7 +84,7 @@ class Learner:
         returns the names of the agents a rule changed."""
         done = []
         for m, spec in enumerate(self.specs):
-            acted = [r.after_env_step(self.group.member(m), env_steps) for r in spec.regs]
+            acted = [r.after_env_step(self.controls[m], env_steps) for r in spec.regs]
             if any(a is not None for a in acted):
                 done.append(self.names[m])
         return done

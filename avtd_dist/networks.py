@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from avtd_dist.regularizers.base import Regularizer, Site, WeightSite
+from avtd_dist.regularizers.base import Regularizer, Site, WeightSite, body_of
 from avtd_dist.regularizers.paper import LN_EPS
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
@@ -247,18 +247,6 @@ class Run:
     regs: tuple[Regularizer, ...]
     dropout: float
 
-    @property
-    def size(self) -> int:
-        return self.stop - self.start
-
-
-def body_name(regs: Sequence[Regularizer]) -> str:
-    """The critic body an agent's tokens ask for ("mlp" unless one names another)."""
-    names = {r.architecture for r in regs if r.architecture is not None}
-    if len(names) > 1:
-        raise ValueError(f"tokens {', '.join(r.token for r in regs)} ask for different critic bodies {sorted(names)}")
-    return names.pop() if names else "mlp"
-
 
 class EnsembleCritic(nn.Module):
     """Critic members Q_m(s, a), each with its agent's regularizers.
@@ -276,7 +264,7 @@ class EnsembleCritic(nn.Module):
                  hidden: Sequence[int], members_per_agent: int = 2) -> None:
         super().__init__()
         agents = [tuple(getattr(a, "regs", a)) for a in agents]
-        bodies = {body_name(regs) for regs in agents}
+        bodies = {body_of(regs) for regs in agents}
         if len(bodies) != 1:
             raise ValueError(f"agents of one fused critic need one body; these ask for {sorted(bodies)} "
                              "(run them in different groups)")
@@ -289,6 +277,9 @@ class EnsembleCritic(nn.Module):
         self.body = BODIES[name](m, obs_dim + act_dim, hidden)
         self.out = EnsembleLinear(m, self.body.feature_dim, 1)
         self.runs = self._runs()
+        # Per run and hidden weight matrix, the tokens whose `weight` hook changes it (fixed at build).
+        self.weight_hooks = [[[r for r in run.regs if r.touches_weight(ws)] for ws in self.body.weight_sites]
+                             for run in self.runs]
         # Each site's learned vectors (LayerNorm's scale and bias, …): one [M, 1, width] tensor per
         # name any agent declares; members whose tokens do not declare a name never read it.
         self.site_params = nn.ParameterDict()
@@ -331,9 +322,6 @@ class EnsembleCritic(nn.Module):
                 runs.append(Run(start, stop, fwd, dropout))
         return tuple(runs)
 
-    @staticmethod
-    def _weight_regs(run: Run, ws: WeightSite) -> list[Regularizer]:
-        return [r for r in run.regs if r.touches_weight(ws)]
 
     def _hook_buffers(self, j: int, sl: slice) -> dict[str, torch.Tensor]:
         return {b: getattr(self, f"w{j}_{b}")[sl] for b in self._buffer_names[j]}
@@ -370,10 +358,11 @@ class EnsembleCritic(nn.Module):
     @torch.no_grad()
     def refresh(self) -> None:
         """The weight hooks' buffer updates (spectral norm's power iteration), before an update."""
-        for ws, w in zip(self.body.weight_sites, self.body.weights()):
-            for run in self.runs:
-                for r in self._weight_regs(run, ws):
-                    r.refresh(w[run.start : run.stop], ws, self._hook_buffers(ws.index, slice(run.start, run.stop)))
+        for run, hooks in zip(self.runs, self.weight_hooks):
+            rows = slice(run.start, run.stop)
+            for ws, w, regs in zip(self.body.weight_sites, self.body.weights(), hooks):
+                for r in regs:
+                    r.refresh(w[rows], ws, self._hook_buffers(ws.index, rows))
 
     # ------------------------------------------------------------------ forward
     def forward(self, obs: torch.Tensor, act: torch.Tensor,
@@ -452,10 +441,10 @@ class _CriticHooks:
         self.rows = slice(self.run.start, self.run.stop)
 
     def weight(self, j: int, w: torch.Tensor) -> torch.Tensor:
-        c, ws = self.critic, self.critic.body.weight_sites[j]
-        regs = c._weight_regs(self.run, ws)
+        c = self.critic
+        regs = c.weight_hooks[self.r][j]
         if regs:
-            bufs = c._hook_buffers(j, self.rows)
+            ws, bufs = c.body.weight_sites[j], c._hook_buffers(j, self.rows)
             for reg in regs:
                 w = reg.weight(w, ws, bufs)
         return w

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from avtd_dist.regularizers import Regularizer, SpecError, grammar_help, parse_token
+from avtd_dist.regularizers.base import body_of
 from avtd_dist.regularizers.paper import DroQ, FeatureNorm, LayerNorm, Reset, SpectralNorm
 
 __all__ = ["PAPER_AGENTS", "RegularizerSpec", "SpecError", "parse_agent_spec", "with_feature_norm"]
@@ -56,8 +57,7 @@ class RegularizerSpec:
     @property
     def architecture(self) -> str:
         """The critic body ("mlp" unless a token asks for another): agents fuse only with equal bodies."""
-        names = {r.architecture for r in self.regs if r.architecture is not None}
-        return names.pop() if names else "mlp"
+        return body_of(self.regs)
 
     def check(self, hidden_dims: tuple[int, ...]) -> str | None:
         """The first token's message about these hidden sizes, or None."""
@@ -92,7 +92,7 @@ def parse_agent_spec(spec: str) -> RegularizerSpec:
     if sum(r.dropout > 0 for r in regs) > 1:
         raise SpecError(f"{spec!r} has two dropout tokens (do and droq are dropout both)")
     if sum(r.architecture is not None for r in regs) > 1:
-        raise SpecError(f"{spec!r} names two critic bodies")
+        raise SpecError(f"{spec!r} names two critic bodies")  # body_of would refuse it later, less clearly.
     return RegularizerSpec(name=spec, regs=regs)
 
 

@@ -78,7 +78,7 @@ def test_mixed_critic_applies_ln_only_to_its_members() -> None:
     q = critic(obs, act)
     for c, ln in enumerate([True, True, False, False, True, True]):
         assert torch.allclose(q[c], by_hand(critic, c, obs[c], act[c], ln), atol=1e-5), c
-    assert [r.size for r in critic.runs] == [2, 2, 2]
+    assert [r.stop - r.start for r in critic.runs] == [2, 2, 2]
 
 
 def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:

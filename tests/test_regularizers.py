@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from avtd_dist.agent import SACGroup
-from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig
+from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig, ServiceConfig
 from avtd_dist.learner import learner_groups
 from avtd_dist.networks import EnsembleCritic
 from avtd_dist.regularizers import Regularizer, SpecError, load_plugins, parse_token, register, registry
@@ -85,8 +85,8 @@ def test_the_residual_critic_computes_pre_ln_blocks_and_its_gradient_is_autograd
 
 
 def test_agents_with_different_critic_bodies_go_to_different_groups() -> None:
-    cfg = ExperimentConfig(agents=("ln", "wd0.01", "res", "res+wd0.01", "sn"), service=__import__(
-        "avtd_dist.config", fromlist=["ServiceConfig"]).ServiceConfig(agents_per_learner=5))
+    cfg = ExperimentConfig(agents=("ln", "wd0.01", "res", "res+wd0.01", "sn"),
+                           service=ServiceConfig(agents_per_learner=5))
     assert learner_groups(cfg) == [[0, 1], [2, 3], [4]]
     with pytest.raises(ValueError, match="different groups"):
         EnsembleCritic([parse_agent_spec("ln"), parse_agent_spec("res")], OBS, ACT, (8, 8))
@@ -103,8 +103,6 @@ def test_shrink_and_perturb_interpolates_the_critic_toward_a_fresh_init() -> Non
     target_before = {n: p.detach().clone() for n, p in group.target_critic.named_parameters()}
     actor_before = [p.detach().clone() for p in group.actor_params]
     state = group.generators[0].get_state()
-    from avtd_dist.learner import Learner  # noqa: F401  (the rule runs through Learner.maybe_reset in training)
-
     rule = group.specs[0].regs[1]
     assert rule.after_env_step(group.member(0), 9) is None
     assert rule.after_env_step(group.member(0), 10) == "shrink_perturb"

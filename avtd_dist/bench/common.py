@@ -7,11 +7,15 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from avtd_dist.runtime import MATMUL_PRECISIONS
+
+if TYPE_CHECKING:
+    from avtd_dist.agent import SACGroup
 
 HOPPER_OBS, HOPPER_ACT = 11, 3  # Hopper-v5's dimensions: the default of every update benchmark.
 
@@ -146,12 +150,12 @@ def machine() -> str:
             + ("" if precision == "highest" else f", matmul precision {precision}"))
 
 
-def compile_report(group: object) -> str:
+def compile_report(group: SACGroup) -> str:
     """One line: how long each compiled loss's first call took (tracing and code generation)."""
-    seconds = group.compile_seconds()  # type: ignore[attr-defined]
+    seconds = group.compile_seconds()
     parts = [f"{name} {t:.1f} s" for name, t in seconds.items() if t is not None]
     if not parts:
         return "compile: none (eager)"
-    fell_back = "" if group.runs_compiled() else "; fell back to eager (see the log)"  # type: ignore[attr-defined]
+    fell_back = "" if group.runs_compiled() else "; fell back to eager (see the log)"
     total = sum(t for t in seconds.values() if t)
     return f"first-update compile time: {', '.join(parts)} (total {total:.1f} s){fell_back}"

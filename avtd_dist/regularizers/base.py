@@ -26,7 +26,7 @@ Register a class under its token with `register`; it is built from the token's a
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING, ClassVar, Protocol, TypeVar
 
 if TYPE_CHECKING:
@@ -147,6 +147,22 @@ class Regularizer:
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.token!r})"
+
+
+def body_of(regs: Iterable[Regularizer]) -> str:
+    """The critic body an agent's tokens ask for ("mlp" unless one names another); ValueError if two do."""
+    regs = list(regs)
+    names = {r.architecture for r in regs if r.architecture is not None}
+    if len(names) > 1:
+        raise SpecError(f"tokens {', '.join(r.token for r in regs)} ask for different critic bodies {sorted(names)}")
+    return names.pop() if names else "mlp"
+
+
+def step_period(arg: float | None, what: str) -> int:
+    """A token's number read as a period in env steps (a positive integer), else a SpecError naming `what`."""
+    if arg is None or arg < 1 or arg != int(arg):
+        raise SpecError(f"the {what} period must be a positive integer number of env steps; got {arg}")
+    return int(arg)
 
 
 R = TypeVar("R", bound=type[Regularizer])

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     import torch
 
-from avtd_dist.regularizers.base import AgentControl, Regularizer, Site, SpecError, WeightSite, register
+from avtd_dist.regularizers.base import AgentControl, Regularizer, Site, SpecError, WeightSite, register, step_period
 
 LN_EPS = 1e-5  # torch's LayerNorm default.
 FN_EPS = 1e-6  # Feature norm's floor: a dead (all-zero) feature gives Q = 0, not NaN.
@@ -166,9 +166,7 @@ class Reset(Regularizer):
     counts_steps = True
 
     def __init__(self, arg: float | None) -> None:
-        if arg is None or arg < 1 or arg != int(arg):
-            raise SpecError(f"the reset period must be a positive integer number of env steps; got {arg}")
-        self.every = int(arg)
+        self.every = step_period(arg, "reset")
 
     def after_env_step(self, agent: AgentControl, step: int) -> str | None:
         if step % self.every:

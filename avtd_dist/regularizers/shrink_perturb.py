@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from avtd_dist.regularizers.base import AgentControl, Regularizer, SpecError, register
+from avtd_dist.regularizers.base import AgentControl, Regularizer, register, step_period
 
 SHRINK = 0.5  # BBF's interpolation factor toward the fresh initialization.
 
@@ -21,9 +21,7 @@ class ShrinkPerturb(Regularizer):
     counts_steps = True
 
     def __init__(self, arg: float | None) -> None:
-        if arg is None or arg < 1 or arg != int(arg):
-            raise SpecError(f"the shrink-and-perturb period must be a positive integer number of env steps; got {arg}")
-        self.every = int(arg)
+        self.every = step_period(arg, "shrink-and-perturb")
 
     def after_env_step(self, agent: AgentControl, step: int) -> str | None:
         if step % self.every:
