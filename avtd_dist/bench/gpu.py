@@ -1,8 +1,8 @@
 """`avtd-dist bench gpu`: ms per fused K = 5 update on CUDA, and a paper-gym run's projected wall time.
 
-The fused group runs eagerly on the GPU, and optionally with its networks' passes compiled by
-torch.compile (`--compile`, what a learner on CUDA does by default; a compile failure falls back to
-eager and says so). The projection of a full paper-gym run (300k env steps, 5k warm-up, UTD 20,
+The fused group runs eagerly on the GPU, and optionally with its losses compiled by torch.compile
+with CUDA graphs (`--compile`, what a learner on CUDA does by default; a compile failure falls back
+to eager and says so). The projection of a full paper-gym run (300k env steps, 5k warm-up, UTD 20,
 actor every 20 critic updates) adds the measured cost of one env step with the acting policy.
 Without CUDA it says so and exits 0.
 """
