@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from avtd_dist.config import ConfigError, ExperimentConfig, preset
+from avtd_dist.config import ConfigError, ExperimentConfig, UsageError, check_environment, parse_args
 from avtd_dist.specs import SpecError
 
 USAGE = """usage: avtd-dist COMMAND [options]
@@ -26,40 +26,9 @@ commands:
 `avtd-dist train --help` lists every field."""
 
 
-class UsageError(Exception):
-    """Bad command-line input: printed as one line, exit code 2."""
-
-
 def _fail(message: str) -> int:
     print(f"avtd-dist: error: {message}", file=sys.stderr)
     return 2
-
-
-def parse_train_args(argv: Sequence[str]) -> tuple[ExperimentConfig, bool]:
-    """--preset NAME (default demo) and --dry-run, then the config's fields overriding the preset."""
-    import tyro
-
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="demo")
-    pre.add_argument("--dry-run", action="store_true")
-    known, rest = pre.parse_known_args(list(argv))
-    base = preset(known.preset)
-    config = tyro.cli(ExperimentConfig, default=base, args=rest, prog="avtd-dist train",
-                      description="Train AVTD. Fields override the preset (--preset demo|paper-gym|paper-dmc); "
-                      "--dry-run prints the resolved config and exits.")
-    return config, known.dry_run
-
-
-def validate(config: ExperimentConfig) -> None:
-    """Checks what the dataclasses cannot without the environment, before anything starts: the id is
-    registered and the environment builds with a bounded continuous action space."""
-    from avtd_dist.envs import UnknownEnvError, check_env_id, make_env
-
-    try:
-        check_env_id(config.env)
-        make_env(config.env).close()
-    except (UnknownEnvError, ValueError) as e:
-        raise ConfigError("env", str(e)) from None
 
 
 def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict:
@@ -90,8 +59,8 @@ def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dic
 
 
 def cmd_train(argv: Sequence[str]) -> int:
-    config, dry_run = parse_train_args(argv)
-    validate(config)
+    config, dry_run = parse_args(argv)
+    check_environment(config)
     if dry_run:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
@@ -126,7 +95,7 @@ def cmd_resume(argv: Sequence[str]) -> int:
             os.environ.pop("RAY_ADDRESS", None)
             address = None
         config = dataclasses.replace(config, service=dataclasses.replace(config.service, address=address))
-    validate(config)
+    check_environment(config)
     final = run_experiment(config, Path(args.run_dir), resume=True)
     print(json.dumps({"run_dir": args.run_dir, "env_steps": final.get("env_steps"),
                       "eval_return": final.get("eval_return")}))
@@ -149,7 +118,16 @@ def cmd_eval(argv: Sequence[str]) -> int:
         config = dataclasses.replace(config, eval_episodes=args.episodes)
     config = dataclasses.replace(config, eval_all_agents=True, progress=False)
     runner = SerialRunner(config, Path(args.run_dir))
-    loaded = runner.load_service_checkpoint() if config.backend == "ray" else runner.load_checkpoint(resume=False)
+    if config.backend == "ray":
+        from avtd_dist.service.restore import read_run
+
+        state = read_run(Path(args.run_dir), config, runner.learners, runner.obs_dim, runner.act_dim)
+        if state is not None:
+            runner.restore(state.env_steps, state.train, state.heldout, state.episodes, state.nan_rejections,
+                           state.counts)
+        loaded = state is not None
+    else:
+        loaded = runner.load_checkpoint(resume=False)
     if not loaded:
         raise ConfigError("run_dir", f"{args.run_dir} has no checkpoint to evaluate")
     runner.log.path = Path(args.run_dir) / "eval.jsonl"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -306,3 +307,37 @@ def preset(name: str) -> ExperimentConfig:
     if name not in PRESETS:
         raise ConfigError("preset", f"unknown preset {name!r}; allowed: {', '.join(PRESETS)}")
     return PRESETS[name]
+
+
+class UsageError(Exception):
+    """Bad command-line input that is not a config field (the CLI prints it as one line, exit code 2)."""
+
+
+def parse_args(argv: Sequence[str], prog: str = "avtd-dist train") -> tuple[ExperimentConfig, bool]:
+    """A config from command-line arguments: --preset NAME (default demo) and --dry-run, then any
+    field overriding the preset (`--utd 20 --sac.batch-size 128`). Returns (config, dry_run)."""
+    import argparse
+
+    import tyro
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="demo")
+    pre.add_argument("--dry-run", action="store_true")
+    known, rest = pre.parse_known_args(list(argv))
+    base = preset(known.preset)
+    config = tyro.cli(ExperimentConfig, default=base, args=rest, prog=prog,
+                      description="Train AVTD. Fields override the preset (--preset demo|paper-gym|paper-dmc); "
+                      "--dry-run prints the resolved config and exits.")
+    return config, known.dry_run
+
+
+def check_environment(config: ExperimentConfig) -> None:
+    """Checks what the dataclasses cannot without the environment, before anything starts: the id is
+    registered and the environment builds with a bounded continuous action space. ConfigError("env")."""
+    from avtd_dist.envs import UnknownEnvError, check_env_id, make_env
+
+    try:
+        check_env_id(config.env)
+        make_env(config.env).close()
+    except (UnknownEnvError, ValueError) as e:
+        raise ConfigError("env", str(e)) from None

@@ -1,12 +1,20 @@
-"""Evaluation of deterministic policies, and the Monte-Carlo bias of their critics."""
+"""Evaluation of deterministic policies, the Monte-Carlo bias of their critics, and the metrics record.
+
+`metrics_record` is the one place a metrics.jsonl line is built (the serial runner, `serve` and the
+Ray service's evaluator call it); docs/metrics.md documents its keys.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
+
+if TYPE_CHECKING:
+    from avtd_dist.agent import SACGroup
 
 EVAL_SEED_OFFSET = 10_000_000  # Evaluation episodes never share seeds with training episodes.
 
@@ -85,3 +93,74 @@ def mc_bias(q: np.ndarray, rewards: list[np.ndarray], gamma: float) -> float:
     if len(q_hat) != len(q):
         raise ValueError(f"{len(q)} Q values for {len(q_hat)} steps")
     return float(np.mean(q - q_hat))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalPoint:
+    """The data side of an evaluation at env step `env_steps`: what the acting process knows then."""
+
+    env_steps: int
+    greedy: int | None  # The selected agent (None: none yet, or the uniform ensemble).
+    fractions: Mapping[str, float]  # Each agent's share of the env steps it acted on.
+    train_episodes: int
+    heldout_episodes: int
+    train_transitions: int
+    heldout_transitions: int
+    nan_rejections: int
+    wall_time_s: float
+
+
+def evaluate_agents(env: gym.Env, slots: Sequence[tuple[SACGroup, int]], evaluated: Sequence[int], episodes: int,
+                    seed: int, keep: int, gamma: float) -> tuple[dict[int, float], dict[int, float]]:
+    """Deterministic rollouts of each agent in `evaluated` (slots[a]: its group and member): the mean
+    return of each, and the Monte-Carlo bias of its critic on the first `keep` trajectories."""
+    import torch
+
+    returns: dict[int, float] = {}
+    biases: dict[int, float] = {}
+    for a in evaluated:
+        group, m = slots[a]
+
+        def policy(obs: np.ndarray, group: SACGroup = group, m: int = m) -> np.ndarray:
+            return group.act(m, obs, True)
+
+        ro = rollout(env, policy, episodes, seed, keep=keep)
+        returns[a] = float(np.mean(ro.returns))
+        if ro.obs and sum(len(o) for o in ro.obs):
+            obs = torch.from_numpy(np.concatenate(ro.obs)).to(group.device)
+            act = torch.from_numpy(np.concatenate(ro.actions)).to(group.device)
+            biases[a] = mc_bias(group.q_values(obs, act)[m].cpu().numpy(), ro.rewards, gamma)
+    return returns, biases
+
+
+def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping[str, Sequence[float]],
+                   returns: Mapping[int, float], biases: Mapping[int, float], updates: Sequence[int],
+                   resets: Sequence[int]) -> dict[str, Any]:
+    """One metrics.jsonl record.
+
+    Args:
+        agents: the agents' names (config.agents), in order.
+        point: the data side of the evaluation.
+        diagnostics: per agent, in order, `valid_td`, `train_td` and `q_gap` (Learner.diagnostics).
+        returns, biases: evaluate_agents' results (agents not evaluated have none: null).
+        updates, resets: per agent, critic updates run and resets done.
+    """
+    return {
+        "env_steps": point.env_steps,
+        "greedy_agent": None if point.greedy is None else agents[point.greedy],
+        "eval_return": reported_return(point.greedy, dict(returns)),
+        "train_episodes": point.train_episodes,
+        "heldout_episodes": point.heldout_episodes,
+        "train_transitions": point.train_transitions,
+        "heldout_transitions": point.heldout_transitions,
+        "nan_rejections": point.nan_rejections,
+        "wall_time_s": point.wall_time_s,
+        "agents": {
+            name: {
+                "valid_td": float(diagnostics["valid_td"][a]), "train_td": float(diagnostics["train_td"][a]),
+                "q_gap": float(diagnostics["q_gap"][a]), "mc_bias": biases.get(a), "eval_return": returns.get(a),
+                "updates": int(updates[a]), "selected_frac": point.fractions[name], "resets": int(resets[a]),
+            }
+            for a, name in enumerate(agents)
+        },
+    }

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import typing
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -142,3 +144,13 @@ class Learner:
         for r, s in zip(self.rngs, state["rngs"]):
             r.bit_generator.state = s
         self.diag_rng.bit_generator.state = state["diag_rng"]
+
+
+def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:
+    """Loads a Ray learner's checkpoint at `path` into `learner` (refusing one of other agents); the
+    checkpoint's whole state (the learner's, its step count and replica cursors)."""
+    state = torch.load(path, weights_only=False)
+    if state["names"] != learner.names:
+        raise ValueError(f"{path} holds agents {state['names']}, this learner hosts {learner.names}")
+    learner.load_state_dict(state["learner"])
+    return state

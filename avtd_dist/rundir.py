@@ -1,4 +1,11 @@
-"""Run directories: config.json (resolved), metrics.jsonl (one line per evaluation), checkpoints/."""
+"""Run directories and their layout.
+
+    RUN_DIR/config.json               the resolved config (`avtd-dist resume` reads it)
+    RUN_DIR/metrics.jsonl             one record per evaluation (evaluation.metrics_record)
+    RUN_DIR/checkpoints/state.pt      the serial runner's and `serve`'s checkpoint
+    RUN_DIR/checkpoints/learner-J.pt  learner J of the Ray service
+    RUN_DIR/checkpoints/replay/       the Ray service's persisted replay (sealed blocks and the timeline)
+"""
 
 from __future__ import annotations
 
@@ -11,6 +18,13 @@ from typing import Any
 from avtd_dist.config import ConfigError, ExperimentConfig
 
 CONFIG, METRICS, CHECKPOINTS = "config.json", "metrics.jsonl", "checkpoints"
+CHECKPOINT_FILE = "state.pt"  # In CHECKPOINTS: the serial runner's (and serve's) whole state.
+REPLAY_DIR = "replay"  # In CHECKPOINTS: the Ray service's replay segments.
+
+
+def learner_checkpoint(checkpoint_dir: Path, index: int) -> Path:
+    """Where learner `index` of a Ray run keeps its checkpoint."""
+    return Path(checkpoint_dir) / f"learner-{index}.pt"
 
 
 def default_run_dir(config: ExperimentConfig) -> Path:

@@ -81,10 +81,9 @@ def export_run(run_dir: str | Path) -> Dataset:
     import torch
 
     from avtd_dist import rundir
-    from avtd_dist.runners.serial import CHECKPOINT_FILE
 
     config = rundir.open_existing(run_dir)
-    path = Path(run_dir) / rundir.CHECKPOINTS / CHECKPOINT_FILE
+    path = Path(run_dir) / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
     if not path.is_file():
         raise DatasetError(f"{run_dir}: no checkpoint at {path}; a run writes one when it ends")
     state = torch.load(path, weights_only=False)

@@ -101,7 +101,7 @@ def _load(target: str, clients: int, seconds: float, warmup: float, obs_dim: int
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    from avtd_dist.cli import UsageError
+    from avtd_dist.config import UsageError
     from avtd_dist.envs import env_dims, make_env
 
     if any(c < 1 for c in args.clients) or args.seconds <= 0:

@@ -30,14 +30,8 @@ from avtd_dist.regularizers.base import (
 __all__ = ["AgentControl", "Regularizer", "Site", "SpecError", "WeightSite", "grammar_help", "load_plugins",
            "parse_token", "register", "registry"]
 
-_loaded: list[bool] = []
-
-
-def _load_builtins() -> None:
-    if _loaded:
-        return
-    _loaded.append(True)
-    from avtd_dist.regularizers import paper, residual, shrink_perturb  # noqa: F401  (they register)
+# The built-ins register on import (they import torch only inside their hooks, so this stays light).
+from avtd_dist.regularizers import paper, residual, shrink_perturb  # noqa: E402, F401
 
 
 def load_plugins(plugins: Iterable[str]) -> None:

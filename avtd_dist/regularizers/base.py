@@ -191,10 +191,7 @@ def register(name: str) -> Callable[[R], R]:
 
 
 def registry() -> Mapping[str, type[Regularizer]]:
-    """The registered tokens (the built-ins loaded first)."""
-    from avtd_dist.regularizers import _load_builtins
-
-    _load_builtins()
+    """The registered tokens."""
     return dict(_REGISTRY)
 
 
@@ -203,9 +200,6 @@ _SUFFIX = {"": 1.0, "k": 1e3, "m": 1e6}
 
 def parse_token(token: str) -> Regularizer:
     """One token (``wd0.01``, ``reset100k``, ``ln``) → its Regularizer; SpecError naming what is wrong."""
-    from avtd_dist.regularizers import _load_builtins
-
-    _load_builtins()
     text = token.strip().lower()
     # A name may end in a letter the argument can also hold (e, k, m): take the longest
     # registered name that the token starts with.
@@ -225,8 +219,6 @@ def parse_token(token: str) -> Regularizer:
             arg = float(digits) * _SUFFIX[suffix]
         except ValueError:
             raise SpecError(f"spec token {token!r} has a bad number {rest!r}; {grammar_help()}") from None
-    if rest and rest[-1] in "km" and not cls.counts_steps:
-        raise SpecError(f"spec token {token!r}: only step counts (reset, snp, …) take a k/m suffix; {grammar_help()}")
     try:
         reg = cls.__new__(cls)
         reg.token = text
@@ -237,8 +229,5 @@ def parse_token(token: str) -> Regularizer:
 
 
 def grammar_help() -> str:
-    from avtd_dist.regularizers import _load_builtins
-
-    _load_builtins()
     return ("tokens joined by '+', each a registered name with an optional number (k/m: ×10³/×10⁶): "
             f"{', '.join(sorted(_REGISTRY))} (e.g. ln+wd0.01, droq0.01, reset100k)")

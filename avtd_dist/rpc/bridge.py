@@ -5,12 +5,11 @@ The bridge stands where the serial runner's Collector stands. It is built over a
 checkpoints), so a client that follows BeginEpisode → Act → SendTransitions step by step, and
 resets each episode with the seed it is given, produces the same data and the same updates as
 `avtd-dist train` (tests/rpc/test_rpc_parity.py). One worker thread runs the learners; the rate
-limiter (DESIGN.md §4, Reverb's SampleToInsertRatio) holds back Act, BeginEpisode and every
+limiter (Reverb's SampleToInsertRatio; docs/architecture.md) holds back Act, BeginEpisode and every
 transition while a learner is more than `tolerance` updates behind UTD × (train transitions −
 warm-up); with tolerance 0 each env step waits until its updates, resets, scores and
 evaluation are done, exactly as in the serial loop. With tolerance > 0 the worker still processes
-step s as the serial loop would at step s (the updates due at s, resets, scores, and an evaluation
-recorded under env step s with the transition and episode counts at s). What it reads live may
+step s as the serial loop would at step s (SerialRunner.process with the data counts at s). What it reads live may
 already include later data: the buffers (updates and diagnostics sample them, and update_scores
 checks their sizes), the selection fractions and the NaN count.
 
@@ -31,8 +30,8 @@ from concurrent.futures import Future
 
 import numpy as np
 
+from avtd_dist.algorithm import Counts
 from avtd_dist.collector import episode_seed
-from avtd_dist.learner import allowed_updates
 from avtd_dist.rpc.batcher import ActBatcher
 from avtd_dist.rpc.codecs import BadMessage
 from avtd_dist.runners.serial import SerialRunner
@@ -93,9 +92,9 @@ class Bridge:
         self.model_lock = threading.Lock()  # Forward passes never interleave with an update or a reset.
         self.env_steps = self.processed = runner.env_steps
         self.finished = dict(runner.episodes)  # Episodes ended, per split, among the steps received.
-        # (train transitions, held-out transitions, episodes ended) after each step received and not yet
-        # processed: the worker processes step s with the counts at s (runner.env_steps, .episodes follow it).
-        self.counts: collections.deque[tuple[int, int, dict[str, int]]] = collections.deque()
+        # The data counts after each step received and not yet processed: the worker processes step s
+        # with the counts at s (SerialRunner.process).
+        self.counts: collections.deque[Counts] = collections.deque()
         self.episodes: collections.OrderedDict[int, OpenEpisode] = collections.OrderedDict()
         self.error: str | None = None
         self.stopping = False
@@ -115,12 +114,12 @@ class Bridge:
             return learner.group.act(m, obs, deterministic, None if deterministic else self.runner.act_generator)
 
     def _lagging(self) -> bool:
-        nxt = self.runner.next_checkpoint
-        if nxt and self.env_steps >= nxt and self.processed < self.env_steps:
+        schedule = self.runner.algorithm.schedule
+        if schedule.checkpoint_due(self.env_steps, self.runner.next_checkpoint) and self.processed < self.env_steps:
             return True  # A periodic checkpoint is due: it needs the learners caught up (any tolerance).
         if self.tolerance == 0:
             return self.processed < self.env_steps
-        due = allowed_updates(self.runner.train.inserted, self.config.warmup, self.config.utd)
+        due = schedule.updates_due(self.runner.train.inserted)
         return due - min(lr.updates for lr in self.runner.learners) > self.tolerance
 
     def _serviceable(self) -> None:
@@ -252,44 +251,33 @@ class Bridge:
         ep.next_step += 1
         self.env_steps += 1
         if s.terminated or s.truncated:
-            # A new dict: the counts of the steps queued before keep the old one (shared, never changed).
-            self.finished = {**self.finished, ep.split: self.finished[ep.split] + 1}
+            self.finished[ep.split] += 1
             self.episodes.pop(s.episode, None)
-        self.counts.append((runner.train.inserted, runner.heldout.inserted, self.finished))
+        self.counts.append(Counts(self.env_steps, runner.train.inserted, runner.heldout.inserted,
+                                  self.finished["train"], self.finished["heldout"]))
         self.cond.notify_all()
 
     # ----------------------------------------------------------------- the learners' thread
     def _work(self) -> None:
-        cfg, runner = self.config, self.runner
+        runner, schedule = self.runner, self.runner.algorithm.schedule
         try:
             while True:
                 with self.cond:
                     self.cond.wait_for(lambda: self.processed < self.env_steps or self.stopping)
                     if self.processed >= self.env_steps:
                         return
-                    s = self.processed + 1
-                    train_n, heldout_n, finished = self.counts.popleft()  # The counts at step s.
-                    due = allowed_updates(train_n, cfg.warmup, cfg.utd)
+                    counts = self.counts.popleft()  # Step processed + 1, with the counts at it.
                 with self.model_lock:
-                    runner.env_steps, runner.episodes = s, finished
-                    for lr in runner.learners:
-                        if due > lr.updates:
-                            lr.update(runner.train, due - lr.updates)
-                    for lr in runner.learners:
-                        lr.maybe_reset(s)
-                    if s % cfg.avtd.validate_every == 0:
-                        runner.update_scores()
-                    if s % cfg.eval_every == 0 or s == cfg.steps:
-                        runner.evaluate((train_n, heldout_n))
+                    runner.process(counts)  # Algorithm 1's work after the step, as the serial loop does it.
                 with self.cond:
-                    self.processed = s
+                    s = self.processed = counts.env_steps
                     # Periodic checkpoints once the learners are caught up (_lagging holds new data for them);
                     # open episodes do not block them (see the module docstring for their fate on resume).
-                    caught_up = self.processed == self.env_steps
-                    if s == cfg.steps or (runner.next_checkpoint and s >= runner.next_checkpoint and caught_up):
+                    due = schedule.checkpoint_due(s, runner.next_checkpoint)
+                    if s == self.config.steps or (due and self.processed == self.env_steps):
                         self._save_locked()
-                        if runner.next_checkpoint and s >= runner.next_checkpoint:
-                            runner.next_checkpoint += cfg.checkpoint_every
+                        if due:
+                            runner.next_checkpoint = schedule.next_checkpoint(s)
                     self.cond.notify_all()
         except Exception as e:  # noqa: BLE001 - reported through Status and every later call
             with self.cond:
@@ -342,7 +330,7 @@ class Bridge:
                             "updates": updates[a], "selected_frac": fracs[n], "greedy": a == greedy}
                            for a, n in enumerate(self.config.agents)],
                 "learner": {"alive": self.worker.is_alive(), "min_updates": min(updates),
-                            "updates_due": allowed_updates(runner.train.inserted, self.config.warmup, self.config.utd),
+                            "updates_due": runner.algorithm.schedule.updates_due(runner.train.inserted),
                             "pending_steps": self.env_steps - self.processed, "error": self.error or ""},
                 "done": self.done and self.processed >= self.env_steps, "open_episodes": len(self.episodes),
                 "last_eval_return": float("nan") if last_return is None else float(last_return),

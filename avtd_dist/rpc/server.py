@@ -17,7 +17,7 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from avtd_dist.config import ConfigError
+from avtd_dist.config import ConfigError, UsageError, check_environment, parse_args
 from avtd_dist.rpc.bridge import Bridge
 from avtd_dist.rpc.security import Security, read_token, split_address
 from avtd_dist.rpc.servicer import AvtdServicer, register
@@ -120,7 +120,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str]) -> int:
     from avtd_dist import rundir
-    from avtd_dist.cli import UsageError, parse_train_args, validate
     from avtd_dist.runners.serial import SerialRunner
 
     args, rest = _parser().parse_known_args(list(argv))
@@ -136,8 +135,8 @@ def main(argv: Sequence[str]) -> int:
             raise UsageError(f"--resume takes no experiment fields; got {' '.join(rest)}")
         config = rundir.open_existing(args.resume)
     else:
-        config, _ = parse_train_args(rest)
-        validate(config)
+        config, _ = parse_args(rest, prog="avtd-dist serve")
+        check_environment(config)
         if config.backend != "serial":
             # The bridge drives in-process learners; the Ray service's actors are not behind it yet.
             raise ConfigError("backend", f"serve runs its learners in-process (serial); got {config.backend!r}")

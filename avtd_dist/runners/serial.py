@@ -11,27 +11,26 @@ import numpy as np
 import torch
 
 from avtd_dist import rundir
+from avtd_dist.algorithm import AlgorithmStep, Counts, StepOutcome
 from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
-from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
-from avtd_dist.learner import Learner, allowed_updates, learner_groups
+from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
+from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
-
-CHECKPOINT_FILE = "state.pt"
 
 
 class SerialRunner:
     """Runs one experiment in this process.
 
     Per environment step: choose the acting agent (ε-rule), step, insert into D or D_heldout,
-    then give every agent its UTD critic updates for each new training transition past the
-    warm-up; recompute selection scores every `validate_every` steps and evaluate every
-    `eval_every` steps.
+    then Algorithm 1's work after the step (algorithm.AlgorithmStep): every agent's UTD critic
+    updates for each new training transition past the warm-up, resets, the selection scores every
+    `validate_every` steps and an evaluation every `eval_every` steps.
 
     Args:
         config: the experiment.
@@ -51,6 +50,7 @@ class SerialRunner:
         self.selector = Selector.from_config(config, np.random.default_rng([config.seed, 5]))
         self.learners = [Learner(config, g, self.obs_dim, self.act_dim) for g in learner_groups(config)]
         self.slots = [(learner, m) for learner in self.learners for m in range(len(learner.indices))]
+        self.algorithm = AlgorithmStep(config, self.learners)
         self.act_generator = torch.Generator().manual_seed(config.seed * 7 + 4)
         self.env_steps = 0
         self.episodes = {"train": 0, "heldout": 0}
@@ -67,89 +67,65 @@ class SerialRunner:
         return lambda obs: learner.group.act(m, obs, deterministic, self.act_generator)
 
     def step(self) -> None:
-        cfg = self.config
+        """One env step with the acting agent of the ε-rule, then Algorithm 1's work after it (`process`)."""
         agent = self.selector.choose()
-        warm = len(self.train) < cfg.warmup
+        warm = len(self.train) < self.config.warmup
         step = self.collector.step(agent, None if warm else self.policy(agent, deterministic=False))
-        self.env_steps += 1
         if not step.rejected:
             buffer = self.train if step.split == "train" else self.heldout
             buffer.add(step.obs, step.action, step.reward, step.next_obs, step.terminated, step.truncated,
                        step.episode)
+        episodes = dict(self.episodes)
         for split, _, _ in self.collector.finished:
-            self.episodes[split] += 1
+            episodes[split] += 1
         self.collector.finished.clear()
-        if step.split == "train" and not step.rejected:
-            due = allowed_updates(self.train.inserted, cfg.warmup, cfg.utd)
-            for learner in self.learners:
-                if due > learner.updates:
-                    learner.update(self.train, due - learner.updates)
-        for learner in self.learners:
-            learner.maybe_reset(self.env_steps)
-        if self.env_steps % cfg.avtd.validate_every == 0:
-            self.update_scores()
-        if self.env_steps % cfg.eval_every == 0 or self.env_steps == cfg.steps:
-            self.evaluate()
+        self.process(Counts(self.env_steps + 1, self.train.inserted, self.heldout.inserted, episodes["train"],
+                            episodes["heldout"]))
+
+    def process(self, counts: Counts) -> StepOutcome:
+        """Algorithm 1 after env step `counts.env_steps` (algorithm.AlgorithmStep): the updates due,
+        resets, the selection scores and the evaluation, with the data counts of that step. The serial
+        loop calls it after each step it takes; `serve` after each step a client sent."""
+        self.env_steps = counts.env_steps
+        self.episodes = {"train": counts.train_episodes, "heldout": counts.heldout_episodes}
+        outcome = self.algorithm(counts, self.train, self.heldout)
+        if outcome.scores is not None:
+            self.selector.update_scores(outcome.scores)
+        if outcome.evaluate:
+            self.evaluate(counts)
+        return outcome
 
     def update_scores(self) -> None:
-        metric = self.config.avtd.selection
-        if metric == "random" or metric.startswith("fixed:"):
-            return
-        if metric == "valid_td" and len(self.heldout) == 0:
-            return  # Before the first held-out episode: uniform choices.
-        if metric != "valid_td" and self.train.inserted <= self.config.warmup:
-            return
-        scores = np.concatenate([lr.score(metric, self.train, self.heldout) for lr in self.learners])
-        self.selector.update_scores(scores)
+        """Recomputes the selection scores on the buffers as they are (when the metric has a value)."""
+        if self.algorithm.schedule.scores_measurable(self.train.inserted, self.heldout.inserted):
+            metric = self.config.avtd.selection
+            self.selector.update_scores(np.concatenate([lr.score(metric, self.train, self.heldout)
+                                                        for lr in self.learners]))
 
     # ----------------------------------------------------------------- evaluation and logging
-    def evaluate(self, transitions: tuple[int, int] | None = None) -> dict[str, Any]:
-        """One metrics.jsonl record of the current agents.
+    def evaluate(self, counts: Counts | None = None) -> dict[str, Any]:
+        """Evaluates the current agents and logs one metrics.jsonl record (evaluation.metrics_record).
 
-        transitions: the (train, held-out) counts to record; None: the buffers' (a caller processing a
-        step after more data arrived, as `serve` with slack, passes those of the step).
+        counts: the step's data counts to record (None: the step and the buffers as they are now).
         """
         cfg = self.config
-        train_n, heldout_n = transitions if transitions is not None else (self.train.inserted, self.heldout.inserted)
+        if counts is None:
+            counts = Counts(self.env_steps, self.train.inserted, self.heldout.inserted, self.episodes["train"],
+                            self.episodes["heldout"])
         greedy = self.selector.greedy
-        evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents)
         diag: dict[str, list[float]] = {}
         for lr in self.learners:
             for key, vals in lr.diagnostics(self.train, self.heldout).items():
                 diag.setdefault(key, []).extend(vals.tolist())
-        returns: dict[int, float] = {}
-        biases: dict[int, float] = {}
-        for a in evaluated:
-            ro = rollout(self.eval_env, self.policy(a, deterministic=True), cfg.eval_episodes, cfg.seed,
-                         keep=cfg.mc_trajectories)
-            returns[a] = float(np.mean(ro.returns))
-            learner, m = self.slots[a]
-            if ro.obs and sum(len(o) for o in ro.obs):
-                q = learner.group.q_values(torch.from_numpy(np.concatenate(ro.obs)).to(learner.group.device),
-                                           torch.from_numpy(np.concatenate(ro.actions)).to(learner.group.device))
-                biases[a] = mc_bias(q[m].cpu().numpy(), ro.rewards, cfg.sac.gamma)
-        fracs = self.selector.selected_fractions()
-        elapsed = time.perf_counter() - self.started
-        record = {
-            "env_steps": self.env_steps,
-            "greedy_agent": None if greedy is None else cfg.agents[greedy],
-            "eval_return": reported_return(greedy, returns),
-            "train_episodes": self.episodes["train"],
-            "heldout_episodes": self.episodes["heldout"],
-            "train_transitions": train_n,
-            "heldout_transitions": heldout_n,
-            "nan_rejections": self.collector.nan_rejections,
-            "wall_time_s": elapsed,
-            "agents": {
-                name: {
-                    "valid_td": diag["valid_td"][a], "train_td": diag["train_td"][a], "q_gap": diag["q_gap"][a],
-                    "mc_bias": biases.get(a), "eval_return": returns.get(a),
-                    "updates": self.slots[a][0].updates, "selected_frac": fracs[name],
-                    "resets": self.slots[a][0].group.resets[self.slots[a][1]],
-                }
-                for a, name in enumerate(cfg.agents)
-            },
-        }
+        groups = [(lr.group, m) for lr, m in self.slots]
+        returns, biases = evaluate_agents(self.eval_env, groups, evaluated_agents(greedy, len(self.slots),
+                                                                                  cfg.eval_all_agents),
+                                          cfg.eval_episodes, cfg.seed, cfg.mc_trajectories, cfg.sac.gamma)
+        point = EvalPoint(counts.env_steps, greedy, self.selector.selected_fractions(), counts.train_episodes,
+                          counts.heldout_episodes, counts.train_transitions, counts.heldout_transitions,
+                          self.collector.nan_rejections, time.perf_counter() - self.started)
+        record = metrics_record(cfg.agents, point, diag, returns, biases, [lr.updates for lr, _ in self.slots],
+                                [lr.group.resets[m] for lr, m in self.slots])
         self.log.write(record)
         self.last_eval = record
         return record
@@ -167,9 +143,10 @@ class SerialRunner:
         try:
             while self.env_steps < cfg.steps and not self._stop:
                 self.step()
-                if self.next_checkpoint and self.env_steps >= self.next_checkpoint and self.collector.at_boundary:
+                if self.collector.at_boundary and self.algorithm.schedule.checkpoint_due(self.env_steps,
+                                                                                        self.next_checkpoint):
                     self.save_checkpoint()
-                    self.next_checkpoint += cfg.checkpoint_every
+                    self.next_checkpoint = self.algorithm.schedule.next_checkpoint(self.env_steps)
                 if bar is not None and (self.env_steps % 50 == 0 or self.env_steps == cfg.steps):
                     bar.n = self.env_steps
                     bar.set_postfix(self.progress(), refresh=True)
@@ -206,41 +183,22 @@ class SerialRunner:
         }
 
     def save_checkpoint(self) -> Path:
-        path = self.run_dir / rundir.CHECKPOINTS / CHECKPOINT_FILE
+        path = self.run_dir / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
         tmp = path.with_suffix(".tmp")
         torch.save(self.state_dict(), tmp)
         tmp.replace(path)  # Atomic: a crash mid-write leaves the previous checkpoint.
         return path
 
-    def load_service_checkpoint(self) -> bool:
-        """A Ray run's state, for `avtd-dist eval`: every learner's checkpoint and the replay's segments.
-
-        The agents are as their learners last checkpointed them (`env_steps`: the earliest of those
-        steps); the buffers are the replay as persisted, and the greedy agent is the one with the
-        lowest selection score on it now. False if a learner checkpoint or the replay is missing.
-        """
-        from avtd_dist.service.blocks import default_block_size
-        from avtd_dist.service.driver import REPLAY_DIR
-        from avtd_dist.service.learner_core import checkpoint_path, restore_learner
-        from avtd_dist.service.replay_store import ReplayStore
-
-        ckpt = self.run_dir / rundir.CHECKPOINTS
-        paths = [checkpoint_path(ckpt, j) for j in range(len(self.learners))]
-        if not all(p.exists() for p in paths) or not (ckpt / REPLAY_DIR).is_dir():
-            return False
-        steps = [int(restore_learner(lr, path)["steps_done"]) for lr, path in zip(self.learners, paths)]
-        store = ReplayStore(self.obs_dim, self.act_dim, self.config.steps, ckpt / REPLAY_DIR,
-                            default_block_size(self.obs_dim, self.act_dim))
-        worker = store.worker_state()
-        self.train, self.heldout = store.train, store.heldout  # type: ignore[assignment]
-        self.env_steps = min(steps)
-        self.episodes = dict(worker["episodes"])
-        self.collector.nan_rejections = worker["nan_rejections"]
-        counts = np.zeros(len(self.config.agents), np.int64)
-        counts[: len(worker["counts"])] = worker["counts"]
-        self.selector.counts = counts
+    def restore(self, env_steps: int, train: ReplayBuffer, heldout: ReplayBuffer, episodes: dict[str, int],
+                nan_rejections: int, counts: np.ndarray) -> None:
+        """Takes another backend's state (the learners already loaded): `avtd-dist eval` of a Ray run
+        (service.restore.read_run). The greedy agent is the one with the lowest selection score now."""
+        self.train, self.heldout = train, heldout
+        self.env_steps = env_steps
+        self.episodes = dict(episodes)
+        self.collector.nan_rejections = nan_rejections
+        self.selector.counts = np.asarray(counts, np.int64)
         self.update_scores()
-        return True
 
     def load_checkpoint(self, resume: bool = True) -> bool:
         """Restores the last checkpoint, if any. A run stopped mid-episode begins a fresh episode.
@@ -248,7 +206,7 @@ class SerialRunner:
         resume: the run goes on from here, so metrics.jsonl loses the records after the checkpoint
         (the run redoes them); False (`avtd-dist eval`) leaves the log as it is.
         """
-        path = self.run_dir / rundir.CHECKPOINTS / CHECKPOINT_FILE
+        path = self.run_dir / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
         if not path.exists():
             return False
         state = torch.load(path, weights_only=False)

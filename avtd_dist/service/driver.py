@@ -27,9 +27,9 @@ from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError, RayTa
 from avtd_dist import rundir
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
+from avtd_dist.learner import learner_groups
 from avtd_dist.service import placement
 from avtd_dist.service.blocks import default_block_size
-from avtd_dist.service.env_core import learner_groups
 from avtd_dist.service.env_worker import EnvWorker
 from avtd_dist.service.evaluator import EvaluatorActor
 from avtd_dist.service.learner_actor import LearnerActor
@@ -37,7 +37,6 @@ from avtd_dist.service.replay_actor import ReplayActor
 from avtd_dist.service.selector_actor import SelectorActor
 
 CALL_DEADLINE_S = 600.0  # How long the driver retries an actor that is restarting before it gives up.
-REPLAY_DIR = "replay"
 GCS_LOST_AFTER_S = 45.0  # The cluster counts as gone when its GCS takes no connection this long (Ray: 60 s).
 EXIT_CLUSTER_GONE = 3
 
@@ -113,7 +112,7 @@ class Service:
                  "learners": [f"avtd-learner{j}-{tag}" for j in range(len(self.groups))]}
         self.replay = ray.remote(ReplayActor).options(num_cpus=p.small["replay"], max_concurrency=32,
                                                       name=names["replay"], **common).remote(
-            self.obs_dim, self.act_dim, cfg.steps, str(ckpt / REPLAY_DIR), self.block_size)
+            self.obs_dim, self.act_dim, cfg.steps, str(ckpt / rundir.REPLAY_DIR), self.block_size)
         threads = cfg.torch_threads or p.torch_threads
         self.learners = [
             ray.remote(LearnerActor).options(num_cpus=p.learner_cpus, num_gpus=p.learner_gpus, max_concurrency=8,

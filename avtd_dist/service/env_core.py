@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from avtd_dist.algorithm import Schedule
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
@@ -21,7 +22,7 @@ from avtd_dist.networks import TanhGaussianActor
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
 from avtd_dist.service.resend import ResendBuffer
-from avtd_dist.service.timeline import HELDOUT, TRAIN, columns, eval_due
+from avtd_dist.service.timeline import HELDOUT, TRAIN, columns
 
 
 class PolicyBank:
@@ -79,7 +80,7 @@ class EnvCore:
         self.score_tag = 0  # Env step of the scores in use.
         # An evaluation due at step s whose point the replay never got (the previous incarnation died
         # after step s's records were acknowledged, before its event was): this one sends it.
-        self.eval_missing = s > 0 and eval_due(config, s) and not state["event_at_n"]
+        self.eval_missing = s > 0 and Schedule(config).eval_due(s) and not state["event_at_n"]
 
     def step(self) -> None:
         """One env step with the acting agent of the ε-rule; its record joins the resend buffer."""

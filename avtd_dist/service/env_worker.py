@@ -18,12 +18,13 @@ from typing import Any
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError
 
+from avtd_dist.algorithm import Schedule
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.runtime import configure_torch, torch_settings
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.rate_limiter import RateLimiter
 from avtd_dist.service.scoreboard import PushOrder
-from avtd_dist.service.timeline import eval_due, resolve, scores_due
+from avtd_dist.service.timeline import resolve
 
 RPC_ERRORS = (RayActorError, GetTimeoutError)
 DOWN_RETRY_S = 2.0  # A learner that did not answer is asked again after this long.
@@ -39,6 +40,7 @@ class EnvWorker:
         self.replay, self.learners = resolve(replay), [resolve(h) for h in learners]
         self.core = EnvCore(cfg, ray.get(self.replay.worker_state.remote()))
         self.limiter = RateLimiter.from_config(cfg)
+        self.schedule = Schedule(cfg)
         self.lockstep = cfg.service.tolerance == 0 and cfg.service.weight_sync_every == 1
         n = len(learners)
         self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
@@ -128,7 +130,7 @@ class EnvWorker:
         """Lockstep: every live learner done with step s, then, when due, the selector's scores of s."""
         core = self.core
         self._sync(self._live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
-        if scores_due(self.config, s, core.train_inserted, core.heldout_inserted):
+        if self.schedule.scores_due(s, core.train_inserted, core.heldout_inserted):
             self._apply_scores(wait_for=s)
 
     def _send_eval(self, s: int) -> None:
@@ -170,7 +172,7 @@ class EnvWorker:
                     if core.resend.unsent >= sv.chunk_size:
                         self._flush()
                     self._rate_limit()
-                if eval_due(cfg, s):
+                if self.schedule.eval_due(s):
                     self._send_eval(s)
             self._flush()
             self.finished = core.env_steps >= cfg.steps

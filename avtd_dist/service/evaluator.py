@@ -1,8 +1,8 @@
 """Evaluation in its own process: deterministic rollouts of snapshot policies, so collection never waits.
 
-`EvaluatorCore.record` builds the metrics.jsonl line of one evaluation point from the env
-worker's part (greedy agent, selection fractions, counts) and each learner's snapshot taken at
-that step, with the keys and the numbers SerialRunner.evaluate writes.
+`EvaluatorCore.record` builds the metrics.jsonl line of one evaluation point (evaluation.metrics_record,
+as the serial runner does) from the env worker's part (greedy agent, selection fractions, counts) and
+each learner's snapshot taken at that step.
 """
 
 from __future__ import annotations
@@ -10,15 +10,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import numpy as np
-import torch
-
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
-from avtd_dist.evaluation import evaluated_agents, mc_bias, reported_return, rollout
-from avtd_dist.learner import Learner
+from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
+from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.runtime import configure_torch, torch_settings
-from avtd_dist.service.env_core import learner_groups
 from avtd_dist.service.timeline import resolve
 
 
@@ -50,46 +46,20 @@ class EvaluatorCore:
             model.actor.load_state_dict(snap["actor"])
             model.critic.load_state_dict(snap["critic"])
         greedy = point["greedy"]
-        evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents)
         diag: dict[str, list[float]] = {}
         for snap in snapshots:
             for key, vals in snap["diag"].items():
                 diag.setdefault(key, []).extend(vals)
-        returns: dict[int, float] = {}
-        biases: dict[int, float] = {}
-        for a in evaluated:
-            j, m = self.slots[a]
-            group = self.models[j]
-            def policy(obs: np.ndarray, g: Any = group, m: int = m) -> np.ndarray:
-                return g.act(m, obs, True)
-
-            ro = rollout(self.eval_env, policy, cfg.eval_episodes, cfg.seed, keep=cfg.mc_trajectories)
-            returns[a] = float(np.mean(ro.returns))
-            if ro.obs and sum(len(o) for o in ro.obs):
-                obs, act = np.concatenate(ro.obs), np.concatenate(ro.actions)
-                q = group.q_values(torch.from_numpy(obs), torch.from_numpy(act))
-                biases[a] = mc_bias(q[m].cpu().numpy(), ro.rewards, cfg.sac.gamma)
-        return {
-            "env_steps": point["env_steps"],
-            "greedy_agent": None if greedy is None else cfg.agents[greedy],
-            "eval_return": reported_return(greedy, returns),
-            "train_episodes": point["train_episodes"],
-            "heldout_episodes": point["heldout_episodes"],
-            "train_transitions": point["train_transitions"],
-            "heldout_transitions": point["heldout_transitions"],
-            "nan_rejections": point["nan_rejections"],
-            "wall_time_s": max(0.0, point["time"] - started),
-            "agents": {
-                name: {
-                    "valid_td": diag["valid_td"][a], "train_td": diag["train_td"][a], "q_gap": diag["q_gap"][a],
-                    "mc_bias": biases.get(a), "eval_return": returns.get(a),
-                    "updates": snapshots[self.slots[a][0]]["updates"],
-                    "selected_frac": point["fractions"][name],
-                    "resets": snapshots[self.slots[a][0]]["resets"][self.slots[a][1]],
-                }
-                for a, name in enumerate(cfg.agents)
-            },
-        }
+        slots = [(self.models[j], m) for j, m in self.slots]
+        evaluated = evaluated_agents(greedy, len(slots), cfg.eval_all_agents)
+        returns, biases = evaluate_agents(self.eval_env, slots, evaluated, cfg.eval_episodes, cfg.seed,
+                                          cfg.mc_trajectories, cfg.sac.gamma)
+        data = EvalPoint(point["env_steps"], greedy, point["fractions"], point["train_episodes"],
+                         point["heldout_episodes"], point["train_transitions"], point["heldout_transitions"],
+                         point["nan_rejections"], max(0.0, point["time"] - started))
+        return metrics_record(cfg.agents, data, diag, returns, biases,
+                              [snapshots[j]["updates"] for j, _ in self.slots],
+                              [snapshots[j]["resets"][m] for j, m in self.slots])
 
 
 class EvaluatorActor:

@@ -1,10 +1,10 @@
 """A learner's work in the service: replay the step timeline on a local replica, under the rate limiter.
 
-At env step s a LearnerCore does what SerialRunner.step does for its agents at s: show the step's
-transition to its replica, run updates up to UTD × (inserted − warm-up), apply Reset, recompute
-its selection scores when due and keep a snapshot for the evaluation when due. It gets there at its
-own pace (the env worker waits for it only as far as the rate limiter says), so with tolerance 0 it
-computes exactly what the serial runner computes.
+At env step s a LearnerCore does Algorithm 1's step (algorithm.AlgorithmStep) for its agents: show
+the step's transition to its replica, run updates up to UTD × (inserted − warm-up) one at a time,
+then `finish` the step (resets, its selection scores when due, a snapshot for the evaluation when
+due). It gets there at its own pace (the env worker waits for it only as far as the rate limiter
+says), so with tolerance 0 it computes exactly what the serial runner computes.
 """
 
 from __future__ import annotations
@@ -17,29 +17,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from avtd_dist import rundir
+from avtd_dist.algorithm import AlgorithmStep, Counts
 from avtd_dist.config import ExperimentConfig
-from avtd_dist.learner import Learner
+from avtd_dist.learner import Learner, restore_learner
 from avtd_dist.service.blocks import BlockBuffer
 from avtd_dist.service.rate_limiter import RateLimiter
-from avtd_dist.service.timeline import TRAIN, eval_due, scores_due
+from avtd_dist.service.timeline import TRAIN
 
 
 def _clone(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().clone() for k, v in sd.items()}
-
-
-def checkpoint_path(checkpoint_dir: Path, index: int) -> Path:
-    """Where learner `index` of a run keeps its checkpoint."""
-    return checkpoint_dir / f"learner-{index}.pt"
-
-
-def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:
-    """Loads the checkpoint at `path` into `learner` (refusing one of other agents); the whole state."""
-    state = torch.load(path, weights_only=False)
-    if state["names"] != learner.names:
-        raise ValueError(f"{path} holds agents {state['names']}, this learner hosts {learner.names}")
-    learner.load_state_dict(state["learner"])
-    return state
 
 
 class LearnerCore:
@@ -58,6 +46,7 @@ class LearnerCore:
                  block_size: int, checkpoint_dir: Path | None) -> None:
         self.config, self.index = config, index
         self.learner = Learner(config, indices, obs_dim, act_dim)
+        self.algorithm = AlgorithmStep(config, [self.learner])  # Algorithm 1's step, for the agents hosted here.
         self.names = self.learner.names
         self.limiter = RateLimiter.from_config(config)
         self.train = BlockBuffer(obs_dim, act_dim, block_size)
@@ -72,7 +61,7 @@ class LearnerCore:
         self.update_time = 0.0  # Seconds spent in update math.
         self.every = config.service.learner_checkpoint_every
         self.next_checkpoint = self.every
-        self.path = None if checkpoint_dir is None else checkpoint_path(checkpoint_dir, index)
+        self.path = None if checkpoint_dir is None else rundir.learner_checkpoint(checkpoint_dir, index)
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)  # A node that has not seen the run directory.
         self.restored = self.load_checkpoint()
@@ -129,12 +118,11 @@ class LearnerCore:
         return True
 
     def _finish_step(self, s: int) -> None:
-        cfg = self.config
-        self.learner.maybe_reset(s)
-        if scores_due(cfg, s, self.train.inserted, len(self.heldout)):
-            scores = self.learner.score(cfg.avtd.selection, self.train, self.heldout)  # type: ignore[arg-type]
-            self.report = {"env_steps": s, "scores": [float(x) for x in scores], "updates": self.updates}
-        if eval_due(cfg, s):
+        outcome = self.algorithm.finish(Counts(s, self.train.inserted, self.heldout.inserted), self.train,
+                                        self.heldout)
+        if outcome.scores is not None:
+            self.report = {"env_steps": s, "scores": [float(x) for x in outcome.scores], "updates": self.updates}
+        if outcome.evaluate:
             self.snapshots[s] = self.snapshot(s)
         self.steps_done, self.pos, self.exposed = s, self.pos + 1, False
         if self.path is not None and self.every and self.updates >= self.next_checkpoint:
@@ -142,7 +130,7 @@ class LearnerCore:
             self.next_checkpoint = (self.updates // self.every + 1) * self.every
 
     def snapshot(self, s: int) -> dict[str, Any]:
-        """What the evaluation of step s needs from this learner, taken at s (SerialRunner.evaluate)."""
+        """What the evaluation of step s needs from this learner, taken at s (evaluation.metrics_record)."""
         diag = self.learner.diagnostics(self.train, self.heldout)  # type: ignore[arg-type]
         group = self.learner.group
         return {"env_steps": s, "diag": {k: [float(x) for x in v] for k, v in diag.items()},

@@ -20,7 +20,7 @@ import ray
 from ray.exceptions import RayActorError
 
 from avtd_dist.config import ExperimentConfig
-from avtd_dist.service.env_core import learner_groups
+from avtd_dist.learner import learner_groups
 from avtd_dist.service.scoreboard import ScoreBoard
 from avtd_dist.service.timeline import resolve
 

@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-from avtd_dist.config import ExperimentConfig
 from avtd_dist.replay import FIELDS
 
 TRAIN, HELDOUT = 0, 1
@@ -28,21 +27,6 @@ def resolve(actor: Any) -> Any:
 
         return ray.get_actor(actor)
     return actor
-
-
-def scores_due(config: ExperimentConfig, env_steps: int, train_inserted: int, heldout_len: int) -> bool:
-    """Whether the selection scores are recomputed after env step `env_steps` (SerialRunner.update_scores)."""
-    metric = config.avtd.selection
-    if env_steps % config.avtd.validate_every != 0 or metric == "random" or metric.startswith("fixed:"):
-        return False
-    if metric == "valid_td":
-        return heldout_len > 0  # Before the first held-out episode: uniform choices.
-    return train_inserted > config.warmup
-
-
-def eval_due(config: ExperimentConfig, env_steps: int) -> bool:
-    """Whether an evaluation (one metrics.jsonl line) follows env step `env_steps`."""
-    return env_steps % config.eval_every == 0 or env_steps == config.steps
 
 
 def columns(records: list[dict[str, Any]], obs_dim: int, act_dim: int) -> dict[str, np.ndarray]:

@@ -23,7 +23,7 @@ from avtd_dist.rpc.client import Client, transition
 from avtd_dist.rpc.gen import avtd_pb2 as pb
 from avtd_dist.rpc.security import Security
 from avtd_dist.rpc.server import build_server, shutdown
-from avtd_dist.runners.serial import CHECKPOINT_FILE, SerialRunner
+from avtd_dist.runners.serial import SerialRunner
 
 OBS = np.array([1.0, 0.0, 0.5], np.float32)
 
@@ -69,7 +69,7 @@ def test_an_abandoned_episode_does_not_stop_periodic_checkpoints(serve, tmp_path
             timer.join()
         until(lambda: c.status().learner.pending_steps == 0)
     # Written at step 20, the first past checkpoint_every, with the learners caught up to it.
-    state = torch.load(tmp_path / "run" / rundir.CHECKPOINTS / CHECKPOINT_FILE, weights_only=False)
+    state = torch.load(tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE, weights_only=False)
     assert state["env_steps"] == 20 and state["train"]["inserted"] == 20
     runner = SerialRunner(cfg, tmp_path / "run")
     assert runner.load_checkpoint()

@@ -7,14 +7,15 @@ import dataclasses
 import pytest
 
 from avtd_dist import rundir
+from avtd_dist.algorithm import Schedule
+from avtd_dist.learner import learner_groups
 from avtd_dist.runners.serial import SerialRunner
-from avtd_dist.service.env_core import EnvCore, learner_groups
+from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.evaluator import EvaluatorCore
 from avtd_dist.service.learner_core import LearnerCore
 from avtd_dist.service.rate_limiter import RateLimiter
 from avtd_dist.service.replay_store import ReplayStore
 from avtd_dist.service.scoreboard import ScoreBoard
-from avtd_dist.service.timeline import eval_due, scores_due
 
 KEYS = ("env_steps", "greedy_agent", "eval_return", "train_episodes", "heldout_episodes", "train_transitions",
         "heldout_transitions", "nan_rejections")
@@ -43,12 +44,12 @@ def run_components(config, block_size: int) -> list[dict]:  # noqa: ANN001
             while core.steps_done < s:
                 core.step_once()
             env.bank.load(j, core.learner.group.actor_state(), core.updates)
-        if scores_due(config, s, env.train_inserted, env.heldout_inserted):
+        if Schedule(config).scores_due(s, env.train_inserted, env.heldout_inserted):
             for j, core in enumerate(cores):
                 board.offer(j, core.report)
             assert board.tag() == s
             env.set_scores(board.tag(), board.vector())
-        if eval_due(config, s):
+        if Schedule(config).eval_due(s):
             out.append(evaluator.record(env.eval_point(), [c.snapshots.pop(s) for c in cores], 0.0))
     limiter = RateLimiter.from_config(config)
     assert all(c.updates == limiter.target(store.train.available) for c in cores)
