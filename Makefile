@@ -29,11 +29,12 @@ prometheus:
 test: setup prometheus
 	$(BIN)/pytest tests -m "slow or not slow" -p no:cacheprovider
 
+# The fast suite, what a bare `pytest` runs (pyproject addopts).
 test-fast: setup
 	$(BIN)/pytest tests -m "not slow" -p no:cacheprovider
 
 lint: setup
-	$(BIN)/ruff check avtd_dist tests
+	$(BIN)/ruff check avtd_dist tests tools examples
 	$(BIN)/mypy avtd_dist
 
 clean:

@@ -102,7 +102,7 @@ class AVTDConfig:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ServiceConfig:
-    """The Ray service (DESIGN.md §4); the serial backend ignores it."""
+    """The Ray service (docs/architecture.md); the serial backend ignores it."""
 
     learner_cpus: float | None = None
     """CPUs per learner actor; None: the largest equal share with which every learner fits on the

@@ -1,4 +1,4 @@
-"""The Prometheus exporter: AVTD's diagnostics and the service's operational numbers (DESIGN.md §5)."""
+"""The Prometheus exporter: AVTD's diagnostics and the service's operational numbers (docs/metrics.md)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from avtd_dist.config import ConfigError
 
 Kind = Literal["gauge", "counter"]
 
-# name -> (type, help, label names). The first nine names are the contract of DESIGN.md §5; the rest
-# are what an operator needs. Counters keep the `_total` suffix in their exposed sample name.
+# name -> (type, help, label names). The first nine names are the stable contract (docs/metrics.md);
+# the rest are what an operator needs. Counters keep the `_total` suffix in their exposed sample name.
 METRICS: dict[str, tuple[Kind, str, tuple[str, ...]]] = {
     "avtd_validation_td_error": ("gauge", "Mean squared TD error of the agent's critics on D_heldout.", ("agent",)),
     "avtd_train_td_error": ("gauge", "Mean squared TD error of the agent's critics on a sample of D.", ("agent",)),

@@ -35,6 +35,7 @@ def map_tasks(fn: Callable[..., Any], args: Sequence[tuple[Any, ...]], address: 
             ray.init(address=address, log_to_driver=False)
         else:
             temp_dir = tempfile.mkdtemp(prefix="avtd-analysis-ray-")
+            # Ray-private `_temp_dir`: no public argument gives a local instance its own session directory.
             ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False, _temp_dir=temp_dir)
         started = True
     try:

@@ -85,7 +85,7 @@ def interleaved(cases: Mapping[str, Callable[[], object]], reps: int, iters: int
 
 def sb3_sac(env, seed: int, hidden: Sequence[int], batch: int, learning_starts: int = 100,  # noqa: ANN001
             gradient_steps: int = 1, buffer_size: int = 1_000_000, verbose: int = 0):  # noqa: ANN201
-    """Stable-Baselines3's SAC with this project's hyperparameters (DESIGN.md §2).
+    """Stable-Baselines3's SAC with this project's hyperparameters (config.SACConfig).
 
     lr 3e-4, γ 0.99, τ 0.005, auto temperature from 1.0 with target entropy −|A|/2, twin critics
     of the same hidden sizes, one gradient step per env step (or `gradient_steps`).

@@ -1,6 +1,8 @@
-"""The actor–learner service on Ray (DESIGN.md §4): the serial runner's components inside actors.
+"""The actor–learner service on Ray (docs/architecture.md): the serial runner's components inside actors.
 
-The logic lives in plain classes (`rate_limiter`, `resend`, `blocks`, `replay_store`, `learner_core`,
-`env_core`, `scoreboard`, `evaluator`) that tests drive without Ray; the `*_actor` modules and
-`env_worker` are thin Ray adapters around them, wired together by `driver.run_service`.
+The logic lives in plain classes that tests drive without Ray: the state (`replay_store`, `blocks`,
+`learner_core`, `env_core`, `scoreboard`, `evaluator.EvaluatorCore`), the arithmetic (`rate_limiter`,
+`resend`, `timeline`) and each component's protocol (`env_loop`, `learner_loop`, `selector_loop`,
+`replay_actor.ReplayServer`, `evaluator.gather_snapshots`), which talk through `peers`. The `*_actor`
+modules and `env_worker` are thin Ray actors over them, wired together by `driver.run_service`.
 """

@@ -55,6 +55,7 @@ def connect(config: ExperimentConfig) -> bool:
         return False
     # A local instance on loopback only; ray.init() (Ray's local_mode is deprecated and not used).
     # address="local": always a new instance, never one found through /tmp/ray/ray_current_cluster.
+    # Ray-private `_node_ip_address`: ray.init has no public argument that keeps a local instance on loopback.
     ray.init(address="local", include_dashboard=False, logging_level=logging.WARNING, _node_ip_address="127.0.0.1")
     return True
 

@@ -8,6 +8,9 @@ each learner's snapshot taken at that step.
 from __future__ import annotations
 
 import dataclasses
+import os
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from avtd_dist.config import ExperimentConfig
@@ -15,7 +18,9 @@ from avtd_dist.envs import make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
 from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.runtime import configure_torch, torch_settings
-from avtd_dist.service.timeline import resolve
+from avtd_dist.service.peers import Peer, PeerDown, RayPeer
+
+SNAPSHOT_TIMEOUT_S = 600.0
 
 
 class EvaluatorCore:
@@ -62,41 +67,40 @@ class EvaluatorCore:
                               [snapshots[j]["resets"][m] for j, m in self.slots])
 
 
-class EvaluatorActor:
-    """Ray adapter: waits for every learner's snapshot of the step, then evaluates (stateless, restartable)."""
+def gather_snapshots(learners: Sequence[Peer], env_steps: int, timeout_s: float = SNAPSHOT_TIMEOUT_S,
+                     sleep: Callable[[float], None] = time.sleep) -> list[dict[str, Any]]:
+    """Every learner's snapshot of step `env_steps`, asking again those that are down (a restarted
+    learner reaches the step again from its checkpoint and snapshots it anew)."""
+    deadline = time.monotonic() + timeout_s
+    snapshots: list[dict[str, Any] | None] = [None] * len(learners)
+    while any(s is None for s in snapshots):
+        if time.monotonic() > deadline:
+            missing = [j for j, s in enumerate(snapshots) if s is None]
+            raise RuntimeError(f"learners {missing} gave no snapshot of step {env_steps}")
+        for j, learner in enumerate(learners):
+            if snapshots[j] is None:
+                try:
+                    snapshots[j] = learner.call("eval_snapshot", env_steps, 5.0).result(60)
+                except PeerDown:
+                    sleep(0.5)
+    return snapshots  # type: ignore[return-value]
 
-    SNAPSHOT_TIMEOUT_S = 600.0
+
+class EvaluatorActor:
+    """Ray actor over EvaluatorCore: gathers every learner's snapshot of the step, then evaluates
+    (stateless, restartable)."""
 
     def __init__(self, config: dict[str, Any], obs_dim: int, act_dim: int, learners: list[Any]) -> None:
         cfg = ExperimentConfig.from_dict(config)
         configure_torch(1, cfg.matmul_precision)
         self.core = EvaluatorCore(cfg, obs_dim, act_dim)
-        self.learners = [resolve(h) for h in learners]
+        self.learners = [RayPeer(h) for h in learners]
 
     def evaluate(self, point: dict[str, Any], started: float) -> dict[str, Any]:
-        import time
-
-        import ray
-        from ray.exceptions import GetTimeoutError, RayActorError
-
-        t, deadline = point["env_steps"], time.monotonic() + self.SNAPSHOT_TIMEOUT_S
-        snapshots: list[dict[str, Any] | None] = [None] * len(self.learners)
-        while any(s is None for s in snapshots):
-            if time.monotonic() > deadline:
-                missing = [j for j, s in enumerate(snapshots) if s is None]
-                raise RuntimeError(f"learners {missing} gave no snapshot of step {t}")
-            for j, learner in enumerate(self.learners):
-                if snapshots[j] is None:
-                    try:  # A restarted learner reaches t again from its checkpoint and snapshots it anew.
-                        snapshots[j] = ray.get(learner.eval_snapshot.remote(t, 5.0), timeout=60)
-                    except (RayActorError, GetTimeoutError):
-                        time.sleep(0.5)
-        return self.core.record(point, snapshots, started)  # type: ignore[arg-type]
+        return self.core.record(point, gather_snapshots(self.learners, point["env_steps"]), started)
 
     def torch_settings(self) -> dict[str, Any]:
         return torch_settings()
 
     def pid(self) -> int:
-        import os
-
         return os.getpid()

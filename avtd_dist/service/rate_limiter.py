@@ -1,4 +1,4 @@
-"""The rate limiter's arithmetic: Reverb's SampleToInsertRatio semantics (DESIGN.md §4).
+"""The rate limiter's arithmetic: Reverb's SampleToInsertRatio semantics (docs/architecture.md).
 
 Learner i may run its u-th update only while u ≤ UTD × (train transitions inserted − warm-up) +
 tolerance; the env worker waits while any live learner is more than `tolerance` updates behind

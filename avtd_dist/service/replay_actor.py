@@ -1,36 +1,33 @@
-"""ReplayActor: the source of truth for D, D_heldout and the step timeline (a thin adapter over ReplayStore)."""
+"""The replay as a served component: ReplayServer (plain: the lock, long polls, the incarnation) over
+ReplayStore, and ReplayActor, its Ray actor (sealed blocks go to the object store)."""
 
 from __future__ import annotations
 
 import os
 import threading
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import ray
 
 from avtd_dist.service.replay_store import ReplayStore
 
 
-class ReplayActor:
-    """Ray actor (threaded: learners long-poll `since` while the env worker inserts).
+class ReplayServer:
+    """The replay's answers to the env worker (insert), the learners (since, block_handles) and the driver.
 
-    Sealed blocks are `ray.put` once into the node's shared-memory object store; learners receive
-    their references and map the same memory, so K learners on one node share one copy.
+    Threaded: learners long-poll `since` while the env worker inserts. `seal` puts a sealed block
+    where readers map it (None: the arrays themselves, in one process).
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, steps: int, directory: str | None, block_size: int) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, steps: int, directory: str | None, block_size: int,
+                 seal: Callable[[dict[str, np.ndarray]], tuple[Any, dict[str, np.ndarray]]] | None = None) -> None:
         self.cond = threading.Condition()
         self.incarnation = uuid.uuid4().hex  # Readers notice a restart: the blocks were put again.
         self.store = ReplayStore(obs_dim, act_dim, steps, None if directory is None else Path(directory),
-                                 block_size, seal=self._seal)
-
-    @staticmethod
-    def _seal(arrays: dict[str, np.ndarray]) -> tuple[Any, dict[str, np.ndarray]]:
-        ref = ray.put(arrays)
-        return ref, ray.get(ref)  # A read-only view of the shared copy: the replay keeps no other.
+                                 block_size, seal=seal)
 
     def insert(self, seq: int, chunk: dict[str, np.ndarray], events: dict[int, dict[str, Any]]) -> int:
         with self.cond:
@@ -68,6 +65,22 @@ class ReplayActor:
             return {"env_steps": self.store.n, "train": self.store.train.available,
                     "heldout": self.store.heldout.available, "blocks": len(self.store.train.blocks),
                     "block_size": self.store.train.block_size}
+
+
+
+class ReplayActor(ReplayServer):
+    """Ray actor. Sealed blocks are `ray.put` once into the node's shared-memory object store; learners
+    receive their references and map the same memory, so K learners on one node share one copy."""
+
+    def __init__(self, obs_dim: int, act_dim: int, steps: int, directory: str | None, block_size: int) -> None:
+        super().__init__(obs_dim, act_dim, steps, directory, block_size, seal=self._seal)
+
+    @staticmethod
+    def _seal(arrays: dict[str, np.ndarray]) -> tuple[Any, dict[str, np.ndarray]]:
+        import ray
+
+        ref = ray.put(arrays)
+        return ref, ray.get(ref)  # A read-only view of the shared copy: the replay keeps no other.
 
     def pid(self) -> int:
         return os.getpid()

@@ -22,7 +22,7 @@ class ScoreBoard:
 
     A report is stale when its learner is down (its last poll failed), or when it is more than
     `stale_steps` env steps older than the newest report: a learner that restarted from an
-    older checkpoint is not followed until it has measured again (DESIGN.md §4).
+    older checkpoint is not followed until it has measured again (docs/architecture.md).
 
     Args:
         groups: the agent indices of each learner.

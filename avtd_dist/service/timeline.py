@@ -19,16 +19,6 @@ STEP_FIELDS = ("split", "inserted", "agent", "done")
 STEP_DTYPES = {"split": np.int8, "inserted": np.bool_, "agent": np.int16, "done": np.bool_}
 
 
-def resolve(actor: Any) -> Any:
-    """An actor handle from a handle or its name (actors find each other by name: a restarted actor
-    re-resolves them, and no handle has to live in the object store as a constructor argument)."""
-    if isinstance(actor, str):
-        import ray
-
-        return ray.get_actor(actor)
-    return actor
-
-
 def columns(records: list[dict[str, Any]], obs_dim: int, act_dim: int) -> dict[str, np.ndarray]:
     """Per-step records (STEP_FIELDS and the transition FIELDS) → one columnar chunk."""
     n = len(records)

@@ -6,7 +6,7 @@ metadata:
   labels:
     app.kubernetes.io/name: avtd-dist
 spec:
-  # AVTD's metrics (DESIGN.md §5), served by the SelectorActor on whichever pod Ray placed it (the head
+  # AVTD's metrics (docs/metrics.md), served by the SelectorActor on whichever pod Ray placed it (the head
   # or a worker): every pod of the cluster, head and workers, declares the avtd-metrics port and is
   # scraped. Only the selector's pod answers; the rest are down targets, so AvtdExporterDown fires only
   # when no target of a run is up.

@@ -1,12 +1,12 @@
-# Recording and alerting rules for avtd-dist (metric names: DESIGN.md §5, avtd_dist/telemetry.py).
+# Recording and alerting rules for avtd-dist (metric names: docs/metrics.md, avtd_dist/telemetry.py).
 # Check:   promtool check rules deploy/prometheus/avtd.rules.yml
 # Test:    promtool test rules deploy/prometheus/tests/avtd.rules.test.yml
 #
 # The serial runner exports once per evaluation (every `eval_every` env steps). The Ray service
 # refreshes the operator metrics (learner updates, rate-limiter waits, env steps, weight-sync lag,
-# restarts) every 2 s, but the evaluation numbers (validation/train TD errors, returns, the greedy
-# agent, replay sizes) only once per evaluation. The windows below (15–30 min) are long enough for a
-# serial paper-gym run.
+# restarts) every 2 s and the greedy agent on every score push, but the evaluation numbers
+# (validation/train TD errors, returns, replay sizes) only once per evaluation. The windows below
+# (15–30 min) are long enough for a serial paper-gym run.
 groups:
   - name: avtd.recording
     rules:

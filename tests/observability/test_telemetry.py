@@ -1,4 +1,4 @@
-"""Telemetry: the DESIGN.md §5 names and types, values from metrics.jsonl records, the HTTP endpoint."""
+"""Telemetry: the contract names and types of docs/metrics.md, values from metrics.jsonl records, the endpoint."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from avtd_dist.config import ConfigError, ExperimentConfig, ServiceConfig
 from avtd_dist.telemetry import Telemetry, attach
 
 AGENTS = ["ln", "wd0.01"]
-# DESIGN.md §5, copied on purpose: renaming one of these breaks dashboards and alerts.
+# The contract names of docs/metrics.md, copied on purpose: renaming one breaks dashboards and alerts.
 CONTRACT = {
     "avtd_validation_td_error": ("gauge", {"agent"}), "avtd_train_td_error": ("gauge", {"agent"}),
     "avtd_q_gap": ("gauge", {"agent"}), "avtd_eval_return": ("gauge", {"agent"}),
