@@ -10,7 +10,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from avtd_dist.config import ConfigError, ExperimentConfig, UsageError, check_environment, parse_args
+from avtd_dist.api import run
+from avtd_dist.config import ConfigError, UsageError, check_environment, parse_args
 from avtd_dist.specs import SpecError
 
 USAGE = """usage: avtd-dist COMMAND [options]
@@ -31,33 +32,6 @@ def _fail(message: str) -> int:
     return 2
 
 
-def run_experiment(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict:
-    if config.backend == "ray":
-        from avtd_dist.service.driver import run_service
-
-        return run_service(config, run_dir, resume=resume)
-    from avtd_dist import telemetry
-    from avtd_dist.plots import TensorBoardSink
-    from avtd_dist.runners.serial import SerialRunner
-
-    runner = SerialRunner(config, run_dir)
-    if resume:
-        runner.load_checkpoint()
-    # TensorBoard events in the run directory; a resume hides the events it redoes.
-    board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None)
-    runner.log.sinks.append(board)
-    exporter = None
-    try:
-        exporter = telemetry.attach(runner.log, config)  # Prometheus, when service.metrics_port is set.
-        if exporter is not None:
-            print(f"metrics: http://{config.service.metrics_host}:{exporter.port}/metrics", file=sys.stderr)
-        return runner.run()
-    finally:
-        board.close()
-        if exporter is not None:
-            exporter.close()
-
-
 def cmd_train(argv: Sequence[str]) -> int:
     config, dry_run = parse_args(argv)
     check_environment(config)
@@ -69,7 +43,7 @@ def cmd_train(argv: Sequence[str]) -> int:
     path = rundir.create(config)
     config = dataclasses.replace(config, run_dir=str(path))
     print(f"run directory: {path}", file=sys.stderr)
-    final = run_experiment(config, path, resume=False)
+    final = run(config, path, resume=False)
     print(json.dumps({"run_dir": str(path), "env_steps": final.get("env_steps"),
                       "greedy_agent": final.get("greedy_agent"), "eval_return": final.get("eval_return")}))
     return 0
@@ -96,7 +70,7 @@ def cmd_resume(argv: Sequence[str]) -> int:
             address = None
         config = dataclasses.replace(config, service=dataclasses.replace(config.service, address=address))
     check_environment(config)
-    final = run_experiment(config, Path(args.run_dir), resume=True)
+    final = run(config, Path(args.run_dir), resume=True)
     print(json.dumps({"run_dir": args.run_dir, "env_steps": final.get("env_steps"),
                       "eval_return": final.get("eval_return")}))
     return 0

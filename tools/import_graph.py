@@ -21,7 +21,7 @@ BEGIN, END = "<!-- import-graph:begin (tools/import_graph.py --write) -->", "<!-
 # Layers, lowest first, each of parts (a label and the modules or packages in it). A module may import
 # modules of a lower layer and of its own part; the parts of one layer do not import each other.
 LAYERS: list[tuple[str, list[tuple[str, list[str]]]]] = [
-    ("foundation", [("config", ["avtd_dist", "avtd_dist.types", "avtd_dist.runtime", "avtd_dist.allocator",
+    ("foundation", [("config", ["avtd_dist.types", "avtd_dist.runtime", "avtd_dist.allocator",
                                 "avtd_dist.regularizers", "avtd_dist.specs", "avtd_dist.config", "avtd_dist.envs",
                                 "avtd_dist.rundir"])]),
     ("math", [("math", ["avtd_dist.losses", "avtd_dist.optim", "avtd_dist.networks", "avtd_dist.agent"])]),
@@ -29,9 +29,12 @@ LAYERS: list[tuple[str, list[tuple[str, list[str]]]]] = [
                                     "avtd_dist.selection", "avtd_dist.learner", "avtd_dist.evaluation",
                                     "avtd_dist.algorithm", "avtd_dist.telemetry", "avtd_dist.plots"])]),
     ("runners", [("runners", ["avtd_dist.runners"]), ("service", ["avtd_dist.service"])]),
+    ("api", [("api", ["avtd_dist.api"])]),
     ("rpc", [("rpc", ["avtd_dist.rpc"])]),
     ("tools", [("analysis", ["avtd_dist.analysis"]), ("bench", ["avtd_dist.bench"])]),
     ("cli", [("cli", ["avtd_dist.cli"])]),
+    # The package's __init__: the public names (`from avtd_dist import AVTD`), re-exported lazily.
+    ("package", [("package", ["avtd_dist"])]),
 ]
 
 

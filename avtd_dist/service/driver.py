@@ -17,7 +17,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -281,8 +281,12 @@ class ClusterWatch:
         self.stopping.set()
 
 
-def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[str, Any]:
-    """Runs (or resumes: the replay's segments and learner checkpoints are picked up) one experiment on Ray."""
+def run_service(config: ExperimentConfig, run_dir: Path, resume: bool,
+                sinks: Iterable[Callable[[dict[str, Any]], None]] = ()) -> dict[str, Any]:
+    """Runs (or resumes: the replay's segments and learner checkpoints are picked up) one experiment on Ray.
+
+    sinks: called with each metrics record after metrics.jsonl and TensorBoard have it.
+    """
     run_dir = Path(run_dir)
     if not resume and any((run_dir / rundir.CHECKPOINTS).glob("*")):
         raise ServiceError(f"{run_dir} already holds service state; use `avtd-dist resume {run_dir}`")
@@ -297,6 +301,7 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool) -> dict[s
         previous = service.log.read()
         board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None)
         service.log.sinks.append(board)
+        service.log.sinks.extend(sinks)
         with service.sigint_stops():
             service.start()
             try:
