@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from avtd_dist import rundir
+from avtd_dist import checkpoint, rundir
 from avtd_dist.config import ConfigError, ExperimentConfig, check_environment, preset
 
 Callback = Callable[[dict[str, Any]], None]
@@ -127,6 +127,7 @@ class AVTD:
         cfg = configure(config, **fields)
         if run_dir is not None:
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
+            rundir.check_new(cfg)
         check_environment(cfg)
         self.config = cfg
         self.run_dir: Path | None = None
@@ -200,9 +201,8 @@ class AVTD:
             model.result = Result(path, rundir.MetricsLog(path).read())
             model._policy = _Agents.from_run(config, path, model.result.greedy_agent)
             return model
-        import torch
 
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        data = checkpoint.load(path, map_location="cpu")
         if not isinstance(data, dict) or data.get("format") != POLICY_FORMAT:
             raise ValueError(f"{path} is not an avtd-dist policy file (format {POLICY_FORMAT})")
         model = cls.__new__(cls)
@@ -229,7 +229,6 @@ class _Agents:
     @classmethod
     def from_run(cls, config: ExperimentConfig, run_dir: Path, greedy: str | None) -> _Agents:
         """The agents of a run directory's last checkpoint (serial, serve or Ray)."""
-        import torch
 
         from avtd_dist.envs import env_dims, make_env
 
@@ -241,7 +240,7 @@ class _Agents:
         ckpt = run_dir / rundir.CHECKPOINTS
         serial = ckpt / rundir.CHECKPOINT_FILE
         if serial.exists():
-            state = torch.load(serial, map_location="cpu", weights_only=False)
+            state = checkpoint.load(serial, map_location="cpu")
             for lr, s in zip(learners, state["learners"], strict=True):
                 lr.load_state_dict(s)
         else:

@@ -10,21 +10,24 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from avtd_dist import rundir
 from avtd_dist.api import run
-from avtd_dist.config import ConfigError, UsageError, check_environment, parse_args
+from avtd_dist.checkpoint import UnsafeCheckpoint
+from avtd_dist.config import ConfigError, ExperimentConfig, UsageError, check_environment, parse_args
 from avtd_dist.specs import SpecError
 
 USAGE = """usage: avtd-dist COMMAND [options]
 
 commands:
   train    run an experiment (default preset: demo); --preset demo|paper-gym|paper-dmc, then any field
-  resume   continue a stopped run to its step budget: avtd-dist resume RUN_DIR
+  resume   continue a stopped run to its step budget: avtd-dist resume RUN_DIR [--steps N]
   eval     evaluate the agents of a run's last checkpoint: avtd-dist eval RUN_DIR [--episodes N]
   serve    learn from an external environment over gRPC (avtd.v1): avtd-dist serve --preset demo [--bind ...]
   bench    benchmarks: avtd-dist bench update|fused|flops|precision|e2e|parity|gpu|scale|act
   plot     PNGs of a run's metrics.jsonl into RUN_DIR/plots: avtd-dist plot RUN_DIR
+  analyze  the paper's analysis: avtd-dist analyze export|tandem|tables|repro ...
 
-`avtd-dist train --help` lists every field."""
+`avtd-dist train --help` lists every field; `avtd-dist --version` prints the version."""
 
 
 def _fail(message: str) -> int:
@@ -34,12 +37,11 @@ def _fail(message: str) -> int:
 
 def cmd_train(argv: Sequence[str]) -> int:
     config, dry_run = parse_args(argv)
+    rundir.check_new(config)
     check_environment(config)
     if dry_run:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    from avtd_dist import rundir
-
     path = rundir.create(config)
     config = dataclasses.replace(config, run_dir=str(path))
     print(f"run directory: {path}", file=sys.stderr)
@@ -53,13 +55,13 @@ def cmd_resume(argv: Sequence[str]) -> int:
     parser = argparse.ArgumentParser(prog="avtd-dist resume")
     parser.add_argument("run_dir")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--steps", type=int, default=None, metavar="N",
+                        help="a new step budget (≥ the run's): extends a finished or stopped serial run")
     parser.add_argument("--ray-address", default=None, metavar="ADDR",
                         help="Ray backend: the cluster to continue on, e.g. after the run's cluster went away; "
                              "'local' starts a new local instance (default: the run's service.address, else "
                              "RAY_ADDRESS, else a new local instance)")
     args = parser.parse_args(list(argv))
-    from avtd_dist import rundir
-
     config = rundir.open_existing(args.run_dir)
     if args.no_progress:
         config = dataclasses.replace(config, progress=False)
@@ -69,11 +71,25 @@ def cmd_resume(argv: Sequence[str]) -> int:
             os.environ.pop("RAY_ADDRESS", None)
             address = None
         config = dataclasses.replace(config, service=dataclasses.replace(config.service, address=address))
+    if args.steps is not None:
+        config = extend(config, args.steps, Path(args.run_dir))
     check_environment(config)
     final = run(config, Path(args.run_dir), resume=True)
     print(json.dumps({"run_dir": args.run_dir, "env_steps": final.get("env_steps"),
-                      "eval_return": final.get("eval_return")}))
+                      "greedy_agent": final.get("greedy_agent"), "eval_return": final.get("eval_return")}))
     return 0
+
+
+def extend(config: ExperimentConfig, steps: int, run_dir: Path) -> ExperimentConfig:
+    """The run's config with a larger step budget, written back to its config.json."""
+    if steps < config.steps:
+        raise ConfigError("steps", f"a resume can extend the budget, not shorten it: {steps} < {config.steps}")
+    if config.backend != "serial" and steps != config.steps:
+        raise ConfigError("steps", "extending the budget works for serial runs; a Ray run's replay is sized to its "
+                                   "budget when it starts")
+    config = dataclasses.replace(config, steps=steps)
+    config.save(run_dir / rundir.CONFIG)
+    return config
 
 
 def cmd_eval(argv: Sequence[str]) -> int:
@@ -81,8 +97,6 @@ def cmd_eval(argv: Sequence[str]) -> int:
     parser.add_argument("run_dir")
     parser.add_argument("--episodes", type=int, default=None)
     args = parser.parse_args(list(argv))
-    from avtd_dist import rundir
-
     config = rundir.open_existing(args.run_dir)
     from avtd_dist.runners.serial import SerialRunner  # Heavy (torch, envs): only once the run dir is valid.
 
@@ -151,6 +165,11 @@ COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--version"]:
+        from avtd_dist import __version__
+
+        print(f"avtd-dist {__version__}")
+        return 0
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2
@@ -159,8 +178,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(f"unknown command {command!r}; allowed: {', '.join(COMMANDS)}")
     try:
         return COMMANDS[command](rest)
-    except (ConfigError, SpecError, UsageError) as e:
+    except (ConfigError, SpecError, UsageError, UnsafeCheckpoint) as e:
         return _fail(str(e))
+    except rundir.Interrupted as stop:
+        print(f"avtd-dist: stopped at env step {stop.env_steps} of {stop.steps}, checkpoint written; "
+              f"continue with: avtd-dist resume {stop.run_dir}", file=sys.stderr)
+        return stop.exit_code
     except KeyboardInterrupt:
         return 130
 

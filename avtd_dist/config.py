@@ -333,9 +333,19 @@ def parse_args(argv: Sequence[str], prog: str = "avtd-dist train") -> tuple[Expe
 
 def check_environment(config: ExperimentConfig) -> None:
     """Checks what the dataclasses cannot without the environment, before anything starts: the id is
-    registered and the environment builds with a bounded continuous action space. ConfigError("env")."""
+    registered and the environment builds with a bounded continuous action space, and a CUDA device is
+    there if one is asked for. ConfigError naming the field."""
     from avtd_dist.envs import UnknownEnvError, check_env_id, make_env
 
+    if config.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError("device", f"{config.device}: this machine has no CUDA device torch {torch.__version__} "
+                                        f"can use (CUDA build: {torch.version.cuda or 'no'})")
+        index = int(config.device.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ConfigError("device", f"{config.device}: there are {torch.cuda.device_count()} CUDA devices")
     try:
         check_env_id(config.env)
         make_env(config.env).close()

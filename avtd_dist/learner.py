@@ -149,7 +149,9 @@ class Learner:
 def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:
     """Loads a Ray learner's checkpoint at `path` into `learner` (refusing one of other agents); the
     checkpoint's whole state (the learner's, its step count and replica cursors)."""
-    state = torch.load(path, weights_only=False)
+    from avtd_dist import checkpoint
+
+    state = checkpoint.load(path)
     if state["names"] != learner.names:
         raise ValueError(f"{path} holds agents {state['names']}, this learner hosts {learner.names}")
     learner.load_state_dict(state["learner"])

@@ -117,8 +117,10 @@ class ReplayBuffer:
                 "capacity": self.capacity}
 
     def load_state_dict(self, state: dict[str, np.ndarray | int]) -> None:
-        if int(state["capacity"]) != self.capacity:
-            raise ValueError(f"checkpoint buffer capacity {state['capacity']} ≠ {self.capacity}")
+        old, inserted = int(state["capacity"]), int(state["inserted"])
+        # A larger buffer takes a smaller one's contents if they never wrapped (a run extended by resume --steps).
+        if old != self.capacity and not (old < self.capacity and inserted <= old):
+            raise ValueError(f"checkpoint buffer capacity {old} ≠ {self.capacity}")
         n = len(state["reward"])  # type: ignore[arg-type]
         for name in FIELDS:
             getattr(self, name)[:n] = state[name]

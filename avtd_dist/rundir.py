@@ -27,6 +27,29 @@ def learner_checkpoint(checkpoint_dir: Path, index: int) -> Path:
     return Path(checkpoint_dir) / f"learner-{index}.pt"
 
 
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT or SIGTERM before its step budget, after writing its checkpoint."""
+
+    def __init__(self, signum: int, env_steps: int, steps: int, run_dir: Path) -> None:
+        super().__init__(f"stopped at env step {env_steps} of {steps}")
+        self.signum, self.env_steps, self.steps, self.run_dir = signum, env_steps, steps, Path(run_dir)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum  # The shell's convention: 130 for SIGINT, 143 for SIGTERM.
+
+
+def check_new(config: ExperimentConfig) -> None:
+    """Refuses, before anything starts, a run directory that is a file or already holds a run."""
+    if not config.run_dir:
+        return
+    path = Path(config.run_dir)
+    if path.exists() and not path.is_dir():
+        raise ConfigError("run_dir", f"{path} is a file, not a directory")
+    if (path / CONFIG).exists():
+        raise ConfigError("run_dir", f"{path} already holds a run; use `avtd-dist resume {path}` or another --run-dir")
+
+
 def default_run_dir(config: ExperimentConfig) -> Path:
     name = config.env.replace("/", "_")
     return Path("runs") / f"{name}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -34,9 +57,8 @@ def default_run_dir(config: ExperimentConfig) -> Path:
 
 def create(config: ExperimentConfig) -> Path:
     """Makes the run directory and writes the resolved config; refuses one that holds another run."""
+    check_new(config)
     path = Path(config.run_dir) if config.run_dir else default_run_dir(config)
-    if (path / CONFIG).exists():
-        raise ConfigError("run_dir", f"{path} already holds a run; use `avtd-dist resume {path}` or another --run-dir")
     (path / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
     import dataclasses
 

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+
+from avtd_dist import checkpoint
 
 CLI = str(Path(sys.executable).with_name("avtd-dist"))
 FAST_S = 30.0  # Only a sanity bound: on an idle 2-core machine these exit in 0.1–1.5 s; load varies.
@@ -50,10 +53,12 @@ def heavy_imports(*args: str, cwd: Path | None = None) -> list[str]:
     (["train", "--service.learner-checkpoint-every", "-1"], "service.learner_checkpoint_every", ["≥ 0"]),
     (["resume", "{tmp}"], "run_dir", ["not a run directory"]),
     (["eval", "{tmp}"], "run_dir", ["not a run directory"]),
+    (["train", "--dry-run", "--run-dir", "{tmp}/a-file"], "run_dir", ["is a file"]),
 ])
 def test_bad_input_exits_2_with_one_line_naming_the_field(args: list[str], field: str, mentions: list[str],
                                                           tmp_path: Path) -> None:
     args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    (tmp_path / "a-file").write_text("")
     rc, out, err, elapsed = avtd(*args, cwd=tmp_path)
     assert rc == 2, (out, err)
     lines = error_lines(err)
@@ -118,3 +123,58 @@ def test_resume_of_a_directory_with_a_broken_config_names_run_dir(tmp_path: Path
     assert rc == 2 and elapsed < FAST_S
     lines = error_lines(err)
     assert len(lines) == 1 and lines[0].startswith("avtd-dist: error: run_dir:") and "no_such_field" in lines[0]
+
+
+def test_version_and_usage() -> None:
+    from avtd_dist import __version__
+
+    rc, out, _, _ = avtd("--version")
+    assert rc == 0 and out.strip() == f"avtd-dist {__version__}"
+    rc, out, _, _ = avtd("--help")
+    assert rc == 0 and all(f"  {verb} " in out for verb in ("train", "resume", "eval", "serve", "bench", "plot",
+                                                             "analyze"))
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_a_cuda_device_is_refused_by_dry_run(tmp_path: Path) -> None:
+    rc, _, err, _ = avtd("train", "--dry-run", "--device", "cuda", cwd=tmp_path)
+    lines = error_lines(err)
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("avtd-dist: error: device: cuda: this machine has no")
+
+
+TINY = ("--agents", "none", "--warmup", "100", "--eval-every", "200", "--eval-episodes", "1", "--mc-trajectories",
+        "1", "--no-progress", "--torch-threads", "1", "--sac.hidden-dims", "32", "32", "--checkpoint-every", "200")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_checkpoints_says_where_and_exits_128_plus_it(tmp_path: Path, sig: int) -> None:
+    run_dir = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL="egl")
+    proc = subprocess.Popen([CLI, "train", *TINY, "--steps", "100000", "--run-dir", str(run_dir)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    while not (run_dir / "metrics.jsonl").exists() or not (run_dir / "metrics.jsonl").read_text():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.1)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-2000:]
+    state = checkpoint.load(run_dir / "checkpoints" / "state.pt")
+    assert 200 <= state["env_steps"] < 100_000
+    assert f"stopped at env step {state['env_steps']} of 100000" in err and f"avtd-dist resume {run_dir}" in err
+    assert out == ""  # No closing line of a finished run.
+
+
+def test_resume_steps_extends_a_finished_run(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    rc, _, err, _ = avtd("train", *TINY, "--steps", "200", "--run-dir", str(run_dir), cwd=tmp_path)
+    assert rc == 0, err
+    rc, _, err, _ = avtd("resume", str(run_dir), "--steps", "100", cwd=tmp_path)
+    assert rc == 2 and "steps: a resume can extend the budget, not shorten it" in err
+    rc, out, err, _ = avtd("resume", str(run_dir), "--steps", "400", "--no-progress", cwd=tmp_path)
+    assert rc == 0, err
+    final = json.loads(out.strip().splitlines()[-1])
+    assert final["env_steps"] == 400 and "greedy_agent" in final
+    assert [json.loads(line)["env_steps"] for line in (run_dir / "metrics.jsonl").read_text().splitlines()] == [
+        200, 400]
+    assert json.loads((run_dir / "config.json").read_text())["steps"] == 400

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from avtd_dist import rundir
+from avtd_dist import checkpoint, rundir
 from avtd_dist.config import AVTDConfig, ConfigError, ExperimentConfig, SACConfig
 from avtd_dist.runners.serial import SerialRunner
 
@@ -70,14 +70,15 @@ def test_stopped_run_resumes_to_the_exact_budget_and_replays_exactly(tmp_path: P
     first = SerialRunner(cfg, path)
 
     def stop_after_400(record: dict) -> None:
-        if record["env_steps"] == 400:  # As Ctrl-C would: the runner checkpoints and returns.
+        if record["env_steps"] == 400:  # As Ctrl-C would: the runner checkpoints and says where it stopped.
             os.kill(os.getpid(), signal.SIGINT)
 
     first.log.sinks.append(stop_after_400)
-    first.run()
-    assert first.env_steps < 600
+    with pytest.raises(rundir.Interrupted) as stop:
+        first.run()
+    assert first.env_steps < 600 and stop.value.env_steps == first.env_steps and stop.value.exit_code == 130
     stopped_at = first.env_steps
-    assert torch.load(path / "checkpoints" / "state.pt", weights_only=False)["env_steps"] == stopped_at
+    assert checkpoint.load(path / "checkpoints" / "state.pt")["env_steps"] == stopped_at
 
     second = SerialRunner(cfg, path)
     assert second.load_checkpoint()

@@ -23,7 +23,7 @@ BEGIN, END = "<!-- import-graph:begin (tools/import_graph.py --write) -->", "<!-
 LAYERS: list[tuple[str, list[tuple[str, list[str]]]]] = [
     ("foundation", [("config", ["avtd_dist.types", "avtd_dist.runtime", "avtd_dist.allocator",
                                 "avtd_dist.regularizers", "avtd_dist.specs", "avtd_dist.config", "avtd_dist.envs",
-                                "avtd_dist.rundir"])]),
+                                "avtd_dist.rundir", "avtd_dist.checkpoint"])]),
     ("math", [("math", ["avtd_dist.losses", "avtd_dist.optim", "avtd_dist.networks", "avtd_dist.agent"])]),
     ("components", [("components", ["avtd_dist.replay", "avtd_dist.schedule", "avtd_dist.collector",
                                     "avtd_dist.selection", "avtd_dist.learner", "avtd_dist.evaluation",

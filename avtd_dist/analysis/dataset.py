@@ -78,15 +78,13 @@ def collection_order(train_episode: np.ndarray, heldout_episode: np.ndarray) -> 
 
 def export_run(run_dir: str | Path) -> Dataset:
     """The dataset held by a run directory's checkpoint (RUN_DIR/checkpoints/state.pt)."""
-    import torch
-
-    from avtd_dist import rundir
+    from avtd_dist import checkpoint, rundir
 
     config = rundir.open_existing(run_dir)
     path = Path(run_dir) / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
     if not path.is_file():
         raise DatasetError(f"{run_dir}: no checkpoint at {path}; a run writes one when it ends")
-    state = torch.load(path, weights_only=False)
+    state = checkpoint.load(path)
     train, ev_train = _in_insertion_order(state["train"])
     heldout, ev_held = _in_insertion_order(state["heldout"])
     train["order"], heldout["order"] = collection_order(train["episode"], heldout["episode"])

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from avtd_dist import rundir
+from avtd_dist import checkpoint, rundir
 from avtd_dist.algorithm import AlgorithmStep, Counts, StepOutcome
 from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.collector import Collector
@@ -59,6 +59,7 @@ class SerialRunner:
         self.started = time.perf_counter()
         self.last_eval: dict[str, Any] = {}
         self._stop = False
+        self.stopped_by: int | None = None  # The signal that stopped the run before its budget.
         self.resumed_steps = self.resumed_updates = 0  # What a resumed run had done (for rates).
 
     # ----------------------------------------------------------------- one step of Algorithm 1
@@ -132,14 +133,15 @@ class SerialRunner:
 
     # ----------------------------------------------------------------- the loop, checkpoints, resume
     def run(self) -> dict[str, Any]:
-        """Runs to the step budget (or until SIGINT, after which a checkpoint is written)."""
+        """Runs to the step budget, or until SIGINT or SIGTERM: then it writes a checkpoint and raises
+        rundir.Interrupted (the step reached; `avtd-dist resume` continues)."""
         cfg = self.config
         bar = None
         if cfg.progress:
             from tqdm import tqdm
 
             bar = tqdm(total=cfg.steps, initial=self.env_steps, unit="step", dynamic_ncols=True)
-        previous = signal.signal(signal.SIGINT, self._on_sigint)
+        previous = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             while self.env_steps < cfg.steps and not self._stop:
                 self.step()
@@ -151,10 +153,13 @@ class SerialRunner:
                     bar.n = self.env_steps
                     bar.set_postfix(self.progress(), refresh=True)
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
             if bar is not None:
                 bar.close()
         self.save_checkpoint()
+        if self.stopped_by is not None and self.env_steps < cfg.steps:
+            raise rundir.Interrupted(self.stopped_by, self.env_steps, cfg.steps, self.run_dir)
         return self.last_eval
 
     def progress(self) -> dict[str, Any]:
@@ -166,8 +171,9 @@ class SerialRunner:
                 "greedy": "-" if greedy is None else self.config.agents[greedy],
                 "return": f"{self.last_eval.get('eval_return', float('nan')):.1f}"}
 
-    def _on_sigint(self, signum: int, frame: object) -> None:
+    def _on_signal(self, signum: int, frame: object) -> None:
         self._stop = True
+        self.stopped_by = signum
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -183,11 +189,7 @@ class SerialRunner:
         }
 
     def save_checkpoint(self) -> Path:
-        path = self.run_dir / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
-        tmp = path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        tmp.replace(path)  # Atomic: a crash mid-write leaves the previous checkpoint.
-        return path
+        return checkpoint.save(self.state_dict(), self.run_dir / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE)
 
     def restore(self, env_steps: int, train: ReplayBuffer, heldout: ReplayBuffer, episodes: dict[str, int],
                 nan_rejections: int, counts: np.ndarray) -> None:
@@ -209,7 +211,7 @@ class SerialRunner:
         path = self.run_dir / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
         if not path.exists():
             return False
-        state = torch.load(path, weights_only=False)
+        state = checkpoint.load(path)
         self.env_steps = state["env_steps"]
         self.episodes = state["episodes"]
         for lr, s in zip(self.learners, state["learners"]):

@@ -92,6 +92,8 @@ class Service:
         self.log = rundir.MetricsLog(self.run_dir)
         self.groups = learner_groups(config)
         self.stop_requested = False
+        self.stop_signal: int | None = None  # The signal that asked for the stop.
+        self.env_steps_reached = 0  # As the env worker last said (its final status once stopped).
         self.started = time.time()
         self.last_record: dict[str, Any] = {}
         self.handles: list[Any] = []
@@ -172,6 +174,7 @@ class Service:
             while not self.stop_requested:
                 self._log_points()
                 status = call(lambda: self.env_worker.status.remote(), "env worker")
+                self.env_steps_reached = status["env_steps"]
                 if bar is not None:
                     bar.n = status["env_steps"]
                     bar.set_postfix({"greedy": self.last_record.get("greedy_agent"),
@@ -189,6 +192,7 @@ class Service:
         if self.stop_requested:  # A second Ctrl-C: no more waiting for the checkpoints.
             raise KeyboardInterrupt
         self.stop_requested = True
+        self.stop_signal = signum
 
     @contextlib.contextmanager
     def sigint_stops(self) -> Iterator[None]:
@@ -221,7 +225,9 @@ class Service:
         failed: list[str] = []
         for what, ref, timeout in steps:
             try:
-                call(ref, what, timeout=timeout)
+                answer = call(ref, what, timeout=timeout)
+                if what == "env worker":
+                    self.env_steps_reached = answer["env_steps"]
             except (RayTaskError, ServiceError) as e:
                 failed.append(f"{what} did not stop cleanly: {last_line(e)}")
         if failed:
@@ -308,9 +314,9 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool,
                 record = service.run()
             finally:
                 board.close()
-        if service.stop_requested:
-            print(f"stopped; every learner wrote its checkpoint. Continue with: avtd-dist resume {run_dir}",
-                  file=sys.stderr)
+        if service.stop_requested and service.env_steps_reached < config.steps:
+            raise rundir.Interrupted(service.stop_signal or signal.SIGINT, service.env_steps_reached, config.steps,
+                                     run_dir)  # Every learner wrote its checkpoint.
         return record
     except (RaySystemError, ServiceError, ConnectionError, RayTaskError) as e:
         what = last_line(e) if isinstance(e, RayTaskError) else str(e)

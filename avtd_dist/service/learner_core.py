@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from avtd_dist import rundir
+from avtd_dist import checkpoint, rundir
 from avtd_dist.algorithm import AlgorithmStep, Counts
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.learner import Learner, restore_learner
@@ -160,9 +160,7 @@ class LearnerCore:
 
     def save_checkpoint(self) -> None:
         assert self.path is not None
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        tmp.replace(self.path)  # Atomic: a crash mid-write leaves the previous checkpoint.
+        checkpoint.save(self.state_dict(), self.path)
 
     def load_checkpoint(self) -> bool:
         """Restores the last checkpoint; the replica is then refilled from the replay up to it."""

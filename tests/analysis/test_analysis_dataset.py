@@ -7,9 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
-from avtd_dist import cli, rundir
+from avtd_dist import checkpoint, cli, rundir
 from avtd_dist.analysis import dataset
 from avtd_dist.replay import ReplayBuffer
 
@@ -24,7 +23,7 @@ def test_collection_order_interleaves_splits_by_episode() -> None:
 
 
 def test_round_trip_of_a_real_run(tiny_run: Path, tiny_dataset: Path) -> None:
-    state = torch.load(tiny_run / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE, weights_only=False)
+    state = checkpoint.load(tiny_run / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE)
     data = dataset.load(tiny_dataset)
     assert data.header["env"] == "Pendulum-v1" and data.header["version"] == dataset.VERSION
     for split in dataset.SPLITS:
@@ -44,8 +43,8 @@ def test_a_wrapped_ring_buffer_exports_in_insertion_order(tmp_path: Path, tiny_c
     for i in range(8):
         train.add(np.full(2, i, np.float32), np.zeros(1, np.float32), float(i), np.zeros(2, np.float32),
                   False, False, i // 4)
-    torch.save({"train": train.state_dict(), "heldout": held.state_dict(), "env_steps": 8},
-               tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE)
+    checkpoint.save({"train": train.state_dict(), "heldout": held.state_dict(), "env_steps": 8},
+                    tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE)
     data = dataset.export_run(tmp_path / "run")
     assert data.train["reward"].tolist() == [3, 4, 5, 6, 7]
     assert data.header["evicted"]["train"] == 3

@@ -13,10 +13,9 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-import torch
 from rpc_helpers import small_config
 
-from avtd_dist import rundir
+from avtd_dist import checkpoint, rundir
 from avtd_dist.config import AVTDConfig
 from avtd_dist.rpc.bridge import Bridge
 from avtd_dist.rpc.client import Client, transition
@@ -69,7 +68,7 @@ def test_an_abandoned_episode_does_not_stop_periodic_checkpoints(serve, tmp_path
             timer.join()
         until(lambda: c.status().learner.pending_steps == 0)
     # Written at step 20, the first past checkpoint_every, with the learners caught up to it.
-    state = torch.load(tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE, weights_only=False)
+    state = checkpoint.load(tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE)
     assert state["env_steps"] == 20 and state["train"]["inserted"] == 20
     runner = SerialRunner(cfg, tmp_path / "run")
     assert runner.load_checkpoint()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from avtd_dist import checkpoint
 from avtd_dist.service.replay_store import ReplayStore
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
@@ -96,14 +97,14 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
         if how == "ctrl-c":
             proc.send_signal(signal.SIGINT)
             out, err = proc.communicate(timeout=300)
-            assert proc.returncode == 0, err[-3000:]
+            assert proc.returncode == 130, err[-3000:]  # An incomplete run: 128 + SIGINT.
             assert "avtd-dist resume" in err  # It says how to go on.
+            reached = int(err.split("stopped at env step ")[1].split()[0])
             # Every learner wrote a final checkpoint at the step it had reached.
             ckpts = sorted(p.name for p in (run_dir / "checkpoints").glob("learner-*.pt"))
             assert ckpts == ["learner-0.pt", "learner-1.pt"]
-            import torch
 
-            done = [torch.load(run_dir / "checkpoints" / c, weights_only=False)["steps_done"] for c in ckpts]
+            done = [checkpoint.load(run_dir / "checkpoints" / c)["steps_done"] for c in ckpts]
             assert all(d > 0 for d in done)
         else:
             proc.kill()
@@ -117,6 +118,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
             os.kill(pid, signal.SIGKILL)
         stopped_at = replay_of(run_dir)["env_steps"]
         assert 0 < stopped_at < STEPS
+        assert how == "kill-driver" or reached == stopped_at  # The closing line says the step reached.
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -126,9 +128,8 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     assert check["env_steps"] == STEPS and check["consistent"] and check["no_gaps"]
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in records] == [500, 1000, 1500, 2000]
-    import torch
 
     for ckpt in sorted((run_dir / "checkpoints").glob("learner-*.pt")):  # UTD held through the stop and resume.
-        state = torch.load(ckpt, weights_only=False)
+        state = checkpoint.load(ckpt)
         assert state["steps_done"] == STEPS
         assert abs(state["learner"]["group"]["critic_updates"] - 1 * (check["train"] - 100)) <= 8
