@@ -25,6 +25,7 @@ import numpy as np
 
 from avtd_dist import checkpoint, rundir
 from avtd_dist.config import ConfigError, ExperimentConfig, check_environment, preset
+from avtd_dist.runtime import headless_rendering
 
 Callback = Callable[[dict[str, Any]], None]
 POLICY_FORMAT = "avtd-dist/policy-v1"
@@ -32,11 +33,23 @@ POLICY_FORMAT = "avtd-dist/policy-v1"
 
 def configure(base: str | ExperimentConfig = "demo", **fields: Any) -> ExperimentConfig:
     """A config from a preset name (or a config) with fields replaced: `steps=2000`, `agents=("ln",)`,
-    nested ones as mappings (`sac={"batch_size": 128}`, `service={"tolerance": 10}`). ConfigError
-    names a field that does not exist or a value that is not allowed."""
+    nested ones as mappings (`sac={"batch_size": 128}`, `service={"tolerance": 10}`); `env` may be an
+    env factory (a module-level callable) and `env_kwargs` a mapping. ConfigError names a field that
+    does not exist or a value that is not allowed."""
     config = preset(base) if isinstance(base, str) else base
     names = {f.name for f in dataclasses.fields(ExperimentConfig)}
     changes: dict[str, Any] = {}
+    if callable(fields.get("env")):  # An env factory: carried by name, so Ray workers and resume build it.
+        from avtd_dist.envs import UnknownEnvError, factory_path
+
+        try:
+            fields["env"] = factory_path(fields["env"])
+        except UnknownEnvError as e:
+            raise ConfigError("env", str(e)) from None
+    if isinstance(fields.get("env_kwargs"), Mapping):
+        import json
+
+        fields["env_kwargs"] = json.dumps(dict(fields["env_kwargs"]))
     for key, value in fields.items():
         if key not in names:
             raise ConfigError(key, f"no such field; fields: {', '.join(sorted(names))}")
@@ -124,6 +137,7 @@ class AVTD:
 
     def __init__(self, config: str | ExperimentConfig = "demo", run_dir: str | Path | None = None,
                  **fields: Any) -> None:
+        headless_rendering()  # Environments are built (and checked) from here on.
         cfg = configure(config, **fields)
         if run_dir is not None:
             cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
@@ -233,7 +247,7 @@ class _Agents:
         from avtd_dist.envs import env_dims, make_env
 
         config = dataclasses.replace(config, device="cpu")
-        env = make_env(config.env, config.seed)
+        env = make_env(config.env, config.seed, config.env_options)
         obs_dim, act_dim = env_dims(env)
         env.close()
         learners = cls._build(config, obs_dim, act_dim)

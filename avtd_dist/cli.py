@@ -14,6 +14,7 @@ from avtd_dist import rundir
 from avtd_dist.api import run
 from avtd_dist.checkpoint import UnsafeCheckpoint
 from avtd_dist.config import ConfigError, ExperimentConfig, UsageError, check_environment, parse_args
+from avtd_dist.runtime import headless_rendering
 from avtd_dist.specs import SpecError
 
 USAGE = """usage: avtd-dist COMMAND [options]
@@ -165,6 +166,7 @@ COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    headless_rendering()
     if argv[:1] == ["--version"]:
         from avtd_dist import __version__
 

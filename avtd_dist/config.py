@@ -151,7 +151,10 @@ class ExperimentConfig:
     """One AVTD experiment; the same config runs on the serial and the Ray backend."""
 
     env: str = "Pendulum-v1"
-    """Gymnasium id (Hopper-v5) or a Shimmy DMC id (dm_control/fish-swim-v0)."""
+    """Gymnasium id (Hopper-v5), Shimmy DMC id (dm_control/fish-swim-v0), module:Env-v0, or an env factory
+    pkg.mod:make_env (a callable returning a gymnasium.Env)."""
+    env_kwargs: str = "{}"
+    """Keyword arguments of the environment (gymnasium.make or the factory), as a JSON object."""
     agents: tuple[str, ...] = PAPER_AGENTS
     """Agent specs (critic regularizers), e.g. ln+wd0.01 ln wd0.01 droq0.03 droq0.01."""
     plugins: tuple[str, ...] = ()
@@ -230,6 +233,11 @@ class ExperimentConfig:
         _require(self.torch_threads is None or self.torch_threads >= 1, "torch_threads", "must be ≥ 1")
         _require(self.matmul_precision in MATMUL_PRECISIONS, "matmul_precision",
                  f"must be one of {', '.join(MATMUL_PRECISIONS)}; got {self.matmul_precision!r}")
+        try:
+            options = json.loads(self.env_kwargs)
+        except json.JSONDecodeError as e:
+            raise ConfigError("env_kwargs", f"must be a JSON object; got {self.env_kwargs!r} ({e})") from None
+        _require(isinstance(options, dict), "env_kwargs", f"must be a JSON object; got {self.env_kwargs!r}")
         for p in parsed:
             message = p.check(tuple(self.sac.hidden_dims))
             _require(message is None, "sac.hidden_dims", f"{message}; got {self.sac.hidden_dims}")
@@ -237,6 +245,11 @@ class ExperimentConfig:
         if sel.startswith("fixed:"):
             _require(sel[len("fixed:"):] in agents, "avtd.selection",
                      f"fixed:<agent> must name one of the agents {', '.join(agents)}; got {sel!r}")
+
+    @property
+    def env_options(self) -> dict[str, Any]:
+        """`env_kwargs` as a dict."""
+        return dict(json.loads(self.env_kwargs))
 
     @property
     def compiles(self) -> bool:
@@ -348,6 +361,7 @@ def check_environment(config: ExperimentConfig) -> None:
             raise ConfigError("device", f"{config.device}: there are {torch.cuda.device_count()} CUDA devices")
     try:
         check_env_id(config.env)
-        make_env(config.env).close()
+        make_env(config.env, None, config.env_options).close()
     except (UnknownEnvError, ValueError) as e:
-        raise ConfigError("env", str(e)) from None
+        field = "env_kwargs" if "env_kwargs" in str(e) else "env"
+        raise ConfigError(field, str(e)) from None

@@ -1,16 +1,22 @@
-"""Environments: any Gymnasium id and every DMC task through Shimmy, as flat float32 boxes in [-1, 1]."""
+"""Environments: any Gymnasium id, every DMC task through Shimmy, and a user's own, as flat float32
+boxes in [-1, 1].
+
+An environment is named by
+- a registered Gymnasium id: ``Hopper-v5``, Shimmy's ``dm_control/fish-swim-v0``;
+- Gymnasium's ``module:Env-v0``: the module is imported (it registers ``Env-v0``), then made;
+- an env factory ``pkg.mod:make_env``: a callable that returns a `gymnasium.Env`.
+Keyword arguments (`ExperimentConfig.env_kwargs`) go to `gymnasium.make` or to the factory.
+"""
 
 from __future__ import annotations
 
 import difflib
-import os
-from collections.abc import Mapping
+import importlib
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
-
-# Headless machines have no display for GLFW; physics needs no renderer at all.
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 class UnknownEnvError(ValueError):
@@ -27,8 +33,39 @@ def _registry() -> Mapping[str, object]:
     return gym.registry
 
 
+def resolve(env_id: str) -> tuple[Callable[..., gym.Env] | None, str]:
+    """(the factory, None for a registered id; the id to make). UnknownEnvError when the module of a
+    ``module:name`` id does not import, or its factory is not callable."""
+    if ":" not in env_id:
+        return None, env_id
+    module, _, name = env_id.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except Exception as e:  # noqa: BLE001 - any failure of a user's module is reported, by name.
+        raise UnknownEnvError(f"environment {env_id!r}: cannot import module {module!r}: "
+                              f"{type(e).__name__}: {e}") from None
+    factory = getattr(mod, name, None) if name.isidentifier() else None
+    if factory is None:
+        return None, name  # Gymnasium's module:Env-v0: importing the module registered Env-v0.
+    if not callable(factory):
+        raise UnknownEnvError(f"environment {env_id!r}: {module}.{name} is not callable")
+    return factory, env_id
+
+
+def factory_path(factory: Callable[..., Any]) -> str:
+    """The ``module:name`` of an importable env factory (Ray workers and `resume` build it by name)."""
+    module, name = getattr(factory, "__module__", None), getattr(factory, "__qualname__", "")
+    if not module or not name.isidentifier() or module == "__main__":
+        raise UnknownEnvError(f"an env factory must be a module-level function of an importable module, so "
+                              f"Ray workers and resume can build it by name; got {factory!r}")
+    return f"{module}:{name}"
+
+
 def check_env_id(env_id: str) -> None:
-    """Raises UnknownEnvError, naming the closest registered ids, unless `env_id` is registered."""
+    """Raises UnknownEnvError, naming the closest registered ids, unless `env_id` names an environment."""
+    factory, env_id = resolve(env_id)
+    if factory is not None:
+        return
     registry = _registry()
     if env_id not in registry:
         close = difflib.get_close_matches(env_id, list(registry), n=5, cutoff=0.5)
@@ -52,22 +89,31 @@ class FlatFloat32(gym.ObservationWrapper):
         return np.asarray(gym.spaces.flatten(self._space, observation), dtype=np.float32)
 
 
-def make_env(env_id: str, seed: int | None = None) -> gym.Env:
+def make_env(env_id: str, seed: int | None = None, kwargs: Mapping[str, Any] | None = None) -> gym.Env:
     """Builds an environment for the agents.
 
     Observations become flat float32 vectors and actions are rescaled to [-1, 1]. Termination
     and time-limit truncation stay apart (Gymnasium's `terminated` / `truncated`).
 
     Args:
-        env_id: a Gymnasium id (``Hopper-v5``) or Shimmy's DMC id (``dm_control/fish-swim-v0``).
+        env_id: a Gymnasium id (``Hopper-v5``), Shimmy's DMC id (``dm_control/fish-swim-v0``),
+            ``module:Env-v0`` or an env factory ``pkg.mod:make_env``.
         seed: seeds the action space (the episodes are seeded at each reset by the caller).
+        kwargs: keyword arguments of `gymnasium.make` or of the factory.
 
     Raises:
         UnknownEnvError: the id is not registered (the message names the closest ids).
         ValueError: the action space is not a bounded Box.
     """
     check_env_id(env_id)
-    env = gym.make(env_id)
+    factory, name = resolve(env_id)
+    kwargs = dict(kwargs or {})
+    try:
+        env = factory(**kwargs) if factory is not None else gym.make(name, **kwargs)
+    except TypeError as e:
+        raise ValueError(f"{env_id}: the env_kwargs {kwargs} are not accepted: {e}") from None
+    if not isinstance(env, gym.Env):
+        raise ValueError(f"{env_id}: the factory returned {type(env).__name__}, not a gymnasium.Env")
     box = env.action_space
     if not isinstance(box, gym.spaces.Box) or not np.all(np.isfinite(box.low)) or not np.all(np.isfinite(box.high)):
         env.close()

@@ -1,4 +1,4 @@
-"""Per-process torch settings: the intra-op thread count and the float32 matmul precision.
+"""Per-process settings: torch's intra-op thread count and float32 matmul precision, and MuJoCo's renderer.
 
 Every process that runs the networks (the serial runner, each learner actor, the env worker, the
 evaluator, the gRPC server's runner) applies the same settings, so an action chosen in the env
@@ -11,6 +11,16 @@ import typing
 
 MatmulPrecision = typing.Literal["highest", "high", "medium"]
 MATMUL_PRECISIONS: tuple[MatmulPrecision, ...] = typing.get_args(MatmulPrecision)
+
+
+def headless_rendering() -> None:
+    """MuJoCo renders through EGL unless MUJOCO_GL says otherwise: headless machines have no display
+    for GLFW (physics needs no renderer; evaluation videos do). The process's setting: runners call it."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def configure_torch(threads: int, matmul_precision: str = "highest") -> None:
     """Sets torch's intra-op threads and `torch.set_float32_matmul_precision`.
 

@@ -115,3 +115,60 @@ def test_an_observation_space_that_does_not_flatten_to_a_box_is_named() -> None:
         FlatFloat32(Varying())
     with pytest.raises(ValueError, match="spaces without a shape"):
         env_dims(Varying())
+
+
+def test_module_colon_id_and_env_factories_with_kwargs():
+    env = make_env("custom_env:PointMass-v0", seed=0)  # Gymnasium's module:Env-v0: importing registers it.
+    assert env.observation_space.shape == (2,) and env.action_space.high.tolist() == [1.0]  # Rescaled to [-1, 1].
+    env = make_env("custom_env:make_point", seed=0, kwargs={"goal": 3.0})
+    obs, _ = env.reset(seed=1)
+    assert obs[1] == 3.0
+    with pytest.raises(ValueError, match="env_kwargs"):
+        make_env("custom_env:make_point", kwargs={"gaol": 3.0})
+    with pytest.raises(ValueError, match="bounded continuous"):
+        make_env("custom_env:make_discrete")
+    with pytest.raises(ValueError, match="not a gymnasium.Env"):
+        make_env("custom_env:make_nothing")
+    with pytest.raises(UnknownEnvError, match="cannot import module 'no_such_module'"):
+        check_env_id("no_such_module:Thing-v0")
+
+
+def test_the_config_carries_the_factory_and_its_kwargs(tmp_path):
+    import custom_env
+
+    from avtd_dist import AVTD, checkpoint, rundir
+    from avtd_dist.config import ConfigError
+
+    model = AVTD("demo", run_dir=tmp_path / "run", env=custom_env.make_point, env_kwargs={"goal": -0.5},
+                 steps=200, warmup=50, eval_every=200, eval_episodes=1, agents=("ln",),
+                 sac={"hidden_dims": (16, 16), "batch_size": 16}, torch_threads=1)
+    assert model.config.env == "custom_env:make_point" and model.config.env_options == {"goal": -0.5}
+    model.learn()
+    saved = rundir.open_existing(tmp_path / "run")  # What resume and Ray workers build from.
+    assert saved.env == "custom_env:make_point" and saved.env_options == {"goal": -0.5}
+    obs = checkpoint.load(tmp_path / "run/checkpoints/state.pt")["train"]["obs"]
+    assert obs.shape[1] == 2 and set(obs[:, 1].tolist()) == {-0.5}  # The env was built with the kwargs.
+    with pytest.raises(ConfigError, match="^env: an env factory must be a module-level function"):
+        AVTD("demo", env=lambda: custom_env.PointMass())
+    with pytest.raises(ConfigError, match="^env_kwargs: must be a JSON object"):
+        AVTD("demo", env_kwargs="[1, 2]")
+    with pytest.raises(ConfigError, match="^env_kwargs:"):
+        AVTD("demo", env="custom_env:make_point", env_kwargs={"gaol": 1})
+
+
+def test_cli_takes_an_env_factory_and_kwargs(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cli = str(Path(sys.executable).with_name("avtd-dist"))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    done = subprocess.run([cli, "train", "--dry-run", "--env", "custom_env:make_point", "--env-kwargs",
+                           '{"goal": 2.0}'], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["env_kwargs"] == '{"goal": 2.0}'
+    done = subprocess.run([cli, "train", "--dry-run", "--env", "custom_env:make_point", "--env-kwargs", "{bad"],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 2 and done.stderr.startswith("avtd-dist: error: env_kwargs: must be a JSON object")

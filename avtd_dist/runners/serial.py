@@ -19,7 +19,7 @@ from avtd_dist.envs import env_dims, make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
 from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.replay import ReplayBuffer
-from avtd_dist.runtime import configure_torch
+from avtd_dist.runtime import configure_torch, headless_rendering
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector
 
@@ -39,10 +39,11 @@ class SerialRunner:
 
     def __init__(self, config: ExperimentConfig, run_dir: Path) -> None:
         self.config, self.run_dir = config, Path(run_dir)
+        headless_rendering()
         configure_torch(config.torch_threads or max(1, torch.get_num_threads()), config.matmul_precision)
         keep_freed_memory()  # The learners' activations stay mapped between updates (allocator.py).
-        self.env = make_env(config.env, config.seed)
-        self.eval_env = make_env(config.env, config.seed + 1)
+        self.env = make_env(config.env, config.seed, config.env_options)
+        self.eval_env = make_env(config.env, config.seed + 1, config.env_options)
         self.obs_dim, self.act_dim = env_dims(self.env)
         self.train = ReplayBuffer(self.obs_dim, self.act_dim, config.steps)
         self.heldout = ReplayBuffer(self.obs_dim, self.act_dim, config.steps)

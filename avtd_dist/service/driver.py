@@ -85,7 +85,7 @@ class Service:
     def __init__(self, config: ExperimentConfig, run_dir: Path, block_size: int | None = None) -> None:
         # Absolute: the actors, on whatever node and working directory, write into this same directory.
         self.config, self.run_dir = config, Path(run_dir).resolve()
-        env = make_env(config.env, config.seed)
+        env = make_env(config.env, config.seed, config.env_options)
         self.obs_dim, self.act_dim = env_dims(env)
         env.close()
         self.block_size = block_size or default_block_size(self.obs_dim, self.act_dim)

@@ -60,7 +60,7 @@ class EnvCore:
         self.config = config
         seed, s = config.seed, int(state["env_steps"])
         fresh = s == 0
-        env = make_env(config.env, seed)
+        env = make_env(config.env, seed, config.env_options)
         schedule = EpisodeSchedule(config.avtd.heldout_every, episodes_started=int(state["next_episode"]))
         self.collector = Collector(env, schedule, seed)
         self.obs_dim, self.act_dim = env_dims(env)

@@ -8,7 +8,7 @@ import traceback
 from typing import Any
 
 from avtd_dist.config import ExperimentConfig
-from avtd_dist.runtime import configure_torch, torch_settings
+from avtd_dist.runtime import configure_torch, headless_rendering, torch_settings
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.env_loop import INSERT_TIMEOUT_S, EnvLoop
 from avtd_dist.service.peers import RayPeer
@@ -21,6 +21,7 @@ class EnvWorker:
 
     def __init__(self, config: dict[str, Any], replay: Any, learners: list[Any]) -> None:
         cfg = ExperimentConfig.from_dict(config)
+        headless_rendering()
         configure_torch(1, cfg.matmul_precision)
         replay_peer = RayPeer(replay)
         core = EnvCore(cfg, replay_peer.call("worker_state").result(INSERT_TIMEOUT_S))

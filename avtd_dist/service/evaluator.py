@@ -17,7 +17,7 @@ from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
 from avtd_dist.learner import Learner, learner_groups
-from avtd_dist.runtime import configure_torch, torch_settings
+from avtd_dist.runtime import configure_torch, headless_rendering, torch_settings
 from avtd_dist.service.peers import Peer, PeerDown, RayPeer
 
 SNAPSHOT_TIMEOUT_S = 600.0
@@ -33,7 +33,7 @@ class EvaluatorCore:
         config = dataclasses.replace(config, device="cpu")  # Snapshots arrive as CPU tensors.
         self.config = config
         self.groups = learner_groups(config)
-        self.eval_env = make_env(config.env, config.seed + 1)
+        self.eval_env = make_env(config.env, config.seed + 1, config.env_options)
         # Model containers only: each learner's networks, loaded from its snapshot before use.
         self.models = [Learner(config, g, obs_dim, act_dim).group for g in self.groups]
         self.slots = [(j, m) for j, g in enumerate(self.groups) for m in range(len(g))]
@@ -92,6 +92,7 @@ class EvaluatorActor:
 
     def __init__(self, config: dict[str, Any], obs_dim: int, act_dim: int, learners: list[Any]) -> None:
         cfg = ExperimentConfig.from_dict(config)
+        headless_rendering()
         configure_torch(1, cfg.matmul_precision)
         self.core = EvaluatorCore(cfg, obs_dim, act_dim)
         self.learners = [RayPeer(h) for h in learners]
