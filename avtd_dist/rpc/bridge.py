@@ -18,7 +18,9 @@ transition received, whether or not episodes are open: once a periodic one is du
 until the learners catch up. A resume does not know the episodes that were open: their transitions
 so far stay in the buffers (each is a whole transition; the learners need no whole episodes), a
 call that names one gets FAILED_PRECONDITION, and the client begins a new episode, which continues
-the schedule. An abandoned episode (a client that went away) therefore blocks nothing.
+the schedule. An abandoned episode (a client that went away) blocks no checkpoint; it holds one of
+the `max_open_episodes` slots until it has seen no call for `episode_idle_s`, and only then may a
+new episode take its place (a live episode is never evicted: BeginEpisode is refused instead).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import threading
+import time
 from concurrent.futures import Future
 
 import numpy as np
@@ -33,7 +36,7 @@ import numpy as np
 from avtd_dist.algorithm import Counts
 from avtd_dist.collector import episode_seed
 from avtd_dist.rpc.batcher import ActBatcher
-from avtd_dist.rpc.codecs import BadMessage
+from avtd_dist.rpc.codecs import BadMessage, echo
 from avtd_dist.runners.serial import SerialRunner
 
 
@@ -45,6 +48,10 @@ class Precondition(Exception):
         self.field = field
 
 
+class Exhausted(Exception):
+    """A limit of the server is reached (gRPC RESOURCE_EXHAUSTED, the limit named)."""
+
+
 class Unavailable(Exception):
     """The bridge cannot serve the request now (learners failed, stopping, or still lagging)."""
 
@@ -52,6 +59,7 @@ class Unavailable(Exception):
 @dataclasses.dataclass
 class OpenEpisode:
     split: str
+    seen: float = dataclasses.field(default_factory=time.monotonic)  # The last call that named it.
     next_step: int = 0  # The step index the next transition must carry.
     # Act at `next_step`: (step, agent the ε-rule chose, warm-up random, the action's future). A retry
     # waits on the same future (a timed-out wait leaves it running); one that failed is submitted again
@@ -80,13 +88,16 @@ class Bridge:
         runner: a SerialRunner (fresh, or after load_checkpoint) whose components the bridge drives.
         tolerance: rate-limiter slack in updates (0: lockstep, Algorithm 1 exactly).
         max_batch, max_wait_s: the Act batching queue.
-        max_open_episodes: episodes begun and not ended kept at once (the oldest is dropped beyond).
+        max_open_episodes: episodes begun and not ended at once; beyond it BeginEpisode is refused
+            (RESOURCE_EXHAUSTED) unless an open episode has seen no call for `episode_idle_s` (abandoned:
+            the oldest such one is closed to make room).
+        episode_idle_s: how long an open episode may go without a call before it counts as abandoned.
     """
 
     def __init__(self, runner: SerialRunner, tolerance: int = 0, max_batch: int = 64, max_wait_s: float = 0.002,
-                 max_open_episodes: int = 256) -> None:
+                 max_open_episodes: int = 256, episode_idle_s: float = 600.0) -> None:
         self.runner, self.config, self.tolerance = runner, runner.config, tolerance
-        self.max_open_episodes = max_open_episodes
+        self.max_open_episodes, self.episode_idle_s = max_open_episodes, episode_idle_s
         self.cond = threading.Condition()
         self.insert_lock = threading.Lock()  # One transition batch at a time: check and insert are atomic.
         self.model_lock = threading.Lock()  # Forward passes never interleave with an update or a reset.
@@ -139,6 +150,7 @@ class Bridge:
         if ep is None:
             raise Precondition("episode_id", f"{episode_id} is not an open episode (call BeginEpisode; "
                                              f"open: {list(self.episodes)[:8]})")
+        ep.seen = time.monotonic()
         return ep
 
     def _current(self, episode_id: int, step: int) -> OpenEpisode:
@@ -159,10 +171,16 @@ class Bridge:
             self._serviceable()
             self._wait_learners(timeout)
             self._check_budget(1)
+            if len(self.episodes) >= self.max_open_episodes:
+                now = time.monotonic()
+                idle = [e for e, ep in self.episodes.items() if now - ep.seen > self.episode_idle_s]
+                if not idle:
+                    raise Exhausted(f"max_open_episodes: {len(self.episodes)} episodes are open, the limit "
+                                    f"(--max-open-episodes); end one, or wait for an abandoned one to go idle for "
+                                    f"{self.episode_idle_s:g} s")
+                del self.episodes[idle[0]]  # The oldest abandoned one (no call for episode_idle_s).
             episode, split = self.runner.collector.schedule.next_episode()
             self.episodes[episode] = OpenEpisode(split)
-            while len(self.episodes) > self.max_open_episodes:
-                self.episodes.popitem(last=False)  # Abandoned by a client that went away.
             return episode, split, episode_seed(self.config.seed, episode)
 
     def act(self, episode_id: int, step: int, obs: np.ndarray,
@@ -195,7 +213,7 @@ class Bridge:
         self._serviceable()
         names = list(self.config.agents)
         if agent_name and agent_name not in names:
-            raise BadMessage("agent", f"unknown agent {agent_name!r}; agents: {', '.join(names)}")
+            raise BadMessage("agent", f"unknown agent {echo(agent_name)}; agents: {', '.join(names)}")
         greedy = self.runner.selector.greedy
         agent = names.index(agent_name) if agent_name else (0 if greedy is None else greedy)
         return self.batcher(obs, agent, True, timeout), agent

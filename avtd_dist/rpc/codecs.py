@@ -40,11 +40,25 @@ def encode(array: np.ndarray, packed: bool = True) -> pb.Tensor:
     return t
 
 
+MAX_DIMS = 32  # numpy's own limit is 64; no tensor of the API has more than 2.
+ECHO_CHARS = 64  # A client's string quoted back in an error is cut to this many characters.
+
+
+def echo(text: str) -> str:
+    """`text` as an error message quotes it: repr'd, and cut so a long one cannot overflow the client's
+    metadata limit (gRPC sends the message as a header)."""
+    if len(text) <= ECHO_CHARS:
+        return repr(text)
+    return f"{text[:ECHO_CHARS]!r}… ({len(text)} characters)"
+
+
 def decode(t: pb.Tensor, field: str) -> np.ndarray:
     """The array a Tensor holds; BadMessage naming `field` if dtype, shape and payload disagree."""
     if t.dtype not in _NUMPY:
         raise BadMessage(f"{field}.dtype",
                          f"must be DTYPE_FLOAT32, DTYPE_FLOAT64 or DTYPE_INT64; got {dtype_name(t.dtype)}")
+    if len(t.shape) > MAX_DIMS:
+        raise BadMessage(f"{field}.shape", f"has {len(t.shape)} dimensions, more than {MAX_DIMS}")
     shape = tuple(int(d) for d in t.shape)
     if any(d < 0 for d in shape):
         raise BadMessage(f"{field}.shape", f"dimensions must be ≥ 0; got {list(shape)}")

@@ -60,6 +60,14 @@ class Security:
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ConfigError(name, f"{path} is not a file")
+        if self.tls_cert is not None and self.tls_key is not None:
+            import ssl
+
+            try:  # The pair is checked here: gRPC's own failure would read as "the port is in use".
+                ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(self.tls_cert, self.tls_key)
+            except ssl.SSLError as e:
+                raise ConfigError("tls_key", f"{self.tls_key} and --tls-cert {self.tls_cert} are not a certificate "
+                                             f"and its private key: {e.reason or e}") from None
         if self.token is not None and len(self.token) < 16:
             raise ConfigError("token", "must be at least 16 characters")
         if not is_loopback(host):

@@ -110,6 +110,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--insecure", action="store_true", help="allow a non-loopback bind without TLS and token")
     p.add_argument("--max-message-bytes", type=int, default=DEFAULT_MAX_MESSAGE_BYTES)
     p.add_argument("--max-transitions-per-batch", type=int, default=1024)
+    p.add_argument("--max-open-episodes", type=int, default=256,
+                   help="episodes begun and not ended at once; beyond it BeginEpisode gets RESOURCE_EXHAUSTED")
+    p.add_argument("--episode-idle-s", type=float, default=600.0,
+                   help="an open episode without a call this long is abandoned: its slot may be reused")
     p.add_argument("--act-max-batch", type=int, default=64, help="Act requests per policy forward pass")
     p.add_argument("--act-max-wait-ms", type=float, default=2.0, help="how long a batch waits to fill")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run directory's last checkpoint")
@@ -123,7 +127,7 @@ def main(argv: Sequence[str]) -> int:
     from avtd_dist.runners.serial import SerialRunner
 
     args, rest = _parser().parse_known_args(list(argv))
-    for name in ("max_message_bytes", "max_transitions_per_batch", "act_max_batch"):
+    for name in ("max_message_bytes", "max_transitions_per_batch", "act_max_batch", "max_open_episodes"):
         if getattr(args, name) < 1:
             raise ConfigError(name, f"must be ≥ 1; got {getattr(args, name)}")
     if args.act_max_wait_ms < 0:
@@ -157,7 +161,8 @@ def main(argv: Sequence[str]) -> int:
         listening.server.stop(None)
         raise
     bridge = Bridge(runner, tolerance=config.service.tolerance, max_batch=args.act_max_batch,
-                    max_wait_s=args.act_max_wait_ms / 1000)
+                    max_wait_s=args.act_max_wait_ms / 1000, max_open_episodes=args.max_open_episodes,
+                    episode_idle_s=args.episode_idle_s)
     stop = threading.Event()
     running = build_server(bridge, security, max_transitions_per_batch=args.max_transitions_per_batch,
                            on_stop=stop.set, listening=listening)

@@ -12,7 +12,7 @@ import numpy as np
 from google.protobuf.message import DecodeError
 
 from avtd_dist.rpc import codecs
-from avtd_dist.rpc.bridge import Bridge, Precondition, StepData, Unavailable
+from avtd_dist.rpc.bridge import Bridge, Exhausted, Precondition, StepData, Unavailable
 from avtd_dist.rpc.codecs import BadMessage
 from avtd_dist.rpc.gen import avtd_pb2 as pb
 from avtd_dist.rpc.gen import avtd_pb2_grpc as pb_grpc
@@ -56,7 +56,7 @@ def _internal(context: grpc.ServicerContext, e: Exception, method: str) -> None:
     if isinstance(e, grpc.RpcError) or context.code() is not None or not context.is_active():
         raise e
     log.exception("%s failed", method)
-    context.abort(grpc.StatusCode.INTERNAL, f"{method}: {type(e).__name__}: {e}")
+    context.abort(grpc.StatusCode.INTERNAL, f"{method}: {type(e).__name__}: {str(e)[:300]}")
 
 
 def _errors(fn: Callable) -> Callable:
@@ -75,6 +75,8 @@ def _errors(fn: Callable) -> Callable:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(e))
         except Precondition as e:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, str(e))
+        except Exhausted as e:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(e))
         except Unavailable as e:
             context.abort(grpc.StatusCode.UNAVAILABLE, str(e))
         except TimeoutError:
