@@ -79,7 +79,6 @@ def run(config: ExperimentConfig, run_dir: Path, resume: bool = False,
         from avtd_dist.service.driver import run_service
 
         return run_service(config, run_dir, resume=resume, sinks=callbacks)
-    from avtd_dist import telemetry
     from avtd_dist.plots import TensorBoardSink
     from avtd_dist.runners.serial import SerialRunner
 
@@ -91,7 +90,10 @@ def run(config: ExperimentConfig, run_dir: Path, resume: bool = False,
     runner.log.sinks.append(board)
     exporter = None
     try:
-        exporter = telemetry.attach(runner.log, config)  # Prometheus, when service.metrics_port is set.
+        if config.service.metrics_port is not None:  # Prometheus (the [observability] extra).
+            from avtd_dist import telemetry
+
+            exporter = telemetry.attach(runner.log, config)
         if exporter is not None:
             print(f"metrics: http://{config.service.metrics_host}:{exporter.port}/metrics", file=sys.stderr)
         runner.log.sinks.extend(callbacks)

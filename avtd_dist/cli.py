@@ -13,7 +13,14 @@ from pathlib import Path
 from avtd_dist import rundir
 from avtd_dist.api import run
 from avtd_dist.checkpoint import UnsafeCheckpoint
-from avtd_dist.config import ConfigError, ExperimentConfig, UsageError, check_environment, parse_args
+from avtd_dist.config import (
+    ConfigError,
+    ExperimentConfig,
+    UsageError,
+    check_environment,
+    parse_args,
+    require_extra,
+)
 from avtd_dist.runtime import headless_rendering
 from avtd_dist.specs import SpecError
 
@@ -131,6 +138,7 @@ def cmd_plot(argv: Sequence[str]) -> int:
     parser.add_argument("run_dir")
     parser.add_argument("--out", default=None, help="directory for the PNGs (default RUN_DIR/plots)")
     args = parser.parse_args(list(argv))
+    require_extra("matplotlib", "analysis", "plot", "avtd-dist plot")
     from avtd_dist.plots import plot_run
 
     paths = plot_run(args.run_dir, args.out)
@@ -139,6 +147,7 @@ def cmd_plot(argv: Sequence[str]) -> int:
 
 
 def cmd_serve(argv: Sequence[str]) -> int:
+    require_extra("grpc", "grpc", "serve", "avtd-dist serve")
     from avtd_dist.rpc.server import main as serve_main
 
     return serve_main(argv)
@@ -151,6 +160,7 @@ def cmd_bench(argv: Sequence[str]) -> int:
 
 
 def cmd_analyze(argv: Sequence[str]) -> int:
+    require_extra("scipy", "analysis", "analyze", "avtd-dist analyze")
     from avtd_dist.analysis.cli import main as analyze_main
 
     return analyze_main(list(argv))

@@ -322,6 +322,14 @@ def preset(name: str) -> ExperimentConfig:
     return PRESETS[name]
 
 
+def require_extra(module: str, extra: str, field: str, feature: str) -> None:
+    """ConfigError naming the extra to install when `feature` needs `module` and it is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        raise ConfigError(field, f"{feature} needs the [{extra}] extra: pip install 'avtd-dist[{extra}]'")
+
+
 class UsageError(Exception):
     """Bad command-line input that is not a config field (the CLI prints it as one line, exit code 2)."""
 
@@ -350,6 +358,12 @@ def check_environment(config: ExperimentConfig) -> None:
     there if one is asked for. ConfigError naming the field."""
     from avtd_dist.envs import UnknownEnvError, check_env_id, make_env
 
+    if config.backend == "ray":
+        require_extra("ray", "ray", "backend", "--backend ray")
+    if config.service.metrics_port is not None:
+        require_extra("prometheus_client", "observability", "service.metrics_port", "the Prometheus endpoint")
+    if config.env.startswith("dm_control/"):
+        require_extra("shimmy", "dmc", "env", "a DMC task")
     if config.device.startswith("cuda"):
         import torch
 

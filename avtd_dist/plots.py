@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -151,11 +152,20 @@ class TensorBoardSink:
     """
 
     def __init__(self, run_dir: str | Path, purge_step: int | None = None) -> None:
+        import importlib.util
+
+        self.writer: Any = None
+        if importlib.util.find_spec("tensorboard") is None:  # Not installed: a run goes on without events.
+            print("avtd-dist: TensorBoard events are not written: they need the [observability] extra "
+                  "(pip install 'avtd-dist[observability]')", file=sys.stderr)
+            return
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(run_dir), purge_step=purge_step)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
+        if self.writer is None:
+            return
         step = int(record["env_steps"])
         scalars: dict[str, Any] = {"avtd/eval_return": record.get("eval_return")}
         for key in ("train_transitions", "heldout_transitions", "train_episodes", "heldout_episodes",
@@ -170,4 +180,5 @@ class TensorBoardSink:
         self.writer.flush()  # One record per evaluation: cheap, and a crash loses nothing.
 
     def close(self) -> None:
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()

@@ -154,9 +154,11 @@ def main(argv: Sequence[str]) -> int:
         runner = SerialRunner(dataclasses.replace(config, progress=False), path)
         if args.resume and not runner.load_checkpoint():
             raise ConfigError("resume", f"{path} has no checkpoint")
-        from avtd_dist import telemetry
+        exporter = None
+        if config.service.metrics_port is not None:  # Prometheus gauges per evaluation.
+            from avtd_dist import telemetry
 
-        exporter = telemetry.attach(runner.log, config)  # Prometheus gauges per evaluation, if --service.metrics-port.
+            exporter = telemetry.attach(runner.log, config)
     except BaseException:
         listening.server.stop(None)
         raise

@@ -52,6 +52,8 @@ class SelectorActor:
 
     @staticmethod
     def _telemetry(cfg: ExperimentConfig) -> Any:
+        if cfg.service.metrics_port is None:
+            return None
         from avtd_dist.telemetry import serve
 
         return serve(cfg)  # As the serial backend's exporter (telemetry.attach); None without a port.
