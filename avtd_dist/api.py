@@ -206,6 +206,14 @@ class AVTD:
             raise RuntimeError("no trained agents yet: call learn() or AVTD.load()")
         return self._policy.save(Path(path), self.config)
 
+    def export(self, path: str | Path, agent: str | None = None, format: str = "torchscript") -> list[Path]:
+        """Writes `agent`'s actor (default: the selected one) as a standalone TorchScript or ONNX file,
+        with `<path>.json` (its observation and action specs) beside it; avtd_dist.export says what
+        the file holds. Returns both paths."""
+        if self._policy is None:
+            raise RuntimeError("no trained agents yet: call learn() or AVTD.load()")
+        return self._policy.export(Path(path), agent, format)
+
     @classmethod
     def load(cls, path: str | Path) -> AVTD:
         """A model saved by `save` (or the last checkpoint of a run directory), ready to `predict`."""
@@ -279,12 +287,31 @@ class _Agents:
             lr.group.critic.load_state_dict(nets["critic"])
         return cls(config, learners, data["greedy"], (obs_dim, act_dim))
 
-    def act(self, obs: np.ndarray, agent: str | None, deterministic: bool) -> np.ndarray:
+    def slot(self, agent: str | None) -> tuple[str, Any, int]:
+        """(name, learner, member) of `agent`; None: the selected one, else the first."""
         names = list(self.config.agents)
         name = agent if agent is not None else (self.greedy or names[0])
         if name not in names:
             raise ValueError(f"unknown agent {name!r}; agents: {', '.join(names)}")
         learner, m = self.slots[names.index(name)]
+        return name, learner, m
+
+    def export(self, path: Path, agent: str | None, fmt: str) -> list[Path]:
+        from avtd_dist.envs import make_env
+        from avtd_dist.export import export_actor
+
+        name, learner, m = self.slot(agent)
+        env = make_env(self.config.env, None, self.config.env_options)
+        box: Any = env.unwrapped.action_space  # The environment's own bounds (the agents act in [-1, 1]).
+        env.close()
+        spec = {"agent": name, "selected": name == self.greedy, "env": self.config.env,
+                "env_kwargs": self.config.env_options,
+                "env_action_low": np.asarray(box.low, float).reshape(-1).tolist(),
+                "env_action_high": np.asarray(box.high, float).reshape(-1).tolist()}
+        return export_actor(learner.group.actor, m, path, fmt, spec)
+
+    def act(self, obs: np.ndarray, agent: str | None, deterministic: bool) -> np.ndarray:
+        _, learner, m = self.slot(agent)
         obs = np.asarray(obs, np.float32)
         if obs.shape[-1] != self.dims[0] or obs.ndim not in (1, 2):
             raise ValueError(f"obs must have shape [{self.dims[0]}] or [B, {self.dims[0]}]; got {list(obs.shape)}")

@@ -33,6 +33,7 @@ commands:
   serve    learn from an external environment over gRPC (avtd.v1): avtd-dist serve --preset demo [--bind ...]
   bench    benchmarks: avtd-dist bench update|fused|flops|precision|e2e|parity|gpu|scale|act
   plot     PNGs of a run's metrics.jsonl into RUN_DIR/plots: avtd-dist plot RUN_DIR
+  export   an agent's policy as TorchScript or ONNX: avtd-dist export RUN_DIR [--agent NAME] [--format onnx]
   analyze  the paper's analysis: avtd-dist analyze export|tandem|tables|repro ...
 
 `avtd-dist train --help` lists every field; `avtd-dist --version` prints the version."""
@@ -146,6 +147,31 @@ def cmd_plot(argv: Sequence[str]) -> int:
     return 0
 
 
+def cmd_export(argv: Sequence[str]) -> int:
+    parser = argparse.ArgumentParser(prog="avtd-dist export", description="One agent's actor as a standalone file "
+                                     "(loadable with torch alone, or onnxruntime), its specs in <file>.json beside it.")
+    parser.add_argument("run_dir")
+    parser.add_argument("--agent", default="greedy", help="an agent's name, or greedy (the selected one)")
+    parser.add_argument("--format", default="torchscript", choices=("torchscript", "onnx"))
+    parser.add_argument("--out", default=None, help="the file (default RUN_DIR/export/<agent>.pt or .onnx)")
+    args = parser.parse_args(list(argv))
+    config = rundir.open_existing(args.run_dir)
+    agent = None if args.agent == "greedy" else args.agent
+    if agent is not None and agent not in config.agents:
+        raise ConfigError("agent", f"unknown agent {agent!r}; agents: {', '.join(config.agents)}, or greedy")
+    if args.format == "onnx":
+        require_extra("onnxscript", "export", "format", "ONNX export")
+    from avtd_dist.api import AVTD
+
+    model = AVTD.load(args.run_dir)
+    name = agent or model.greedy_agent or config.agents[0]
+    out = Path(args.out) if args.out else (Path(args.run_dir) / "export" /
+                                            f"{name}.{'pt' if args.format == 'torchscript' else 'onnx'}")
+    paths = model.export(out, agent, args.format)
+    print(json.dumps({"agent": name, "files": [str(p) for p in paths]}))
+    return 0
+
+
 def cmd_serve(argv: Sequence[str]) -> int:
     require_extra("grpc", "grpc", "serve", "avtd-dist serve")
     from avtd_dist.rpc.server import main as serve_main
@@ -171,6 +197,7 @@ COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
     "serve": cmd_serve,
     "analyze": cmd_analyze,
     "plot": cmd_plot,
+    "export": cmd_export,
 }
 
 
@@ -178,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     headless_rendering()
     if argv[:1] == ["--version"]:
-        from avtd_dist import __version__
+        from avtd_dist.version import __version__
 
         print(f"avtd-dist {__version__}")
         return 0

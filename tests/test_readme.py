@@ -32,7 +32,7 @@ ELSEWHERE = {
         ("tests/rpc/test_rpc_learning.py", '"pendulum_client.py"'),
     r"^python tools/import_graph\.py --write$": ("tests/test_layers.py", "doc_with_drawing"),
 }
-RUN_DIR_VERBS = ("resume", "eval", "plot")  # Run here, on a small run in runs/mine.
+RUN_DIR_VERBS = ("resume", "eval", "plot", "export")  # Run here, on a small run in runs/mine.
 HERE = (r"^make train$", r"^make lint$", r"^avtd-dist train --help$")
 
 
@@ -90,6 +90,7 @@ def test_train_help_and_the_run_directory_verbs(tmp_path):
             done = subprocess.run([AVTD, *words[1:]], cwd=tmp_path, capture_output=True, text=True, timeout=600)
             assert done.returncode == 0, (cmd, done.stderr[-2000:])
     assert (tmp_path / "runs/mine/eval.jsonl").exists() and list((tmp_path / "runs/mine/plots").glob("*.png"))
+    assert list((tmp_path / "runs/mine/export").glob("*.onnx"))
 
 
 @pytest.mark.slow
