@@ -86,7 +86,7 @@ def run(config: ExperimentConfig, run_dir: Path, resume: bool = False,
     if resume:
         runner.load_checkpoint()
     # TensorBoard events in the run directory; a resume hides the events it redoes.
-    board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None)
+    board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None, config=config)
     runner.log.sinks.append(board)
     exporter = None
     try:

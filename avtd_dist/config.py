@@ -176,6 +176,9 @@ class ExperimentConfig:
     """Deterministic-policy episodes per evaluation."""
     eval_all_agents: bool = False
     """Evaluate every agent's own policy too, not only the selected one (costs K× the episodes)."""
+    eval_video: int = 0
+    """Record this many episodes of the selected agent's deterministic policy (the first agent's while none
+    is selected) at each evaluation, as MP4 files in RUN_DIR/videos (the [video] extra and a renderer)."""
     mc_trajectories: int = 10
     """Trajectories for the Monte-Carlo bias of each evaluated agent: the first of its evaluation
     episodes, so at most eval_episodes."""
@@ -225,6 +228,7 @@ class ExperimentConfig:
         _require(self.eval_every >= 1, "eval_every", f"must be ≥ 1; got {self.eval_every}")
         _require(self.eval_episodes >= 1, "eval_episodes", f"must be ≥ 1; got {self.eval_episodes}")
         _require(self.mc_trajectories >= 1, "mc_trajectories", f"must be ≥ 1; got {self.mc_trajectories}")
+        _require(self.eval_video >= 0, "eval_video", f"must be ≥ 0; got {self.eval_video}")
         _require(self.checkpoint_every >= 0, "checkpoint_every", f"must be ≥ 0; got {self.checkpoint_every}")
         _require(self.backend in ("serial", "ray"), "backend", f"must be serial or ray; got {self.backend!r}")
         _require(self.device == "cpu" or self.device.startswith("cuda"), "device",
@@ -364,7 +368,11 @@ def check_environment(config: ExperimentConfig) -> None:
         require_extra("prometheus_client", "observability", "service.metrics_port", "the Prometheus endpoint")
     if config.env.startswith("dm_control/"):
         require_extra("shimmy", "dmc", "env", "a DMC task")
-    if config.device.startswith("cuda"):
+    if config.eval_video:
+        require_extra("moviepy", "video", "eval_video", "recording evaluation videos")
+    if config.device.startswith("cuda") and config.backend == "serial":
+        # The serial runner trains in this process. (A Ray run's learners train on the nodes the placement
+        # gives them GPUs on; the driver's machine may have none.)
         import torch
 
         if not torch.cuda.is_available():

@@ -89,7 +89,8 @@ class FlatFloat32(gym.ObservationWrapper):
         return np.asarray(gym.spaces.flatten(self._space, observation), dtype=np.float32)
 
 
-def make_env(env_id: str, seed: int | None = None, kwargs: Mapping[str, Any] | None = None) -> gym.Env:
+def make_env(env_id: str, seed: int | None = None, kwargs: Mapping[str, Any] | None = None,
+             render_mode: str | None = None) -> gym.Env:
     """Builds an environment for the agents.
 
     Observations become flat float32 vectors and actions are rescaled to [-1, 1]. Termination
@@ -100,6 +101,7 @@ def make_env(env_id: str, seed: int | None = None, kwargs: Mapping[str, Any] | N
             ``module:Env-v0`` or an env factory ``pkg.mod:make_env``.
         seed: seeds the action space (the episodes are seeded at each reset by the caller).
         kwargs: keyword arguments of `gymnasium.make` or of the factory.
+        render_mode: Gymnasium's render mode ("rgb_array" for videos), passed as a keyword argument.
 
     Raises:
         UnknownEnvError: the id is not registered (the message names the closest ids).
@@ -108,6 +110,8 @@ def make_env(env_id: str, seed: int | None = None, kwargs: Mapping[str, Any] | N
     check_env_id(env_id)
     factory, name = resolve(env_id)
     kwargs = dict(kwargs or {})
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
     try:
         env = factory(**kwargs) if factory is not None else gym.make(name, **kwargs)
     except TypeError as e:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -15,7 +16,9 @@ import numpy as np
 
 if TYPE_CHECKING:
     from avtd_dist.agent import SACGroup
+    from avtd_dist.config import ExperimentConfig
 
+TRAINING_KEYS = ("critic_loss", "actor_loss", "alpha", "entropy")  # Learner.training_stats
 EVAL_SEED_OFFSET = 10_000_000  # Evaluation episodes never share seeds with training episodes.
 
 
@@ -141,7 +144,8 @@ def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping
     Args:
         agents: the agents' names (config.agents), in order.
         point: the data side of the evaluation.
-        diagnostics: per agent, in order, `valid_td`, `train_td` and `q_gap` (Learner.diagnostics).
+        diagnostics: per agent, in order, `valid_td`, `train_td` and `q_gap`, and the training figures
+            `critic_loss`, `actor_loss`, `alpha`, `entropy` where present (Learner.diagnostics).
         returns, biases: evaluate_agents' results (agents not evaluated have none: null).
         updates, resets: per agent, critic updates run and resets done.
     """
@@ -160,7 +164,43 @@ def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping
                 "valid_td": float(diagnostics["valid_td"][a]), "train_td": float(diagnostics["train_td"][a]),
                 "q_gap": float(diagnostics["q_gap"][a]), "mc_bias": biases.get(a), "eval_return": returns.get(a),
                 "updates": int(updates[a]), "selected_frac": point.fractions[name], "resets": int(resets[a]),
+                **{k: float(diagnostics[k][a]) for k in TRAINING_KEYS if k in diagnostics},
             }
             for a, name in enumerate(agents)
         },
     }
+
+
+def record_videos(make: Callable[[], gym.Env], group: SACGroup, m: int, episodes: int, seed: int, folder: Path,
+                  prefix: str) -> list[Path]:
+    """MP4s of `episodes` deterministic episodes of agent m (the evaluation's first seeds) into `folder`.
+
+    make: builds the environment with render_mode="rgb_array" (envs.make_env). Gymnasium's RecordVideo
+    writes the files (it needs moviepy: the [video] extra).
+    """
+    from gymnasium.wrappers import RecordVideo
+
+    folder.mkdir(parents=True, exist_ok=True)
+    before = set(folder.glob(f"{prefix}*.mp4"))
+    env = RecordVideo(make(), str(folder), episode_trigger=lambda _: True, name_prefix=prefix,
+                      disable_logger=True)
+    try:
+        rollout(env, lambda obs: group.act(m, obs, True), episodes, seed)
+    finally:
+        env.close()
+    return sorted(set(folder.glob(f"{prefix}*.mp4")) - before)
+
+
+def evaluation_videos(config: ExperimentConfig, slots: Sequence[tuple[SACGroup, int]], greedy: int | None,
+                      env_steps: int) -> list[Path]:
+    """An evaluation's videos, when `config.eval_video` asks for them: the selected agent's (the first
+    agent's while none is selected) into RUN_DIR/videos/step<env_steps>/<agent>-episode-<i>.mp4."""
+    if not config.eval_video or not config.run_dir:
+        return []
+    from avtd_dist.envs import make_env
+
+    a = 0 if greedy is None else greedy
+    group, m = slots[a]
+    return record_videos(lambda: make_env(config.env, config.seed + 1, config.env_options, "rgb_array"), group, m,
+                         config.eval_video, config.seed, Path(config.run_dir) / "videos" / f"step{env_steps}",
+                         config.agents[a])

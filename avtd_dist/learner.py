@@ -19,6 +19,9 @@ from avtd_dist.replay import ReplayBuffer, Sampled, stacked_sample
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
 
+# The training figures a metrics record carries per agent: record key → SACGroup.update's info key.
+TRAINING_STATS = {"critic_loss": "critic/loss", "actor_loss": "actor/loss", "alpha": "alpha/value",
+                  "entropy": "actor/entropy"}
 DIAG_CHUNK = 4096  # Transitions per forward pass when measuring on a whole buffer.
 
 
@@ -79,7 +82,8 @@ class Learner:
         period = self.config.actor_update_period
         for _ in range(n):
             update_actor = (self.group.critic_updates + 1) % period == 0
-            self.last_info = self.group.update(self.sample(buffer), update_actor)
+            # Kept per key: the actor's and α's figures stay those of the last actor step between them.
+            self.last_info.update(self.group.update(self.sample(buffer), update_actor))
 
     def maybe_reset(self, env_steps: int) -> list[str]:
         """Runs every agent's regularizer rules for env step `env_steps` (resets, shrink-and-perturb);
@@ -115,13 +119,25 @@ class Learner:
         return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
 
     def diagnostics(self, train: ReplayBuffer, heldout: ReplayBuffer) -> dict[str, np.ndarray]:
-        """Per-agent `valid_td`, `train_td` and `q_gap` (NaN where a buffer is still empty)."""
+        """Per-agent `valid_td`, `train_td` and `q_gap` (NaN where a buffer is still empty), and the
+        training figures of the last update (`training_stats`)."""
         avtd = self.config.avtd
         return {
             "valid_td": self.td_error(heldout, avtd.valid_samples, avtd.valid_dropout),
             "train_td": self.td_error(train, avtd.train_td_samples, avtd.valid_dropout),
             "q_gap": self.q_gap(train, avtd.train_td_samples),
+            **self.training_stats(),
         }
+
+    def training_stats(self) -> dict[str, np.ndarray]:
+        """Per agent, from its last update: the critic loss, and from its last actor step the actor loss,
+        α and the policy's entropy estimate (NaN before the first)."""
+        out = {}
+        for name, key in TRAINING_STATS.items():
+            value = self.last_info.get(key)
+            out[name] = np.full(len(self.names), np.nan) if value is None else \
+                value.detach().float().cpu().numpy().reshape(len(self.names)).astype(np.float64)
+        return out
 
     def score(self, metric: str, train: ReplayBuffer, heldout: ReplayBuffer) -> np.ndarray:
         """The selection score of each agent for `metric` (lower is better)."""
@@ -137,13 +153,15 @@ class Learner:
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict[str, object]:
         return {"group": self.group.state_dict(), "rngs": [r.bit_generator.state for r in self.rngs],
-                "diag_rng": self.diag_rng.bit_generator.state}
+                "diag_rng": self.diag_rng.bit_generator.state,
+                "last_info": {k: v.detach().cpu().clone() for k, v in self.last_info.items()}}
 
     def load_state_dict(self, state: dict[str, typing.Any]) -> None:
         self.group.load_state_dict(state["group"])
         for r, s in zip(self.rngs, state["rngs"]):
             r.bit_generator.state = s
         self.diag_rng.bit_generator.state = state["diag_rng"]
+        self.last_info = {k: v.to(self.group.device) for k, v in state.get("last_info", {}).items()}
 
 
 def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:

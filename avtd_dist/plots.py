@@ -142,19 +142,31 @@ def plot_run(run_dir: str | Path, out: str | Path | None = None) -> list[Path]:
     return paths
 
 
+# Per-agent metrics charted with the agents overlaid (TensorBoard's custom scalars: one chart per metric).
+AGENT_CHARTS = ("valid_td", "train_td", "q_gap", "eval_return", "mc_bias", "critic_loss", "actor_loss", "alpha",
+                "entropy", "selected_frac", "updates", "resets")
+
+
 class TensorBoardSink:
-    """A MetricsLog sink writing every record as TensorBoard scalars (step = env steps) into the run directory.
+    """A MetricsLog sink writing every record to TensorBoard event files in the run directory (step = env
+    steps): per agent `<metric>/<agent>` (charted with the agents overlaid under "AVTD"), the selected
+    agent's return `avtd/eval_return`, the selected agent (`avtd/greedy_agent`: its index, and as text),
+    `run/env_steps_per_s` and `run/updates_per_s` between records, the counts of `run/*`, and, once, the
+    config as text and as hyperparameters (TensorBoard's HPARAMS tab, with `avtd/eval_return`).
 
     Args:
         run_dir: where the event files go (`tensorboard --logdir runs/` then shows one run per directory).
         purge_step: on resume, the first env step redone; TensorBoard hides events logged at or after
             it by the interrupted run, as metrics.jsonl drops its lines past the checkpoint.
+        config: the run's config (its text and hyperparameters; the agents' order for the greedy index).
     """
 
-    def __init__(self, run_dir: str | Path, purge_step: int | None = None) -> None:
+    def __init__(self, run_dir: str | Path, purge_step: int | None = None, config: Any = None) -> None:
         import importlib.util
 
         self.writer: Any = None
+        self.previous: tuple[int, float, int] | None = None  # (env steps, wall time, updates) of the last record.
+        self.agents: list[str] = list(config.agents) if config is not None else []
         if importlib.util.find_spec("tensorboard") is None:  # Not installed: a run goes on without events.
             print("avtd-dist: TensorBoard events are not written: they need the [observability] extra "
                   "(pip install 'avtd-dist[observability]')", file=sys.stderr)
@@ -162,6 +174,30 @@ class TensorBoardSink:
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(run_dir), purge_step=purge_step)
+        self.writer.add_custom_scalars({"AVTD": {m: ["Multiline", [f"^{m}/"]] for m in AGENT_CHARTS}})
+        if config is not None and purge_step is None:
+            self._write_config(config)
+
+    def _write_config(self, config: Any) -> None:
+        from torch.utils.tensorboard.summary import hparams
+
+        data = config.to_dict()
+        self.writer.add_text("config", "```json\n" + json.dumps(data, indent=2) + "\n```", 0)
+        flat: dict[str, Any] = {}
+
+        def walk(prefix: str, value: Any) -> None:
+            if isinstance(value, dict):
+                for k, v in value.items():
+                    walk(f"{prefix}{k}." if isinstance(v, dict) else f"{prefix}{k}", v)
+            elif isinstance(value, (bool, int, float, str)):
+                flat[prefix.rstrip(".")] = value
+            elif value is not None:
+                flat[prefix.rstrip(".")] = json.dumps(value)
+
+        walk("", data)
+        # Into this run's own event file (SummaryWriter.add_hparams would open a run of its own).
+        for summary in hparams(flat, {"avtd/eval_return": float("nan")}):
+            self.writer.file_writer.add_summary(summary)
 
     def __call__(self, record: Mapping[str, Any]) -> None:
         if self.writer is None:
@@ -171,11 +207,25 @@ class TensorBoardSink:
         for key in ("train_transitions", "heldout_transitions", "train_episodes", "heldout_episodes",
                     "nan_rejections"):
             scalars[f"run/{key}"] = record.get(key)
-        for agent, fields in record.get("agents", {}).items():
+        agents = record.get("agents", {})
+        for agent, fields in agents.items():
             for field, value in fields.items():
                 scalars[f"{field}/{agent}"] = value
+        greedy = record.get("greedy_agent")
+        order = self.agents or list(agents)
+        if greedy is not None and greedy in order:
+            scalars["avtd/greedy_agent"] = order.index(greedy)
+        self.writer.add_text("avtd/greedy_agent", str(greedy), step)
+        updates = sum(int(a.get("updates") or 0) for a in agents.values())
+        wall = record.get("wall_time_s")
+        if isinstance(wall, (int, float)):
+            if self.previous is not None and wall > self.previous[1] and step > self.previous[0]:
+                dt = wall - self.previous[1]
+                scalars["run/env_steps_per_s"] = (step - self.previous[0]) / dt
+                scalars["run/updates_per_s"] = (updates - self.previous[2]) / dt
+            self.previous = (step, float(wall), updates)
         for tag, value in scalars.items():
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
                 self.writer.add_scalar(tag, float(value), step)
         self.writer.flush()  # One record per evaluation: cheap, and a crash loses nothing.
 

@@ -19,6 +19,8 @@ def headless_rendering() -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (the classic-control tasks' renderer) likewise.
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 
 def configure_torch(threads: int, matmul_precision: str = "highest") -> None:

@@ -91,3 +91,15 @@ def test_the_python_api_example_runs(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "saved and loaded" in out.stdout and (tmp_path / "run" / "policy.pt").exists()
     assert out.stdout.count("step ") == 3  # One line per evaluation, from the callback.
+
+
+def test_eval_video_records_the_selected_agents_episodes(tmp_path):
+    model = AVTD("demo", run_dir=tmp_path / "run", eval_video=1, **{**SMALL, "steps": 200, "eval_every": 200})
+    model.learn()
+    videos = sorted((tmp_path / "run" / "videos").rglob("*.mp4"))
+    agent = model.greedy_agent or "ln"
+    assert [v.relative_to(tmp_path / "run" / "videos").as_posix() for v in videos] == [
+        f"step200/{agent}-episode-0.mp4"]
+    assert videos[0].stat().st_size > 1000
+    with pytest.raises(ConfigError, match="^eval_video: must be ≥ 0"):
+        configure("demo", eval_video=-1)

@@ -30,10 +30,10 @@ def test_round_trip_keeps_numpy_tensors_and_numbers(tmp_path):
     torch.load(tmp_path / "s.pt", weights_only=True)  # Plain torch reads it too, without running code.
 
 
-def test_a_malicious_pickle_is_refused(tmp_path):
+def test_a_malicious_pickle_is_refused(tmp_path, monkeypatch):
     bad = tmp_path / "bad.pt"
     torch.save({"env_steps": 1, "x": Payload()}, bad)
-    os.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(UnsafeCheckpoint, match="refusing to unpickle"):
         checkpoint.load(bad)
     with pytest.raises(UnsafeCheckpoint):
@@ -46,7 +46,7 @@ def test_a_malicious_pickle_is_refused(tmp_path):
     assert not (tmp_path / "PWNED").exists()
 
 
-def test_a_run_checkpoint_is_weights_only_and_resume_refuses_a_malicious_one(tmp_path, capsys):
+def test_a_run_checkpoint_is_weights_only_and_resume_refuses_a_malicious_one(tmp_path, capsys, monkeypatch):
     from avtd_dist.cli import main
 
     model = AVTD("demo", run_dir=tmp_path / "run", steps=300, warmup=100, eval_every=300, eval_episodes=1,
@@ -55,7 +55,7 @@ def test_a_run_checkpoint_is_weights_only_and_resume_refuses_a_malicious_one(tmp
     path = tmp_path / "run" / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
     torch.load(path, weights_only=True)
     torch.save({"env_steps": 1, "x": Payload()}, path)
-    os.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)
     assert main(["resume", str(tmp_path / "run")]) == 2
     assert "refusing to unpickle" in capsys.readouterr().err
     assert not (tmp_path / "PWNED").exists()

@@ -64,7 +64,8 @@ def test_every_readme_command_is_covered():
     assert not uncovered, f"README commands nothing runs: {uncovered}"
 
 
-def test_every_readme_train_line_is_a_valid_invocation():
+def test_every_readme_train_line_is_a_valid_invocation(monkeypatch):
+    monkeypatch.chdir(ROOT)  # The README's commands run from the repository's root.
     lines = [c for c in commands() if c.startswith("avtd-dist train") and "--help" not in c]
     lines += [c[c.index("avtd-dist train"):] for c in commands() if c.startswith("ray job submit")]
     assert len(lines) >= 6

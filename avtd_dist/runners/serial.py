@@ -16,7 +16,7 @@ from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.collector import Collector
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
-from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
+from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, evaluation_videos, metrics_record
 from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch, headless_rendering
@@ -123,6 +123,7 @@ class SerialRunner:
         returns, biases = evaluate_agents(self.eval_env, groups, evaluated_agents(greedy, len(self.slots),
                                                                                   cfg.eval_all_agents),
                                           cfg.eval_episodes, cfg.seed, cfg.mc_trajectories, cfg.sac.gamma)
+        evaluation_videos(cfg, groups, greedy, counts.env_steps)
         point = EvalPoint(counts.env_steps, greedy, self.selector.selected_fractions(), counts.train_episodes,
                           counts.heldout_episodes, counts.train_transitions, counts.heldout_transitions,
                           self.collector.nan_rejections, time.perf_counter() - self.started)

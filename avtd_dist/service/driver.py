@@ -305,7 +305,8 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool,
         from avtd_dist.plots import TensorBoardSink
 
         previous = service.log.read()
-        board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None)
+        board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None,
+                                config=config)
         service.log.sinks.append(board)
         service.log.sinks.extend(sinks)
         with service.sigint_stops():

@@ -15,7 +15,7 @@ from typing import Any
 
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
-from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, metrics_record
+from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, evaluation_videos, metrics_record
 from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.runtime import configure_torch, headless_rendering, torch_settings
 from avtd_dist.service.peers import Peer, PeerDown, RayPeer
@@ -59,6 +59,7 @@ class EvaluatorCore:
         evaluated = evaluated_agents(greedy, len(slots), cfg.eval_all_agents)
         returns, biases = evaluate_agents(self.eval_env, slots, evaluated, cfg.eval_episodes, cfg.seed,
                                           cfg.mc_trajectories, cfg.sac.gamma)
+        evaluation_videos(cfg, slots, greedy, point["env_steps"])
         data = EvalPoint(point["env_steps"], greedy, point["fractions"], point["train_episodes"],
                          point["heldout_episodes"], point["train_transitions"], point["heldout_transitions"],
                          point["nan_rejections"], max(0.0, point["time"] - started))

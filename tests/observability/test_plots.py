@@ -109,3 +109,28 @@ def test_tensorboard_resume_replaces_the_redone_steps(tmp_path: Path) -> None:
     events.Reload()
     assert [(e.step, e.value) for e in events.Scalars("valid_td/ln")] == [(100, 1.0), (200, 2.0), (300, 30.0)]
     assert "eval_return/ln" not in events.Tags()["scalars"]  # null: not written, not a zero.
+
+
+def test_tensorboard_charts_the_agents_together_with_rates_greedy_config_and_hparams(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from avtd_dist.config import preset
+    from avtd_dist.plots import TensorBoardSink
+
+    config = preset("demo")
+    sink = TensorBoardSink(tmp_path, config=config)
+    for step, wall, greedy in [(1000, 10.0, None), (2000, 30.0, "wd0.01")]:
+        sink({"env_steps": step, "wall_time_s": wall, "greedy_agent": greedy, "eval_return": -200.0,
+              "agents": {a: {"valid_td": 1.0, "critic_loss": 0.5, "alpha": 0.1, "entropy": 0.3, "updates": step}
+                         for a in config.agents}})
+    sink.close()
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {f"{m}/{a}" for m in ("valid_td", "critic_loss", "alpha", "entropy") for a in config.agents} <= scalars
+    assert [(e.step, e.value) for e in events.Scalars("run/env_steps_per_s")] == [(2000, 50.0)]
+    assert [(e.step, e.value) for e in events.Scalars("run/updates_per_s")] == [(2000, 150.0)]  # 3 agents × 1000.
+    assert [(e.step, e.value) for e in events.Scalars("avtd/greedy_agent")] == [(2000, 1.0)]  # Its index.
+    tensors = set(events.Tags()["tensors"])
+    assert {"custom_scalars__config__", "config/text_summary", "avtd/greedy_agent/text_summary"} <= tensors
+    assert "_hparams_/experiment" in events.PluginTagToContent("hparams")
