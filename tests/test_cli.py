@@ -165,6 +165,7 @@ def test_a_signal_checkpoints_says_where_and_exits_128_plus_it(tmp_path: Path, s
     assert out == ""  # No closing line of a finished run.
 
 
+@pytest.mark.slow
 def test_resume_steps_extends_a_finished_run(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     rc, _, err, _ = avtd("train", *TINY, "--steps", "200", "--run-dir", str(run_dir), cwd=tmp_path)

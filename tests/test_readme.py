@@ -76,6 +76,7 @@ def test_every_readme_train_line_is_a_valid_invocation(monkeypatch):
         assert json.loads(out.getvalue())["env"], cmd
 
 
+@pytest.mark.slow
 def test_train_help_and_the_run_directory_verbs(tmp_path):
     assert subprocess.run([AVTD, "train", "--help"], capture_output=True, timeout=120).returncode == 0
     # runs/mine as the README's train line makes it, at a size that runs in seconds.

@@ -1,10 +1,16 @@
 # Prometheus Operator scrape settings for the RayJob in rayjob-paper-dmc.yaml.
+#
+# kube-prometheus-stack's Prometheus picks up only the PodMonitors its podMonitorSelector matches: by
+# default those labelled `release: <the chart's Helm release name>`. Set `release` below to your release
+# (kube-prometheus-stack here), or set prometheus.prometheusSpec.podMonitorSelectorNilUsesHelmValues=false
+# to select every PodMonitor. The `selector` picks the RayJob's pods by their app.kubernetes.io/name.
 apiVersion: monitoring.coreos.com/v1
 kind: PodMonitor
 metadata:
   name: avtd-dist
   labels:
     app.kubernetes.io/name: avtd-dist
+    release: kube-prometheus-stack
 spec:
   # AVTD's metrics (docs/metrics.md), served by the SelectorActor on whichever pod Ray placed it (the head
   # or a worker): every pod of the cluster, head and workers, declares the avtd-metrics port and is
@@ -30,6 +36,7 @@ metadata:
   name: avtd-dist-ray
   labels:
     app.kubernetes.io/name: avtd-dist
+    release: kube-prometheus-stack
 spec:
   # Ray's own metrics (tasks, actors, object store) from every pod of the cluster.
   selector:

@@ -44,8 +44,8 @@ spec:
       containers:
         - name: ray-job-submitter
           image: registry.example.com/avtd-dist:0.1.0
-          env: &auth_env
-            # Ray token authentication: the dashboard (job submission) and GCS accept only this token.
+          env:
+            # The submitter's `ray job submit` carries the same token (authOptions covers the Ray pods).
             - name: RAY_AUTH_MODE
               value: token
             - name: RAY_AUTH_TOKEN
@@ -57,7 +57,12 @@ spec:
             requests: {cpu: 200m, memory: 256Mi}
             limits: {cpu: "1", memory: 1Gi}
   rayClusterSpec:
-    rayVersion: "2.60.0"
+    rayVersion: "2.61.0"
+    # Ray token authentication, set up by the operator (KubeRay ≥ 1.5.1): it puts RAY_AUTH_MODE=token and
+    # the Secret's auth_token into every Ray container, and its own job-status calls carry the token.
+    authOptions:
+      mode: token
+      secretName: avtd-ray-auth
     headGroupSpec:
       rayStartParams:
         dashboard-host: "0.0.0.0"
@@ -78,7 +83,6 @@ spec:
           containers:
             - name: ray-head
               image: registry.example.com/avtd-dist:0.1.0
-              env: *auth_env
               ports:
                 - {name: gcs-server, containerPort: 6379}
                 - {name: dashboard, containerPort: 8265}
@@ -118,7 +122,6 @@ spec:
             containers:
               - name: ray-worker
                 image: registry.example.com/avtd-dist:0.1.0
-                env: *auth_env
                 ports:
                   - {name: metrics, containerPort: 8080}
                   - {name: avtd-metrics, containerPort: 9464}
@@ -147,7 +150,6 @@ spec:
             containers:
               - name: ray-worker
                 image: registry.example.com/avtd-dist:0.1.0
-                env: *auth_env
                 ports:
                   - {name: metrics, containerPort: 8080}
                   - {name: avtd-metrics, containerPort: 9464}

@@ -1,5 +1,5 @@
 # `ray up` cluster for avtd-dist on AWS: a head node, CPU workers and a GPU worker, every node running
-# Ray 2.60.0 on Python 3.11 in Ray's official container image. Run from the repository root:
+# Ray 2.61.0 on Python 3.11 in Ray's official container image. Run from the repository root:
 #   ray get-auth-token --generate          # once: writes ~/.ray/auth_token (token authentication)
 #   ray up deploy/ray/cluster.yaml         # first set the EFS file system in initialization_commands
 #   ray exec deploy/ray/cluster.yaml 'RAY_AUTH_MODE=token ray status'   # until it lists the GPU node
@@ -36,7 +36,7 @@ auth:
 # Setup and start commands run in this container (host networking, so 127.0.0.1 is the node's).
 # Keep the tag equal to the ray pin in setup_commands and to deploy/Dockerfile.
 docker:
-  image: rayproject/ray:2.60.0-py311-cpu
+  image: rayproject/ray:2.61.0-py311-cpu
   container_name: ray_container
   pull_before_run: true
   run_options:
@@ -70,7 +70,7 @@ available_node_types:
     node_config:
       InstanceType: g5.2xlarge
     docker:
-      worker_image: rayproject/ray:2.60.0-py311-gpu
+      worker_image: rayproject/ray:2.61.0-py311-gpu
 
 file_mounts:
   # The repository (ray up runs from its root) and the auth token `ray get-auth-token --generate` wrote.
@@ -105,7 +105,7 @@ initialization_commands:
   - sudo chown 1000:100 /mnt/avtd-runs
 
 setup_commands:
-  - pip install -U pip && pip install -e ~/avtd-dist "ray[default]==2.60.0"
+  - pip install -U pip && pip install -e ~/avtd-dist "ray[default]==2.61.0"
 
 head_start_ray_commands:
   - ray stop

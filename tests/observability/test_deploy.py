@@ -105,8 +105,8 @@ def test_ray_up_readme_submits_with_token_auth() -> None:
     assert any(line.startswith("export RAY_AUTH_MODE=token") for line in lines[:submit])
     header = CLUSTER.read_text().split("cluster_name:")[0]
     assert header.index("export RAY_AUTH_MODE=token") < header.index("ray job submit")
-    bound = re.search(r'"ray\[default\]>=(\d+)\.(\d+)', (DEPLOY.parent / "pyproject.toml").read_text())
-    assert bound and (int(bound.group(1)), int(bound.group(2))) >= (2, 52)  # RAY_AUTH_MODE=token
+    pinned = re.search(r'"ray\[default\]==(\d+)\.(\d+)\.\d+"', (DEPLOY.parent / "pyproject.toml").read_text())
+    assert pinned and (int(pinned.group(1)), int(pinned.group(2))) >= (2, 52)  # RAY_AUTH_MODE=token
 
 
 def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
@@ -129,9 +129,12 @@ def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
     groups = {g["groupName"]: g["template"]["spec"]["containers"][0] for g in cluster["workerGroupSpecs"]}
     assert "nvidia.com/gpu" in groups["gpu"]["resources"]["limits"]
     assert "nvidia.com/gpu" not in groups["cpu"]["resources"]["limits"]
-    containers = [head["spec"]["containers"][0], *groups.values(),
-                  *job["spec"]["submitterPodTemplate"]["spec"]["containers"]]
-    for c in containers:
+    # Token auth through the operator (it sets the Ray containers' env and authenticates its own calls);
+    # the submitter's `ray job submit` carries the same Secret's token.
+    assert cluster["authOptions"] == {"mode": "token", "secretName": "avtd-ray-auth"}
+    for c in [head["spec"]["containers"][0], *groups.values()]:
+        assert not {e["name"] for e in c.get("env", [])} & {"RAY_AUTH_MODE", "RAY_AUTH_TOKEN"}  # No second source.
+    for c in job["spec"]["submitterPodTemplate"]["spec"]["containers"]:
         env = {e["name"]: e for e in c["env"]}
         assert env["RAY_AUTH_MODE"]["value"] == "token"
         assert env["RAY_AUTH_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == "avtd-ray-auth"
@@ -155,3 +158,31 @@ def test_rayjob_runs_paper_dmc_with_scrape_settings() -> None:
         runs = [m for m in c["volumeMounts"] if m["mountPath"] == mount]
         assert runs and volumes[runs[0]["name"]]["persistentVolumeClaim"]["claimName"] == claim["metadata"]["name"]
         assert pod["spec"]["securityContext"]["fsGroup"] == 1000
+
+
+def test_one_ray_version_everywhere_and_the_image_caches_its_dependencies() -> None:
+    import ray
+
+    root = DEPLOY.parent
+    pinned = re.search(r'"ray\[default\]==([\d.]+)"', (root / "pyproject.toml").read_text()).group(1)  # type: ignore[union-attr]
+    assert pinned == ray.__version__  # The version the tests ran with.
+    job = next(d for d in load_all(RAYJOB) if d["kind"] == "RayJob")
+    assert job["spec"]["rayClusterSpec"]["rayVersion"] == pinned
+    dockerfile = (DEPLOY / "Dockerfile").read_text()
+    versions = set(re.findall(r"rayproject/ray:([\d.]+)-", dockerfile + CLUSTER.read_text() +
+                              (DEPLOY / "README.md").read_text()))
+    versions |= set(re.findall(r"ray\[default\]==([\d.]+)", CLUSTER.read_text() + (DEPLOY / "README.md").read_text()))
+    assert versions == {pinned}
+    # Dependencies are installed before the code is copied (a code change reuses that layer), with torch
+    # pinned to the version the tests ran with; the build context leaves out what the image does not need.
+    lines = [line for line in dockerfile.splitlines() if line and not line.startswith("#")]
+    first_code = next(i for i, line in enumerate(lines) if line.startswith("COPY") and "avtd_dist" in line)
+    deps = next(i for i, line in enumerate(lines) if "requirements.txt" in line and "pip install" in line)
+    assert deps < first_code
+    import torch
+
+    assert f'"torch=={torch.__version__.split("+")[0]}"' in dockerfile
+    ignored = (root / ".dockerignore").read_text().split()
+    assert {".git", ".venv", "runs", "tests"} <= set(ignored)
+    monitor = next(d for d in load_all(PODMONITOR) if d["metadata"]["name"] == "avtd-dist")
+    assert monitor["metadata"]["labels"]["release"] == "kube-prometheus-stack"  # kube-prometheus-stack's selector.
