@@ -79,15 +79,15 @@ def run(config: ExperimentConfig, run_dir: Path, resume: bool = False,
         from avtd_dist.service.driver import run_service
 
         return run_service(config, run_dir, resume=resume, sinks=callbacks)
-    from avtd_dist.plots import TensorBoardSink
+    from avtd_dist.plots import record_sinks
     from avtd_dist.runners.serial import SerialRunner
 
     runner = SerialRunner(config, run_dir)
     if resume:
         runner.load_checkpoint()
-    # TensorBoard events in the run directory; a resume hides the events it redoes.
-    board = TensorBoardSink(run_dir, purge_step=runner.env_steps + 1 if resume else None, config=config)
-    runner.log.sinks.append(board)
+    # TensorBoard (and W&B) in the run directory; a resume hides the events it redoes.
+    boards = record_sinks(config, run_dir, purge_step=runner.env_steps + 1 if resume else None)
+    runner.log.sinks.extend(boards)
     exporter = None
     try:
         if config.service.metrics_port is not None:  # Prometheus (the [observability] extra).
@@ -99,7 +99,8 @@ def run(config: ExperimentConfig, run_dir: Path, resume: bool = False,
         runner.log.sinks.extend(callbacks)
         return runner.run()
     finally:
-        board.close()
+        for board in boards:
+            board.close()
         if exporter is not None:
             exporter.close()
 

@@ -201,6 +201,9 @@ class ExperimentConfig:
     inputs with float32 accumulation, faster and less exact; on CUDA the same as high)."""
     progress: bool = True
     """Show a progress bar."""
+    wandb_project: str | None = None
+    """Also log every record to Weights & Biases under this project (the [wandb] extra; WANDB_MODE=offline
+    keeps the run on disk, in RUN_DIR/wandb)."""
     sac: SACConfig = SACConfig()
     avtd: AVTDConfig = AVTDConfig()
     service: ServiceConfig = ServiceConfig()
@@ -370,6 +373,8 @@ def check_environment(config: ExperimentConfig) -> None:
         require_extra("shimmy", "dmc", "env", "a DMC task")
     if config.eval_video:
         require_extra("moviepy", "video", "eval_video", "recording evaluation videos")
+    if config.wandb_project:
+        require_extra("wandb", "wandb", "wandb_project", "logging to Weights & Biases")
     if config.device.startswith("cuda") and config.backend == "serial":
         # The serial runner trains in this process. (A Ray run's learners train on the nodes the placement
         # gives them GPUs on; the driver's machine may have none.)

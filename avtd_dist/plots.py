@@ -203,18 +203,9 @@ class TensorBoardSink:
         if self.writer is None:
             return
         step = int(record["env_steps"])
-        scalars: dict[str, Any] = {"avtd/eval_return": record.get("eval_return")}
-        for key in ("train_transitions", "heldout_transitions", "train_episodes", "heldout_episodes",
-                    "nan_rejections"):
-            scalars[f"run/{key}"] = record.get(key)
+        scalars: dict[str, Any] = scalars_of(record, self.agents)
         agents = record.get("agents", {})
-        for agent, fields in agents.items():
-            for field, value in fields.items():
-                scalars[f"{field}/{agent}"] = value
         greedy = record.get("greedy_agent")
-        order = self.agents or list(agents)
-        if greedy is not None and greedy in order:
-            scalars["avtd/greedy_agent"] = order.index(greedy)
         self.writer.add_text("avtd/greedy_agent", str(greedy), step)
         updates = sum(int(a.get("updates") or 0) for a in agents.values())
         wall = record.get("wall_time_s")
@@ -225,10 +216,66 @@ class TensorBoardSink:
                 scalars["run/updates_per_s"] = (updates - self.previous[2]) / dt
             self.previous = (step, float(wall), updates)
         for tag, value in scalars.items():
-            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            if math.isfinite(value):
                 self.writer.add_scalar(tag, float(value), step)
         self.writer.flush()  # One record per evaluation: cheap, and a crash loses nothing.
 
     def close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+
+
+def scalars_of(record: Mapping[str, Any], agents: Sequence[str]) -> dict[str, float]:
+    """A metrics record as flat named numbers: `avtd/eval_return`, `run/<count>`, `<metric>/<agent>`, and
+    the selected agent's index `avtd/greedy_agent` (finite values only)."""
+    out: dict[str, Any] = {"avtd/eval_return": record.get("eval_return")}
+    for key in ("train_transitions", "heldout_transitions", "train_episodes", "heldout_episodes",
+                "nan_rejections"):
+        out[f"run/{key}"] = record.get(key)
+    for agent, fields in record.get("agents", {}).items():
+        for field, value in fields.items():
+            out[f"{field}/{agent}"] = value
+    greedy = record.get("greedy_agent")
+    order = list(agents) or list(record.get("agents", {}))
+    if greedy is not None and greedy in order:
+        out["avtd/greedy_agent"] = order.index(greedy)
+    return {k: float(v) for k, v in out.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)}
+
+
+class WandbSink:
+    """A MetricsLog sink logging every record to Weights & Biases (step = env steps): the same names as
+    TensorBoard's, the config as the run's config. One W&B run per run directory (a resume continues it).
+
+    Args:
+        config: the run's config (`wandb_project` names the project).
+        run_dir: the run directory; W&B's files go to RUN_DIR/wandb.
+    """
+
+    def __init__(self, config: Any, run_dir: str | Path) -> None:
+        import hashlib
+
+        import wandb
+
+        run_dir = Path(run_dir)
+        run_id = hashlib.sha1(str(run_dir.resolve()).encode()).hexdigest()[:16]  # Stable: resume continues it.
+        self.agents = list(config.agents)
+        self.run = wandb.init(project=config.wandb_project, name=run_dir.name, id=run_id, resume="allow",
+                              dir=str(run_dir), config=config.to_dict(), reinit="create_new")
+
+    def __call__(self, record: Mapping[str, Any]) -> None:
+        data: dict[str, Any] = dict(scalars_of(record, self.agents))
+        data["avtd/greedy_agent_name"] = str(record.get("greedy_agent"))
+        self.run.log(data, step=int(record["env_steps"]))
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+def record_sinks(config: Any, run_dir: str | Path, purge_step: int | None) -> list[Any]:
+    """The sinks every backend gives its metrics log beside metrics.jsonl: TensorBoard, and W&B when
+    `config.wandb_project` is set. Each has close()."""
+    sinks: list[Any] = [TensorBoardSink(run_dir, purge_step=purge_step, config=config)]
+    if getattr(config, "wandb_project", None):
+        sinks.append(WandbSink(config, run_dir))
+    return sinks

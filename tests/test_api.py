@@ -103,3 +103,48 @@ def test_eval_video_records_the_selected_agents_episodes(tmp_path):
     assert videos[0].stat().st_size > 1000
     with pytest.raises(ConfigError, match="^eval_video: must be ≥ 0"):
         configure("demo", eval_video=-1)
+
+
+def read_wandb_history(path: Path) -> list[dict]:
+    """The history rows of an offline W&B run file (a LevelDB-style log of protobuf Records)."""
+    import json
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    data, block = path.read_bytes(), 32768
+    assert data[:4] == b":W&B"
+    pos, pending, rows = 7, b"", []
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:  # Too little room for a header: the block is padded.
+            pos += block - pos % block
+            continue
+        length, kind = struct.unpack("<HB", data[pos + 4:pos + 7])
+        chunk, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
+        if kind == 0 and length == 0:
+            continue
+        pending += chunk
+        if kind in (1, 4):  # FULL or LAST: a whole record.
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(pending)
+            pending = b""
+            if record.WhichOneof("record_type") == "history":
+                rows.append({i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in record.history.item})
+    return rows
+
+
+def test_wandb_offline_gets_every_record(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    model = AVTD("demo", run_dir=tmp_path / "run", wandb_project="avtd-test", **SMALL)
+    result = model.learn()
+    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(runs) == 1
+    rows = read_wandb_history(runs[0])
+    assert [r["_step"] for r in rows] == [r["env_steps"] for r in result.records] == [200, 400]
+    for row, record in zip(rows, result.records):
+        for agent in model.agents:
+            value = record["agents"][agent]["valid_td"]
+            assert value is None or row[f"valid_td/{agent}"] == pytest.approx(value)
+        assert row["avtd/greedy_agent_name"] == str(record["greedy_agent"])

@@ -26,7 +26,7 @@ def bare(tmp_path_factory) -> Path:  # noqa: ANN001
 
 def test_the_core_install_has_no_extra(bare: Path) -> None:
     code = "import importlib.util as u; print([m for m in ('ray', 'grpc', 'prometheus_client', 'tensorboard', " \
-           "'scipy', 'matplotlib', 'dm_control', 'shimmy') if u.find_spec(m)])"
+           "'scipy', 'matplotlib', 'dm_control', 'shimmy', 'onnx', 'moviepy', 'wandb') if u.find_spec(m)])"
     out = subprocess.run([str(bare / "python"), "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "[]", out
 
@@ -50,6 +50,8 @@ def test_the_core_install_trains_the_demo(bare: Path, tmp_path: Path) -> None:
     (["train", "--dry-run", "--env", "dm_control/cartpole-swingup-v0"], "env", "dmc"),
     (["analyze", "tables"], "analyze", "analysis"),
     (["plot", "somewhere"], "plot", "analysis"),
+    (["train", "--dry-run", "--eval-video", "1"], "eval_video", "video"),
+    (["train", "--dry-run", "--wandb-project", "x"], "wandb_project", "wandb"),
 ])
 def test_a_feature_without_its_extra_names_it(bare: Path, args: list[str], field: str, extra: str) -> None:
     done = subprocess.run([str(bare / "avtd-dist"), *args], capture_output=True, text=True, timeout=120)

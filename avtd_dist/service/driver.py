@@ -302,19 +302,19 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool,
         watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir).start()
         service = Service(config, run_dir)
         # TensorBoard events in the run directory, as the serial backend writes them.
-        from avtd_dist.plots import TensorBoardSink
+        from avtd_dist.plots import record_sinks
 
         previous = service.log.read()
-        board = TensorBoardSink(run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None,
-                                config=config)
-        service.log.sinks.append(board)
+        boards = record_sinks(config, run_dir, purge_step=previous[-1]["env_steps"] + 1 if previous else None)
+        service.log.sinks.extend(boards)
         service.log.sinks.extend(sinks)
         with service.sigint_stops():
             service.start()
             try:
                 record = service.run()
             finally:
-                board.close()
+                for board in boards:
+                    board.close()
         if service.stop_requested and service.env_steps_reached < config.steps:
             raise rundir.Interrupted(service.stop_signal or signal.SIGINT, service.env_steps_reached, config.steps,
                                      run_dir)  # Every learner wrote its checkpoint.
