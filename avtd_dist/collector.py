@@ -106,9 +106,31 @@ class Collector:
         self.finished.append((self.split, self.episode_return, self.episode_length))
         self.obs = None
 
-    def cut_episode(self) -> None:
-        """Abandons the episode in progress (a resume begins a fresh one)."""
-        self.obs = None
+    def resume_episode(self, episode: int, split: Split, actions: np.ndarray, next_obs: np.ndarray,
+                       episode_return: float) -> bool:
+        """Continues an episode a stopped run was in: resets with its seed and replays its recorded actions,
+        so the environment is where it was (checked against the recorded observations). False, and no
+        episode in progress, if the replay does not reproduce them (a nondeterministic environment)."""
+        obs, _ = self.env.reset(seed=episode_seed(self.seed, episode))
+        for a, expected in zip(actions, next_obs):
+            obs, _, terminated, truncated, _ = self.env.step(np.asarray(a, np.float32))
+            if terminated or truncated or not np.allclose(obs, expected, rtol=1e-5, atol=1e-6):
+                self.obs = None
+                return False
+        if len(actions) and not np.allclose(obs, next_obs[-1], rtol=1e-5, atol=1e-6):
+            self.obs = None
+            return False
+        self.episode, self.split = episode, split
+        self.obs = np.asarray(obs, np.float32)
+        self.episode_return, self.episode_length = float(episode_return), len(actions)
+        return True
+
+    def open_episode(self) -> dict[str, object] | None:
+        """The episode in progress (id, split, return, length), None at a boundary."""
+        if self.obs is None:
+            return None
+        return {"episode": self.episode, "split": self.split, "return": self.episode_return,
+                "length": self.episode_length}
 
     @property
     def at_boundary(self) -> bool:

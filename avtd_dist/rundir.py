@@ -5,6 +5,7 @@
     RUN_DIR/checkpoints/state.pt      the serial runner's and `serve`'s checkpoint
     RUN_DIR/checkpoints/learner-J.pt  learner J of the Ray service
     RUN_DIR/checkpoints/replay/       the Ray service's persisted replay (sealed blocks and the timeline)
+    RUN_DIR/metrics-endpoint          where the Ray service's Prometheus endpoint listens (JSON)
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 from avtd_dist.config import ConfigError, ExperimentConfig
 
 CONFIG, METRICS, CHECKPOINTS = "config.json", "metrics.jsonl", "checkpoints"
+METRICS_ENDPOINT = "metrics-endpoint"  # The Ray service's Prometheus endpoint: {"port": …, "url": …}.
 CHECKPOINT_FILE = "state.pt"  # In CHECKPOINTS: the serial runner's (and serve's) whole state.
 REPLAY_DIR = "replay"  # In CHECKPOINTS: the Ray service's replay segments.
 
@@ -86,6 +88,25 @@ def _clean(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_clean(v) for v in value]
     return value
+
+
+def metrics_endpoint(config: ExperimentConfig) -> int | None:
+    """The port a run's Prometheus endpoint last bound (RUN_DIR/metrics-endpoint), if it has one."""
+    if not config.run_dir:
+        return None
+    path = Path(config.run_dir) / METRICS_ENDPOINT
+    try:
+        return int(json.loads(path.read_text())["port"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def write_metrics_endpoint(config: ExperimentConfig, port: int, url: str) -> None:
+    """Records where the run's Prometheus endpoint is (written on every bind)."""
+    path = Path(str(config.run_dir)) / METRICS_ENDPOINT
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"port": port, "url": url}) + "\n")
+    tmp.replace(path)
 
 
 class MetricsLog:

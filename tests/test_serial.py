@@ -87,6 +87,8 @@ def test_stopped_run_resumes_to_the_exact_budget_and_replays_exactly(tmp_path: P
     assert second.env_steps == 600
     records = rundir.MetricsLog(path).read()
     assert [r["env_steps"] for r in records] == [200, 400, 600]
+    walls = [r["wall_time_s"] for r in records]
+    assert walls == sorted(walls), walls  # Wall time goes on across the resume.
     # Stopped at an episode boundary, the resumed run is the uninterrupted one.
     assert json.dumps(without_time(records)) == json.dumps(without_time(full))
     # Resuming a finished run does nothing more.
@@ -155,3 +157,32 @@ def test_matmul_precision_is_validated_and_set_for_the_run(tmp_path: Path, bf16_
         assert td[0] != td[1] and np.allclose(td[0], td[1], rtol=0.05), td
     else:
         assert td[0] == td[1]
+
+
+def test_a_run_stopped_mid_episode_resumes_that_episode_exactly(tmp_path: Path) -> None:
+    full_runner, full = run(small_config(tmp_path / "full", eval_every=100))
+    cfg = small_config(tmp_path / "stopped", eval_every=100)
+    path = rundir.create(cfg)
+    cfg = dataclasses.replace(cfg, run_dir=str(path))
+    torch.set_num_threads(1)
+    first = SerialRunner(cfg, path)
+
+    def stop_at_300(record: dict) -> None:
+        if record["env_steps"] == 300:  # Pendulum's episodes are 200 steps: 300 is inside episode 1.
+            os.kill(os.getpid(), signal.SIGINT)
+
+    first.log.sinks.append(stop_at_300)
+    with pytest.raises(rundir.Interrupted):
+        first.run()
+    assert first.env_steps == 300 and not first.collector.at_boundary
+    second = SerialRunner(cfg, path)
+    assert second.load_checkpoint()
+    assert second.collector.open_episode() == first.collector.open_episode()  # The same episode, at its step.
+    second.run()
+    records = rundir.MetricsLog(path).read()
+    assert json.dumps(without_time(records)) == json.dumps(without_time(full))
+    for name in ("train", "heldout"):  # Row by row: the data of the uninterrupted run.
+        a, b = getattr(full_runner, name), getattr(second, name)
+        assert len(a) == len(b)
+        for field in ("obs", "action", "reward", "next_obs", "episode"):
+            np.testing.assert_array_equal(getattr(a, field)[: len(a)], getattr(b, field)[: len(b)])

@@ -77,14 +77,26 @@ def collection_order(train_episode: np.ndarray, heldout_episode: np.ndarray) -> 
 
 
 def export_run(run_dir: str | Path) -> Dataset:
-    """The dataset held by a run directory's checkpoint (RUN_DIR/checkpoints/state.pt)."""
+    """The dataset a run directory holds: the serial runner's (and serve's) checkpoint
+    RUN_DIR/checkpoints/state.pt, or a Ray run's persisted replay RUN_DIR/checkpoints/replay/."""
     from avtd_dist import checkpoint, rundir
 
     config = rundir.open_existing(run_dir)
     path = Path(run_dir) / rundir.CHECKPOINTS / rundir.CHECKPOINT_FILE
-    if not path.is_file():
-        raise DatasetError(f"{run_dir}: no checkpoint at {path}; a run writes one when it ends")
-    state = checkpoint.load(path)
+    if path.is_file():
+        state = checkpoint.load(path)
+    else:
+        from avtd_dist.envs import env_dims, make_env
+        from avtd_dist.service.restore import replay_state
+
+        env = make_env(config.env, None, config.env_options)
+        dims = env_dims(env)
+        env.close()
+        found = replay_state(Path(run_dir), config, *dims)
+        if found is None:
+            raise DatasetError(f"{run_dir}: no checkpoint at {path} and no Ray replay in "
+                               f"{path.parent / rundir.REPLAY_DIR}; a run writes one when it ends")
+        state = found
     train, ev_train = _in_insertion_order(state["train"])
     heldout, ev_held = _in_insertion_order(state["heldout"])
     train["order"], heldout["order"] = collection_order(train["episode"], heldout["episode"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -57,7 +58,8 @@ class SerialRunner:
         self.episodes = {"train": 0, "heldout": 0}
         self.log = rundir.MetricsLog(self.run_dir)
         self.next_checkpoint = config.checkpoint_every or None
-        self.started = time.perf_counter()
+        self.started = time.perf_counter()  # This session's start (rates); wall time adds what came before.
+        self.elapsed_before = 0.0  # Wall seconds of the sessions before a resume.
         self.last_eval: dict[str, Any] = {}
         self._stop = False
         self.stopped_by: int | None = None  # The signal that stopped the run before its budget.
@@ -126,7 +128,7 @@ class SerialRunner:
         evaluation_videos(cfg, groups, greedy, counts.env_steps)
         point = EvalPoint(counts.env_steps, greedy, self.selector.selected_fractions(), counts.train_episodes,
                           counts.heldout_episodes, counts.train_transitions, counts.heldout_transitions,
-                          self.collector.nan_rejections, time.perf_counter() - self.started)
+                          self.collector.nan_rejections, self.wall_time())
         record = metrics_record(cfg.agents, point, diag, returns, biases, [lr.updates for lr, _ in self.slots],
                                 [lr.group.resets[m] for lr, m in self.slots])
         self.log.write(record)
@@ -164,6 +166,10 @@ class SerialRunner:
             raise rundir.Interrupted(self.stopped_by, self.env_steps, cfg.steps, self.run_dir)
         return self.last_eval
 
+    def wall_time(self) -> float:
+        """Seconds the run has run, across resumes."""
+        return self.elapsed_before + time.perf_counter() - self.started
+
     def progress(self) -> dict[str, Any]:
         elapsed = max(1e-9, time.perf_counter() - self.started)
         greedy = self.selector.greedy
@@ -187,7 +193,8 @@ class SerialRunner:
             "nan_rejections": self.collector.nan_rejections,
             "selector": self.selector.state_dict(), "act_generator": self.act_generator.get_state(),
             "next_checkpoint": self.next_checkpoint, "at_boundary": self.collector.at_boundary,
-            "last_eval": self.last_eval,
+            "open_episode": self.collector.open_episode(),
+            "last_eval": self.last_eval, "wall_time_s": self.wall_time(),
         }
 
     def save_checkpoint(self) -> Path:
@@ -204,8 +211,21 @@ class SerialRunner:
         self.selector.counts = np.asarray(counts, np.int64)
         self.update_scores()
 
+    def _resume_open_episode(self, open_episode: dict[str, Any] | None) -> None:
+        """The episode a stopped run was in goes on: its transitions are the last of its buffer's rows."""
+        if open_episode is None:
+            return
+        buffer = self.train if open_episode["split"] == "train" else self.heldout
+        n = len(buffer)
+        rows = np.arange(n)[buffer.episode[:n] == open_episode["episode"]]
+        if not self.collector.resume_episode(int(open_episode["episode"]), open_episode["split"],
+                                             buffer.action[rows], buffer.next_obs[rows], open_episode["return"]):
+            print(f"avtd-dist: episode {open_episode['episode']} could not be restored (the environment did "
+                  "not replay its actions exactly); the run goes on with the next episode", file=sys.stderr)
+
     def load_checkpoint(self, resume: bool = True) -> bool:
-        """Restores the last checkpoint, if any. A run stopped mid-episode begins a fresh episode.
+        """Restores the last checkpoint, if any. A run stopped mid-episode goes on with that episode: the
+        environment replays its recorded actions from the episode's reset seed.
 
         resume: the run goes on from here, so metrics.jsonl loses the records after the checkpoint
         (the run redoes them); False (`avtd-dist eval`) leaves the log as it is.
@@ -227,8 +247,10 @@ class SerialRunner:
         self.act_generator.set_state(state["act_generator"])
         self.next_checkpoint = state["next_checkpoint"]
         self.last_eval = state["last_eval"]
+        self._resume_open_episode(state.get("open_episode"))
         if resume:
             self.log.truncate_after(self.env_steps)
         self.resumed_steps = self.env_steps
+        self.elapsed_before, self.started = float(state.get("wall_time_s", 0.0)), time.perf_counter()
         self.resumed_updates = sum(lr.updates for lr in self.learners)
         return True

@@ -162,6 +162,8 @@ class Service:
         cfg = self.config
         previous = self.log.read()
         self.last_record = previous[-1] if previous else {}
+        if previous and isinstance(previous[-1].get("wall_time_s"), (int, float)):
+            self.started = time.time() - previous[-1]["wall_time_s"]  # Wall time goes on across a resume.
         if previous:  # A resumed run: snapshots its checkpoints kept of logged evaluations can go.
             for learner in self.learners:
                 learner.release.remote(self.last_record["env_steps"])

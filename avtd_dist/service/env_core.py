@@ -2,7 +2,8 @@
 
 It uses the serial runner's random streams (selector [seed, 5], collector [seed, 3], the action
 generator seed·7 + 4), so in lockstep it takes the serial runner's actions. A restarted worker
-continues from the replay's counts: the next episode of the schedule, fresh streams keyed by the step.
+continues from the replay's counts and the episode it was in (the environment replays the episode's
+recorded actions from its reset seed), with fresh random streams keyed by the step.
 """
 
 from __future__ import annotations
@@ -71,6 +72,11 @@ class EnvCore:
         self.act_generator = torch.Generator().manual_seed(seed * 7 + 4 if fresh else seed * 7 + 4 + 1_000_003 * s)
         if not fresh:  # Fresh warm-up noise after a restart (the lost stream is not replayed).
             self.collector.rng = np.random.default_rng([seed, 3, s])
+        open_episode = state.get("open_episode")
+        if open_episode is not None:  # The episode the previous incarnation was in goes on where it was.
+            self.collector.resume_episode(int(open_episode["episode"]), open_episode["split"],
+                                          np.asarray(open_episode["actions"]), np.asarray(open_episode["next_obs"]),
+                                          float(open_episode["return"]))
         self.bank = PolicyBank(config, self.obs_dim, self.act_dim)
         self.env_steps = s
         self.train_inserted, self.heldout_inserted = int(state["train_inserted"]), int(state["heldout_inserted"])

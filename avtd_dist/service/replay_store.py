@@ -103,7 +103,23 @@ class ReplayStore:
             # Whether the evaluation point of step n (if one is due there) has arrived: a worker killed
             # between step n's records and its event leaves it to the next incarnation.
             "event_at_n": n in self.events,
+            "open_episode": self._open_episode(),
         }
+
+    def _open_episode(self) -> dict[str, Any] | None:
+        """The episode the timeline's last step left open (not done), with its transitions' actions, next
+        observations and return, for a restarted env worker to continue; None at an episode boundary."""
+        tl, n = self.timeline, self.n
+        if n == 0 or tl["done"][n - 1]:
+            return None
+        episode = int(self.episode[n - 1])
+        split = int(tl["split"][n - 1])
+        steps = int((self.episode[:n] == episode).sum())  # Every step of an open episode was inserted.
+        buffer = self.train if split == TRAIN else self.heldout
+        rows = np.arange(buffer.available - steps, buffer.available)
+        return {"episode": episode, "split": "train" if split == TRAIN else "heldout",
+                "actions": buffer.field("action", rows), "next_obs": buffer.field("next_obs", rows),
+                "return": float(buffer.field("reward", rows).astype(np.float64).sum())}
 
     def eval_points(self, after: int) -> list[tuple[int, dict[str, Any]]]:
         return sorted((t, e) for t, e in self.events.items() if t > after)

@@ -13,6 +13,7 @@ import numpy as np
 from avtd_dist import rundir
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.learner import Learner, restore_learner
+from avtd_dist.replay import FIELDS
 from avtd_dist.service.blocks import default_block_size
 from avtd_dist.service.replay_store import ReplayStore
 
@@ -42,3 +43,18 @@ def read_run(run_dir: Path, config: ExperimentConfig, learners: Sequence[Learner
     counts[: len(worker["counts"])] = worker["counts"]
     return ServiceRun(min(steps), store.train, store.heldout, dict(worker["episodes"]), int(worker["nan_rejections"]),
                       counts)
+
+
+def replay_state(run_dir: Path, config: ExperimentConfig, obs_dim: int, act_dim: int) -> dict[str, Any] | None:
+    """A Ray run's persisted replay as the serial checkpoint holds its buffers (`ReplayBuffer.state_dict`
+    of each split, and `env_steps`), for the analysis' export; None if the run has no replay."""
+    directory = Path(run_dir) / rundir.CHECKPOINTS / rundir.REPLAY_DIR
+    if not directory.is_dir():
+        return None
+    store = ReplayStore(obs_dim, act_dim, config.steps, directory, default_block_size(obs_dim, act_dim))
+    out: dict[str, Any] = {"env_steps": store.n}
+    for name, buffer in (("train", store.train), ("heldout", store.heldout)):
+        rows = np.arange(buffer.available)
+        out[name] = {**{f: buffer.field(f, rows) for f in FIELDS}, "inserted": buffer.available,
+                     "capacity": config.steps}
+    return out

@@ -7,6 +7,7 @@ as Ray's control store keeps it).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import traceback
@@ -14,6 +15,7 @@ from typing import Any
 
 import ray
 
+from avtd_dist import rundir
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.service.peers import RayPeer
 from avtd_dist.service.selector_loop import SelectorLoop
@@ -45,6 +47,8 @@ class SelectorActor:
         self.config = cfg = ExperimentConfig.from_dict(config)
         names = dict(actor_names or {})
         self.telemetry = self._telemetry(cfg)
+        if self.telemetry is not None:
+            self._announce(cfg)
         self.loop = SelectorLoop(cfg, [RayPeer(h) for h in learners], RayPeer(env_worker), self.telemetry,
                                  lambda: restart_counts(names))
         self.thread = threading.Thread(target=self._run, name="selector", daemon=True)
@@ -52,11 +56,29 @@ class SelectorActor:
 
     @staticmethod
     def _telemetry(cfg: ExperimentConfig) -> Any:
+        """The endpoint (as the serial backend's, telemetry.attach). With port 0 the OS picks one the first
+        time, and a restarted selector binds the same one again (RUN_DIR/metrics-endpoint has it), so
+        scrapers keep their target; only if another process took it meanwhile does it pick anew."""
         if cfg.service.metrics_port is None:
             return None
+        from avtd_dist.config import ConfigError
         from avtd_dist.telemetry import serve
 
-        return serve(cfg)  # As the serial backend's exporter (telemetry.attach); None without a port.
+        known = rundir.metrics_endpoint(cfg)
+        if cfg.service.metrics_port == 0 and known is not None:
+            again = dataclasses.replace(cfg, service=dataclasses.replace(cfg.service, metrics_port=known))
+            try:
+                return serve(again)
+            except ConfigError:
+                print(f"selector: port {known} of the run's metrics endpoint is taken; the OS picks another")
+        return serve(cfg)
+
+    def _announce(self, cfg: ExperimentConfig) -> None:
+        """Logs the endpoint on every bind, and writes it to RUN_DIR/metrics-endpoint."""
+        url = self.metrics_url()
+        print(f"selector: metrics at {url}", flush=True)
+        if cfg.run_dir:
+            rundir.write_metrics_endpoint(cfg, self.telemetry.port, str(url))
 
     def _run(self) -> None:
         try:

@@ -133,3 +133,11 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
         state = checkpoint.load(ckpt)
         assert state["steps_done"] == STEPS
         assert abs(state["learner"]["group"]["critic_updates"] - 1 * (check["train"] - 100)) <= 8
+
+    # The analysis reads the Ray run directory (its persisted replay): every transition, both splits.
+    from avtd_dist.analysis import dataset
+
+    data = dataset.export_run(run_dir)
+    assert data.header["env_steps"] == STEPS
+    assert (data.header["counts"]["train"], data.header["counts"]["heldout"]) == (check["train"], check["heldout"])
+    assert len(data.train["reward"]) + len(data.heldout["reward"]) == STEPS

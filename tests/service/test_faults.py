@@ -17,7 +17,6 @@ import time
 
 import pytest
 from prom_text import key, scrape
-from ray_head import free_ports
 
 from avtd_dist import rundir
 from avtd_dist.config import AVTDConfig, ServiceConfig
@@ -69,15 +68,19 @@ class RestartWatch:
 
 
 def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, tmp_path, make_config):
-    (port,) = free_ports(1)
+    # Port 0: the OS picks the endpoint's port once; the restarted selector must bind the same one again,
+    # or the watch below (scraping the port the run directory names) would miss its restart counts.
     config = make_config(
         backend="ray", steps=3000, warmup=100, eval_every=750,
         avtd=AVTDConfig(validate_every=50, heldout_every=2),
         service=ServiceConfig(tolerance=TOLERANCE, weight_sync_every=5, chunk_size=16, learner_checkpoint_every=100,
-                              max_restarts=2, metrics_port=port))
+                              max_restarts=2, metrics_port=0))
     run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "faults")))
+    config = dataclasses.replace(config, run_dir=str(run))
     service = Service(config, run, block_size=256)  # Small blocks: sealing and re-mapping happen in the run.
     service.start()
+    port = rundir.metrics_endpoint(config)
+    assert port, "the selector wrote RUN_DIR/metrics-endpoint"
     result: dict = {}
     runner = threading.Thread(target=lambda: result.update(record=service.run()), daemon=True)
     watch = RestartWatch(port)
@@ -96,6 +99,7 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
                 time.sleep(0.5)
         runner.join(timeout=600)
         assert not runner.is_alive(), "the run did not finish after the kills"
+        assert rundir.metrics_endpoint(config) == port  # The restarted selector took the same port.
         check = call(lambda: service.replay.check.remote(), "replay")
         learners = [call(lambda h=h: h.stats.remote(), "learner") for h in service.learners]
     finally:

@@ -152,3 +152,49 @@ def test_the_service_in_lockstep_computes_what_the_serial_runner_computes(tmp_pa
     assert ours[-1]["greedy_agent"] is not None  # Selection happened, so the comparison means something.
     for a, b in zip(serial, ours, strict=True):
         assert {k: v for k, v in a.items() if k != "wall_time_s"} == {k: v for k, v in b.items() if k != "wall_time_s"}
+
+
+def test_the_analysis_exports_a_ray_run_directory_from_its_persisted_replay(tmp_path, make_config):
+    from avtd_dist.analysis import dataset
+
+    config = make_config(steps=300, service=dataclasses.replace(make_config().service, tolerance=10**6,
+                                                                weight_sync_every=10))
+    run = rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run")))
+    core = EnvCore(config, FRESH)
+    server = ReplayServer(core.obs_dim, core.act_dim, config.steps, str(run / rundir.CHECKPOINTS / rundir.REPLAY_DIR),
+                          64)
+    fakes = [FakeLearner({k: v.clone() for k, v in a.state_dict().items()}) for a in core.bank.actors]
+    EnvLoop(config, core, LocalPeer(server), [LocalPeer(f) for f in fakes], sleep=no_sleep).run()
+    data = dataset.export_run(run)
+    check = server.store.check()
+    assert data.header["env_steps"] == 300 and data.header["counts"] == {"train": check["train"],
+                                                                         "heldout": check["heldout"]}
+    rows = np.arange(check["train"])
+    np.testing.assert_array_equal(data.train["obs"], server.store.train.field("obs", rows))
+    assert sorted(np.concatenate([data.train["order"], data.heldout["order"]]).tolist()) == list(range(300))
+
+
+def test_a_restarted_env_worker_continues_the_episode_it_was_in(make_config):
+    config = make_config(steps=600, avtd=dataclasses.replace(make_config().avtd, heldout_every=1),
+                         service=dataclasses.replace(make_config().service, tolerance=10**6, weight_sync_every=10))
+    uninterrupted, full_server, _ = env_setup(config)
+    uninterrupted.run()
+    loop, server, fakes = env_setup(config)
+    for _ in range(300):  # Killed at step 300: inside episode 1 (Pendulum's episodes are 200 steps).
+        loop.core.step()
+        loop.flush()
+    before = loop.core.collector.open_episode()
+    assert before is not None and before["episode"] == 1 and before["length"] == 100
+    state = server.store.worker_state()
+    restarted = EnvCore(config, state)  # As a restarted worker builds itself from the replay.
+    after = restarted.collector.open_episode()
+    assert after is not None and {k: after[k] for k in ("episode", "split", "length")} == {
+        k: before[k] for k in ("episode", "split", "length")}
+    np.testing.assert_allclose(restarted.collector.obs, loop.core.collector.obs, rtol=1e-6)  # Where it was.
+    again = EnvLoop(config, restarted, LocalPeer(server), [LocalPeer(f) for f in fakes], sleep=no_sleep)
+    again.run()
+    # The episode boundaries, splits and counts are those of the uninterrupted run.
+    for k in ("split", "done", "inserted"):
+        np.testing.assert_array_equal(server.store.timeline[k], full_server.store.timeline[k])
+    np.testing.assert_array_equal(server.store.episode, full_server.store.episode)
+    assert server.store.worker_state()["episodes"] == full_server.store.worker_state()["episodes"]
