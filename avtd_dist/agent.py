@@ -244,11 +244,16 @@ class SACGroup:
     def _alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp().unsqueeze(-1)
 
-    def target(self, batch: Batch, next_noise: torch.Tensor, target_noise: Noise) -> torch.Tensor:
-        """The critic target y, [K, B] (no gradient), from the actor's a′ ~ π(·|s′) with noise ε."""
+    def target(self, batch: Batch, next_noise: torch.Tensor, target_noise: Noise,
+               backup: str | None = None) -> torch.Tensor:
+        """The critic target y, [K, B] (no gradient), from the actor's a′ ~ π(·|s′) with noise ε.
+
+        backup: "entropy" (SAC's soft backup) or "deterministic" (a′ = tanh μ, no entropy term); None:
+        the training backup, `config.backup`.
+        """
         with torch.no_grad():
             mean, log_std = self.actor(batch.next_obs)
-            if self.config.backup == "deterministic":
+            if (backup or self.config.backup) == "deterministic":
                 next_act, next_logp = torch.tanh(mean), None
             else:
                 next_act, next_logp = losses.tanh_gaussian_sample(mean, log_std, next_noise)
@@ -347,17 +352,18 @@ class SACGroup:
         return out[0] if single else out
 
     @torch.no_grad()
-    def td_error(self, batch: Batch, dropout: bool = False) -> torch.Tensor:
+    def td_error(self, batch: Batch, dropout: bool = False, backup: str | None = None) -> torch.Tensor:
         """Mean squared TD error of each agent's critics against its own target, [K].
 
         The batch is the same for every agent ([B, ·]); with dropout=False every critic runs as the
-        deterministic function it has become, and a′ is drawn from the diagnostics streams.
+        deterministic function it has become, and a′ is drawn from the diagnostics streams. backup: as
+        `target`'s.
         """
         batch = self.broadcast(batch)
         n = batch.reward.shape[-1]
         gens = self.diag_generators if dropout else None
         next_noise = self._noise((n, self.act_dim), self.diag_generators)
-        target = self.target(batch, next_noise, self._dropout_noise(n, gens))
+        target = self.target(batch, next_noise, self._dropout_noise(n, gens), backup)
         q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
         return (q - target.unsqueeze(1)).pow(2).mean(dim=(1, 2))
 

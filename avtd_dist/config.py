@@ -89,6 +89,9 @@ class AVTDConfig:
     """Training transitions sampled for train TD and ΔQ."""
     valid_dropout: bool = False
     """Keep dropout on when measuring validation TD (off: the deterministic function is measured)."""
+    valid_backup: Literal["soft", "deterministic"] = "soft"
+    """The target of validation and training TD: soft is SAC's own (a′ ~ π, the entropy term with each
+    agent's α), as the paper's online SAC; deterministic: a′ = tanh(μ(s′)), no entropy term."""
 
     def __post_init__(self) -> None:
         _require(0.0 <= self.epsilon <= 1.0, "avtd.epsilon", f"must be in [0, 1]; got {self.epsilon}")

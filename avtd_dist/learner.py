@@ -104,11 +104,13 @@ class Learner:
         return [buffer.batch(idx[i : i + DIAG_CHUNK], self.group.device) for i in range(0, len(idx), DIAG_CHUNK)]
 
     def td_error(self, buffer: ReplayBuffer, samples: int | None, dropout: bool = False) -> np.ndarray:
-        """Mean squared TD error of each agent on `buffer` (all of it, or `samples` of it), [K]."""
+        """Mean squared TD error of each agent on `buffer` (all of it, or `samples` of it), [K], against
+        the target `avtd.valid_backup` names."""
         chunks = self._chunks(buffer, samples)
         if not chunks:
             return np.full(len(self.names), np.nan)
-        total = sum(self.group.td_error(c, dropout) * len(c.reward) for c in chunks)
+        backup = "entropy" if self.config.avtd.valid_backup == "soft" else "deterministic"
+        total = sum(self.group.td_error(c, dropout, backup) * len(c.reward) for c in chunks)
         return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
 
     def q_gap(self, buffer: ReplayBuffer, samples: int) -> np.ndarray:

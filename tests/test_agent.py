@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from avtd_dist import losses
 from avtd_dist.agent import SACGroup
-from avtd_dist.config import ExperimentConfig, SACConfig, ServiceConfig
+from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig, ServiceConfig
 from avtd_dist.learner import Learner
 from avtd_dist.networks import EnsembleCritic
 from avtd_dist.replay import ReplayBuffer
@@ -171,7 +171,8 @@ def test_terminated_zeroes_the_bootstrap_in_the_agent(make_batch) -> None:  # no
 
 def test_validation_td_of_the_learner_equals_a_direct_computation_on_the_heldout_set(fill_buffer) -> None:  # noqa: ANN001
     cfg = ExperimentConfig(agents=("ln", "wd0.01"), sac=SACConfig(hidden_dims=(16, 16), batch_size=8,
-                           backup="deterministic"), service=ServiceConfig(agents_per_learner=2), progress=False)
+                           backup="deterministic"), service=ServiceConfig(agents_per_learner=2), progress=False,
+                           avtd=AVTDConfig(valid_backup="deterministic"))
     learner = Learner(cfg, [0, 1], OBS_DIM, ACT_DIM)
     train, heldout = ReplayBuffer(OBS_DIM, ACT_DIM, 500), ReplayBuffer(OBS_DIM, ACT_DIM, 200)
     fill_buffer(train, 300, seed=1)
@@ -185,6 +186,29 @@ def test_validation_td_of_the_learner_equals_a_direct_computation_on_the_heldout
     # The score the selector gets for valid_td is this very number.
     assert np.allclose(learner.score("valid_td", train, heldout), valid)
     assert np.isnan(learner.td_error(ReplayBuffer(OBS_DIM, ACT_DIM, 10), None)).all()
+
+
+@pytest.mark.parametrize("valid_backup,backup", [("soft", "entropy"), ("deterministic", "deterministic")])
+def test_validation_td_uses_the_backup_the_config_names(valid_backup: str, backup: str, fill_buffer) -> None:  # noqa: ANN001
+    # Trained on the deterministic backup either way: the validation target is avtd.valid_backup's alone.
+    cfg = ExperimentConfig(agents=("ln", "wd0.01"), sac=SACConfig(hidden_dims=(16, 16), batch_size=8,
+                           backup="deterministic"), service=ServiceConfig(agents_per_learner=2), progress=False,
+                           avtd=AVTDConfig(valid_backup=valid_backup))  # type: ignore[arg-type]
+    learner = Learner(cfg, [0, 1], OBS_DIM, ACT_DIM)
+    train, heldout = ReplayBuffer(OBS_DIM, ACT_DIM, 500), ReplayBuffer(OBS_DIM, ACT_DIM, 200)
+    fill_buffer(train, 300, seed=1)
+    fill_buffer(heldout, 150, seed=2)
+    learner.update(train, 20)
+    states = [g.get_state() for g in learner.group.diag_generators]
+    valid = learner.td_error(heldout, None)
+    for g, state in zip(learner.group.diag_generators, states, strict=True):
+        g.set_state(state)
+    expected = learner.group.td_error(heldout.all(), False, backup)
+    np.testing.assert_allclose(valid, expected.numpy(), rtol=1e-6)
+    for g, state in zip(learner.group.diag_generators, states, strict=True):
+        g.set_state(state)
+    other = learner.group.td_error(heldout.all(), False, "deterministic" if backup == "entropy" else "entropy")
+    assert not np.allclose(valid, other.numpy(), rtol=1e-3)  # The choice does change the number.
 
 
 # ----------------------------------------------------------------- dropout wiring (DroQ)

@@ -86,7 +86,9 @@ class TandemConfig:
         return ExperimentConfig(
             env=env, agents=self.agents, utd=utd, actor_update_period=self.actor_update_period, warmup=self.warmup,
             seed=self.seed, eval_episodes=self.eval_episodes, mc_trajectories=self.mc_trajectories, sac=self.sac,
-            avtd=AVTDConfig(train_td_samples=self.train_td_samples, valid_samples=self.valid_samples),
+            # Validation TD against the target the critics train on (offline: the deterministic backup).
+            avtd=AVTDConfig(train_td_samples=self.train_td_samples, valid_samples=self.valid_samples,
+                            valid_backup="soft" if self.sac.backup == "entropy" else "deterministic"),
             device=self.device, progress=False,
         )
 
