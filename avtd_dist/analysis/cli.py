@@ -17,7 +17,8 @@ subcommands:
   export   RUN_DIR --out FILE.npz                 a run's training + held-out data as a dataset file
   tandem   --dataset FILE --mode streaming|shuffled --utd 1,3,9,20 --agents none --out DIR
   tables   --runs DIR... --tandem DIR... --out DIR  Table 1, Table 2, aggregate IQM score, plots
-  repro    --scale smoke|hour|paper --out DIR --docs DIR   the reproduction suite end to end"""
+  repro    --scale smoke|hour|paper --out DIR --docs DIR   the reproduction suite end to end
+  sanity   --out DIR [--seeds 0,1,2] [--steps 4000]  the selection sanity study (broken agents on purpose)"""
 
 
 def _ints(text: str, field: str) -> tuple[int, ...]:
@@ -140,7 +141,27 @@ def cmd_repro(argv: Sequence[str]) -> int:
     return 0
 
 
-SUBCOMMANDS = {"export": cmd_export, "tandem": cmd_tandem, "tables": cmd_tables, "repro": cmd_repro}
+def cmd_sanity(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import sanity
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze sanity", description="The selection sanity study: sound "
+                                "and broken-on-purpose agents; does validation TD tell them apart?")
+    p.add_argument("--out", required=True, help="folder for the runs and sanity.json (re-running reuses finished runs)")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--selections", default="valid_td,train_td")
+    args = p.parse_args(list(argv))
+    if args.steps < 1000:
+        raise ConfigError("steps", f"must be ≥ 1000 (warm-up 500, four evaluations); got {args.steps}")
+    results = sanity.run_study(Path(args.out), _ints(args.seeds, "seeds"), args.steps,
+                               tuple(s.strip() for s in args.selections.split(",") if s.strip()))
+    print(json.dumps({k: {c: v[c] for c in ("greedy", "broken_rank_higher", "sound_selected", "not_below_median")}
+                      for k, v in results["runs"].items()}))
+    return 0
+
+
+SUBCOMMANDS = {"export": cmd_export, "tandem": cmd_tandem, "tables": cmd_tables, "repro": cmd_repro,
+               "sanity": cmd_sanity}
 
 
 def main(argv: Sequence[str]) -> int:

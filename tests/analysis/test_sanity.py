@@ -1,0 +1,29 @@
+"""The selection sanity study: validation TD must tell agents broken on purpose from sound ones."""
+
+from __future__ import annotations
+
+import pytest
+
+from avtd_dist.analysis import sanity
+
+
+def test_verdict_checks_each_claim() -> None:
+    agents = {"ln": (1.0, -300.0), "ln+wd0.01": (1.2, -400.0), "wd30": (15.0, -1500.0), "do0.9": (16.0, -1600.0)}
+    record = {"greedy_agent": "ln", "eval_return": -300.0,
+              "agents": {a: {"valid_td": v, "eval_return": r} for a, (v, r) in agents.items()}}
+    v = sanity.verdict(record)
+    assert v["broken_rank_higher"] and v["sound_selected"] and v["not_below_median"] and v["broken_learn_worse"]
+    record["agents"]["do0.9"]["valid_td"] = 1.1  # A broken agent ranked between the sound ones.
+    record["greedy_agent"], record["eval_return"] = "do0.9", -1600.0
+    v = sanity.verdict(record)
+    assert not v["broken_rank_higher"] and not v["sound_selected"] and not v["not_below_median"]
+
+
+@pytest.mark.slow
+def test_validation_td_selection_passes_the_sanity_study(tmp_path) -> None:
+    results = sanity.run_study(tmp_path, seeds=(0, 1, 2), steps=3000, selections=("valid_td",))
+    for name, v in results["runs"].items():
+        assert v["broken_learn_worse"], (name, v["returns"])  # The construction holds: they are broken.
+        assert v["broken_rank_higher"], (name, v["valid_td"])  # (a)
+        assert v["sound_selected"], (name, v["greedy"])  # (b)
+        assert v["not_below_median"], (name, v["eval_return"], v["median_return"])  # (c)
