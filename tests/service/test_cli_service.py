@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from avtd_dist import checkpoint
@@ -88,6 +89,21 @@ def replay_of(run_dir: Path) -> dict:
     return store.check()
 
 
+def assert_uninterrupted_episodes(run_dir: Path, heldout_every: int = 2) -> None:
+    """The episode structure of a run that was never stopped: Pendulum's episodes are 200 steps whatever the
+    actions, so step s is in episode s // 200, whose split the schedule fixes (no episode cut short)."""
+    from avtd_dist.schedule import EpisodeSchedule
+    from avtd_dist.service.timeline import HELDOUT, TRAIN
+
+    store = ReplayStore(3, 1, STEPS, run_dir / "checkpoints" / "replay", block_size=10**6)
+    episode = np.arange(STEPS) // 200
+    np.testing.assert_array_equal(store.episode[:STEPS], episode)
+    schedule = EpisodeSchedule(heldout_every)
+    splits = np.array([TRAIN if schedule.split_of(int(e)) == "train" else HELDOUT for e in episode])
+    np.testing.assert_array_equal(store.timeline["split"][:STEPS], splits)
+    np.testing.assert_array_equal(np.flatnonzero(store.timeline["done"][:STEPS]), np.arange(199, STEPS, 200))
+
+
 @pytest.mark.parametrize("how", ["ctrl-c", "kill-driver"])
 def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path, how):
     run_dir = tmp_path / how
@@ -124,6 +140,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
             proc.kill()
     final = resume(run_dir)
     assert final["env_steps"] == STEPS
+    assert_uninterrupted_episodes(run_dir)  # The episode open at the stop went on; the schedule is unchanged.
     check = replay_of(run_dir)
     assert check["env_steps"] == STEPS and check["consistent"] and check["no_gaps"]
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]

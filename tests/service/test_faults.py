@@ -15,13 +15,16 @@ import signal
 import threading
 import time
 
+import numpy as np
 import pytest
 from prom_text import key, scrape
 
 from avtd_dist import rundir
 from avtd_dist.config import AVTDConfig, ServiceConfig
+from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.service.driver import Service, call
 from avtd_dist.service.rate_limiter import RateLimiter
+from avtd_dist.service.replay_store import ReplayStore
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -118,6 +121,13 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
     assert {k: restarts.get(k) for k in expected} == expected, (restarts, watch.scrapes)
     # The exact budget, every step once, D and D_heldout exactly the inserted steps of the timeline.
     assert check["env_steps"] == config.steps
+    # No episode was cut by the kills (the env worker's above all): Pendulum's 200-step episodes fall where an
+    # uninterrupted run's do, and the held-out schedule is its schedule.
+    store = ReplayStore(3, 1, config.steps, run / "checkpoints" / rundir.REPLAY_DIR, block_size=256)
+    episodes = np.arange(config.steps) // 200
+    np.testing.assert_array_equal(store.episode[: config.steps], episodes)
+    np.testing.assert_array_equal(store.timeline["split"][: config.steps] == 0,
+                                  [EpisodeSchedule(2).split_of(int(e)) == "train" for e in episodes])
     assert check["consistent"] and check["no_gaps"] and check["episodes_ordered"]
     assert check["train"] + check["heldout"] == config.steps  # Pendulum never yields NaN: every step inserted.
     limiter = RateLimiter.from_config(config)
