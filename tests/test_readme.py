@@ -105,7 +105,8 @@ def test_make_lint_is_clean():
 def test_make_train_runs_the_demo():
     done = subprocess.run(["make", "train"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
     assert done.returncode == 0, done.stderr[-3000:]
-    final = json.loads(done.stdout.strip().splitlines()[-1])
+    # The run's closing line (make, called from make, may add its own "Leaving directory" lines).
+    final = json.loads(next(line for line in reversed(done.stdout.splitlines()) if line.startswith("{")))
     run_dir = ROOT / final["run_dir"]
     try:
         records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]

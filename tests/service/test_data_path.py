@@ -88,7 +88,17 @@ def test_replay_restart_reloads_everything_it_acknowledged(tmp_path, monkeypatch
     store.insert(100, chunk(100, 0), {100: {"env_steps": 100}})
     store.insert(100, chunk(100, 5))
     again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=64)
-    assert again.n == 105 and again.worker_state() == store.worker_state()
+    reloaded, live = again.worker_state(), store.worker_state()
+    assert again.n == 105
+    assert {k: v for k, v in reloaded.items() if k != "open_episode"} == {
+        k: v for k, v in live.items() if k != "open_episode"}
+    opened, expected = reloaded["open_episode"], live["open_episode"]  # The episode left open at step 105.
+    assert (opened is None) == (expected is None)
+    if expected is not None:
+        assert {k: opened[k] for k in ("episode", "split", "return")} == {
+            k: expected[k] for k in ("episode", "split", "return")}
+        np.testing.assert_array_equal(opened["actions"], expected["actions"])
+        np.testing.assert_array_equal(opened["next_obs"], expected["next_obs"])
     assert [t for t, _ in again.eval_points(0)] == [50, 100]
     for name in FIELDS:
         assert np.array_equal(again.train.chunk(0, 10**6)[name], store.train.chunk(0, 10**6)[name])
