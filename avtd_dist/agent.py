@@ -359,13 +359,18 @@ class SACGroup:
         deterministic function it has become, and a′ is drawn from the diagnostics streams. backup: as
         `target`'s.
         """
+        return self.td_errors(batch, dropout, backup).mean(dim=1)
+
+    @torch.no_grad()
+    def td_errors(self, batch: Batch, dropout: bool = False, backup: str | None = None) -> torch.Tensor:
+        """`td_error` per transition: each agent's squared TD error averaged over its critics, [K, B]."""
         batch = self.broadcast(batch)
         n = batch.reward.shape[-1]
         gens = self.diag_generators if dropout else None
         next_noise = self._noise((n, self.act_dim), self.diag_generators)
         target = self.target(batch, next_noise, self._dropout_noise(n, gens), backup)
         q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
-        return (q - target.unsqueeze(1)).pow(2).mean(dim=(1, 2))
+        return (q - target.unsqueeze(1)).pow(2).mean(dim=1)
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

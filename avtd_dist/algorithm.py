@@ -80,7 +80,7 @@ class Schedule:
 class StepOutcome:
     """What the learners' part of a step asks of its caller."""
 
-    scores: np.ndarray | None  # Selection scores of the hosted agents (None: not due).
+    scores: np.ndarray | None  # Selection scores of the hosted agents, as AlgorithmStep.agents (None: not due).
     evaluate: bool  # An evaluation of step s is due.
     reset: list[str]  # Agents a regularizer rule changed at s.
 
@@ -96,6 +96,11 @@ class AlgorithmStep:
     def __init__(self, config: ExperimentConfig, learners: Sequence[Learner]) -> None:
         self.config, self.learners = config, list(learners)
         self.schedule = Schedule(config)
+
+    @property
+    def agents(self) -> list[int]:
+        """The agents hosted, in the order of the scores `finish` returns."""
+        return [i for learner in self.learners for i in learner.indices]
 
     def update(self, train: Sampled, train_transitions: int) -> int:
         """Runs the updates due after `train_transitions` insertions; how many were run."""

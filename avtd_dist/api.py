@@ -243,7 +243,8 @@ class _Agents:
     def __init__(self, config: ExperimentConfig, learners: list[Any], greedy: str | None,
                  dims: tuple[int, int]) -> None:
         self.config, self.learners, self.greedy, self.dims = config, learners, greedy, dims
-        self.slots = [(lr, m) for lr in learners for m in range(len(lr.indices))]
+        slots = {i: (lr, m) for lr in learners for m, i in enumerate(lr.indices)}
+        self.slots = [slots[i] for i in range(len(config.agents))]
 
     @staticmethod
     def _build(config: ExperimentConfig, obs_dim: int, act_dim: int) -> list[Any]:
@@ -265,9 +266,11 @@ class _Agents:
         ckpt = run_dir / rundir.CHECKPOINTS
         serial = ckpt / rundir.CHECKPOINT_FILE
         if serial.exists():
-            state = checkpoint.load(serial, map_location="cpu")
-            for lr, s in zip(learners, state["learners"], strict=True):
-                lr.load_state_dict(s)
+            from avtd_dist.runners.serial import restore_learners
+
+            retired, _, learners = restore_learners(config, checkpoint.load(serial, map_location="cpu"), obs_dim,
+                                                    act_dim)
+            learners += [lr for lr, _ in retired.values()]  # Pruned agents, as they were when retired.
         else:
             from avtd_dist.learner import restore_learner
 
@@ -282,7 +285,10 @@ class _Agents:
     @classmethod
     def from_file(cls, config: ExperimentConfig, data: dict[str, Any]) -> _Agents:
         obs_dim, act_dim = int(data["obs_dim"]), int(data["act_dim"])
-        learners = cls._build(config, obs_dim, act_dim)
+        from avtd_dist.learner import Learner
+
+        learners = cls._build(config, obs_dim, act_dim) if "indices" not in data["learners"][0] else \
+            [Learner(config, nets["indices"], obs_dim, act_dim) for nets in data["learners"]]
         for lr, nets in zip(learners, data["learners"], strict=True):
             lr.group.actor.load_state_dict(nets["actor"])
             lr.group.critic.load_state_dict(nets["critic"])
@@ -324,7 +330,7 @@ class _Agents:
         path.parent.mkdir(parents=True, exist_ok=True)
         data = {"format": POLICY_FORMAT, "config": config.to_dict(), "greedy": self.greedy,
                 "obs_dim": self.dims[0], "act_dim": self.dims[1],
-                "learners": [{"actor": lr.group.actor.state_dict(), "critic": lr.group.critic.state_dict()}
-                             for lr in self.learners]}
+                "learners": [{"actor": lr.group.actor.state_dict(), "critic": lr.group.critic.state_dict(),
+                              "indices": list(lr.indices)} for lr in self.learners]}
         torch.save(data, path)
         return path

@@ -92,6 +92,17 @@ class AVTDConfig:
     valid_backup: Literal["soft", "deterministic"] = "soft"
     """The target of validation and training TD: soft is SAC's own (a′ ~ π, the entropy term with each
     agent's α), as the paper's online SAC; deterministic: a′ = tanh(μ(s′)), no entropy term."""
+    prune: Literal["none", "halving"] = "none"
+    """Retire agents validation TD has ruled out (avtd_dist/pruning.py): none | halving (at each prune_at
+    point, those worse than the best with confidence, at most half of the active ones)."""
+    prune_at: tuple[float, ...] = (0.1, 0.2, 0.4)
+    """When the pruning rule runs, as fractions of the step budget."""
+    prune_confidence: float = 0.95
+    """Level of the paired bootstrap interval an agent's validation TD must lie above the best's by."""
+    min_agents: int = 2
+    """The fewest agents pruning leaves active."""
+    prune_blocks: int = 20
+    """Contiguous blocks of D_heldout the paired bootstrap resamples."""
 
     def __post_init__(self) -> None:
         _require(0.0 <= self.epsilon <= 1.0, "avtd.epsilon", f"must be in [0, 1]; got {self.epsilon}")
@@ -101,6 +112,14 @@ class AVTDConfig:
         _require(self.validate_every >= 1, "avtd.validate_every", f"must be ≥ 1; got {self.validate_every}")
         _require(self.valid_samples is None or self.valid_samples > 0, "avtd.valid_samples", "must be > 0 or None")
         _require(self.train_td_samples > 0, "avtd.train_td_samples", "must be > 0")
+        _require(self.prune in ("none", "halving"), "avtd.prune", f"must be none or halving; got {self.prune!r}")
+        object.__setattr__(self, "prune_at", tuple(float(f) for f in self.prune_at))
+        _require(len(self.prune_at) > 0 and all(0.0 < f < 1.0 for f in self.prune_at), "avtd.prune_at",
+                 f"needs fractions of the step budget in (0, 1); got {list(self.prune_at)}")
+        _require(0.5 < self.prune_confidence < 1.0, "avtd.prune_confidence",
+                 f"must be in (0.5, 1); got {self.prune_confidence}")
+        _require(self.min_agents >= 1, "avtd.min_agents", f"must be ≥ 1; got {self.min_agents}")
+        _require(self.prune_blocks >= 2, "avtd.prune_blocks", f"must be ≥ 2; got {self.prune_blocks}")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -251,6 +270,11 @@ class ExperimentConfig:
         for p in parsed:
             message = p.check(tuple(self.sac.hidden_dims))
             _require(message is None, "sac.hidden_dims", f"{message}; got {self.sac.hidden_dims}")
+        if self.avtd.prune != "none":
+            _require(self.avtd.selection in ("valid_td", "train_td", "q_gap"), "avtd.prune",
+                     f"needs a selection by scores (valid_td, train_td or q_gap); got {self.avtd.selection!r}")
+            _require(self.avtd.min_agents <= len(agents), "avtd.min_agents",
+                     f"must be at most the {len(agents)} agents for pruning to keep them; got {self.avtd.min_agents}")
         sel = self.avtd.selection
         if sel.startswith("fixed:"):
             _require(sel[len("fixed:"):] in agents, "avtd.selection",

@@ -7,7 +7,7 @@ Ray service's evaluator call it); docs/metrics.md documents its keys.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -59,11 +59,12 @@ def rollout(env: gym.Env, policy: Callable[[np.ndarray], np.ndarray], episodes: 
     return out
 
 
-def evaluated_agents(greedy: int | None, agents: int, all_agents: bool) -> list[int]:
-    """The agents an evaluation rolls out: the selected one (or every one), and every one while
-    none is selected (before the first scores, and always for the uniform ensemble)."""
+def evaluated_agents(greedy: int | None, agents: int, all_agents: bool,
+                     retired: Collection[int] = ()) -> list[int]:
+    """The agents an evaluation rolls out: the selected one (or every active one), and every active
+    one while none is selected (before the first scores, and always for the uniform ensemble)."""
     if greedy is None or all_agents:
-        return list(range(agents))
+        return [a for a in range(agents) if a not in retired]
     return [greedy]
 
 
@@ -136,19 +137,34 @@ def evaluate_agents(env: gym.Env, slots: Sequence[tuple[SACGroup, int]], evaluat
     return returns, biases
 
 
-def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping[str, Sequence[float]],
+def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping[str, Sequence[Any]],
                    returns: Mapping[int, float], biases: Mapping[int, float], updates: Sequence[int],
-                   resets: Sequence[int]) -> dict[str, Any]:
+                   resets: Sequence[int], retired: Mapping[int, Mapping[str, Any]] | None = None) -> dict[str, Any]:
     """One metrics.jsonl record.
 
     Args:
         agents: the agents' names (config.agents), in order.
         point: the data side of the evaluation.
-        diagnostics: per agent, in order, `valid_td`, `train_td` and `q_gap`, and the training figures
-            `critic_loss`, `actor_loss`, `alpha`, `entropy` where present (Learner.diagnostics).
+        diagnostics: per agent, in order, `valid_td`, `train_td` and `q_gap`, and where present the
+            block means `valid_td_blocks` and the training figures `critic_loss`, `actor_loss`, `alpha`,
+            `entropy` (Learner.diagnostics); a retired agent's entries are not read.
         returns, biases: evaluate_agents' results (agents not evaluated have none: null).
         updates, resets: per agent, critic updates run and resets done.
+        retired: agent → its pruning decision (pruning.Decision.record); its diagnostics are null.
     """
+    retired = retired or {}
+
+    def measured(a: int) -> dict[str, Any]:
+        if a in retired:
+            return {"valid_td": None, "train_td": None, "q_gap": None}
+        out: dict[str, Any] = {
+            "valid_td": float(diagnostics["valid_td"][a]), "train_td": float(diagnostics["train_td"][a]),
+            "q_gap": float(diagnostics["q_gap"][a]),
+            **{k: float(diagnostics[k][a]) for k in TRAINING_KEYS if k in diagnostics}}
+        if "valid_td_blocks" in diagnostics:
+            out["valid_td_blocks"] = [float(x) for x in diagnostics["valid_td_blocks"][a]]
+        return out
+
     return {
         "env_steps": point.env_steps,
         "greedy_agent": None if point.greedy is None else agents[point.greedy],
@@ -161,10 +177,9 @@ def metrics_record(agents: Sequence[str], point: EvalPoint, diagnostics: Mapping
         "wall_time_s": point.wall_time_s,
         "agents": {
             name: {
-                "valid_td": float(diagnostics["valid_td"][a]), "train_td": float(diagnostics["train_td"][a]),
-                "q_gap": float(diagnostics["q_gap"][a]), "mc_bias": biases.get(a), "eval_return": returns.get(a),
+                **measured(a), "mc_bias": biases.get(a), "eval_return": returns.get(a),
                 "updates": int(updates[a]), "selected_frac": point.fractions[name], "resets": int(resets[a]),
-                **{k: float(diagnostics[k][a]) for k in TRAINING_KEYS if k in diagnostics},
+                "active": a not in retired, "retired": dict(retired[a]) if a in retired else None,
             }
             for a, name in enumerate(agents)
         },
@@ -200,7 +215,7 @@ def evaluation_videos(config: ExperimentConfig, slots: Sequence[tuple[SACGroup, 
     from avtd_dist.envs import make_env
 
     a = 0 if greedy is None else greedy
-    group, m = slots[a]
+    group, m = slots[a]  # While none is selected: the first agent (retired or not, it has its weights).
     return record_videos(lambda: make_env(config.env, config.seed + 1, config.env_options, "rgb_array"), group, m,
                          config.eval_video, config.seed, Path(config.run_dir) / "videos" / f"step{env_steps}",
                          config.agents[a])

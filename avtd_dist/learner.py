@@ -106,12 +106,27 @@ class Learner:
     def td_error(self, buffer: ReplayBuffer, samples: int | None, dropout: bool = False) -> np.ndarray:
         """Mean squared TD error of each agent on `buffer` (all of it, or `samples` of it), [K], against
         the target `avtd.valid_backup` names."""
+        return self.td_errors(buffer, samples, dropout)[0]
+
+    def td_errors(self, buffer: ReplayBuffer, samples: int | None,
+                  dropout: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """`td_error` [K] and its per-transition errors [K, N] (in the order measured)."""
         chunks = self._chunks(buffer, samples)
         if not chunks:
-            return np.full(len(self.names), np.nan)
+            return np.full(len(self.names), np.nan), np.zeros((len(self.names), 0))
         backup = "entropy" if self.config.avtd.valid_backup == "soft" else "deterministic"
-        total = sum(self.group.td_error(c, dropout, backup) * len(c.reward) for c in chunks)
-        return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
+        errors = [self.group.td_errors(c, dropout, backup) for c in chunks]
+        total = sum(e.mean(dim=1) * e.shape[1] for e in errors)
+        mean = (total / sum(e.shape[1] for e in errors)).cpu().numpy()  # type: ignore[union-attr]
+        return mean, torch.cat(errors, dim=1).cpu().numpy()
+
+    def valid_td_blocks(self, heldout: ReplayBuffer) -> np.ndarray:
+        """Each agent's validation TD on all of D_heldout per block of `avtd.prune_blocks` contiguous
+        blocks, [K, B]: what the pruning rule compares (the same blocks for every learner)."""
+        from avtd_dist.pruning import split_blocks
+
+        _, errors = self.td_errors(heldout, None, self.config.avtd.valid_dropout)
+        return split_blocks(errors, self.config.avtd.prune_blocks)
 
     def q_gap(self, buffer: ReplayBuffer, samples: int) -> np.ndarray:
         chunks = self._chunks(buffer, samples)
@@ -121,11 +136,17 @@ class Learner:
         return (total / sum(len(c.reward) for c in chunks)).cpu().numpy()  # type: ignore[union-attr]
 
     def diagnostics(self, train: ReplayBuffer, heldout: ReplayBuffer) -> dict[str, np.ndarray]:
-        """Per-agent `valid_td`, `train_td` and `q_gap` (NaN where a buffer is still empty), and the
-        training figures of the last update (`training_stats`)."""
+        """Per-agent `valid_td`, `train_td` and `q_gap` (NaN where a buffer is still empty), the block means
+        of `valid_td` (`valid_td_blocks`, [K, B], when all of D_heldout is measured) and the training
+        figures of the last update (`training_stats`)."""
+        from avtd_dist.pruning import split_blocks
+
         avtd = self.config.avtd
+        valid, errors = self.td_errors(heldout, avtd.valid_samples, avtd.valid_dropout)
+        # With all of D_heldout measured, its block means are what pruning compares (analyze prune).
+        blocks = {"valid_td_blocks": split_blocks(errors, avtd.prune_blocks)} if avtd.valid_samples is None else {}
         return {
-            "valid_td": self.td_error(heldout, avtd.valid_samples, avtd.valid_dropout),
+            "valid_td": valid, **blocks,
             "train_td": self.td_error(train, avtd.train_td_samples, avtd.valid_dropout),
             "q_gap": self.q_gap(train, avtd.train_td_samples),
             **self.training_stats(),
@@ -152,6 +173,23 @@ class Learner:
             return self.q_gap(train, avtd.train_td_samples)
         return np.zeros(len(self.names))  # random / fixed: the score does not matter.
 
+    # ----------------------------------------------------------------- pruning
+    def subset(self, keep: Sequence[int]) -> Learner:
+        """A learner of agents `keep` (some of `indices`) in the state they are in here: the stacked
+        computation without the others (what pruning leaves of a fused group)."""
+        rows = [self.indices.index(i) for i in keep]
+        out = Learner(self.config, keep, self.group.obs_dim, self.group.act_dim)
+        state = self.state_dict()
+        # A regularizer's parameters exist while some member uses it: the critic optimizer's moments,
+        # one per critic parameter, are matched by the parameters' names.
+        ours = [n for n, _ in self.group.critic.named_parameters()]
+        theirs = [n for n, _ in out.group.critic.named_parameters()]
+        opt = state["group"]["critic_opt"]  # type: ignore[index]
+        for key in ("exp_avg", "exp_avg_sq"):
+            opt[key] = [opt[key][ours.index(n)] for n in theirs]
+        out.load_state_dict(_members(state, out.state_dict(), rows, len(self.indices)))
+        return out
+
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict[str, object]:
         return {"group": self.group.state_dict(), "rngs": [r.bit_generator.state for r in self.rngs],
@@ -164,6 +202,24 @@ class Learner:
             r.bit_generator.state = s
         self.diag_rng.bit_generator.state = state["diag_rng"]
         self.last_info = {k: v.to(self.group.device) for k, v in state.get("last_info", {}).items()}
+
+
+def _members(state: Any, like: Any, rows: Sequence[int], k: int) -> Any:
+    """Members `rows` of a learner state of k members, shaped as `like` (a state of len(rows) members).
+
+    A tensor or list whose leading size changes between the two holds the members along it (r rows
+    each: one per agent, two per agent's critic pair); what keeps its shape is shared and kept whole."""
+    if isinstance(state, dict):  # Keys of a regularizer no member in `rows` uses are dropped.
+        return {key: _members(state[key], v, rows, k) for key, v in like.items()}
+    if isinstance(state, list | tuple):
+        if len(state) == len(like):
+            return type(state)(_members(v, w, rows, k) for v, w in zip(state, like))
+        return type(state)(state[m] for m in rows)  # One entry per member (generators, names, resets).
+    if isinstance(state, torch.Tensor) and state.dim() and state.shape != like.shape:
+        r = state.shape[0] // k
+        index = torch.tensor([m * r + j for m in rows for j in range(r)], device=state.device)
+        return state.index_select(0, index).clone()
+    return state
 
 
 def restore_learner(learner: Learner, path: Path) -> dict[str, Any]:

@@ -4,6 +4,8 @@
     RUN_DIR/metrics.jsonl             one record per evaluation (evaluation.metrics_record)
     RUN_DIR/checkpoints/state.pt      the serial runner's and `serve`'s checkpoint
     RUN_DIR/checkpoints/learner-J.pt  learner J of the Ray service
+    RUN_DIR/checkpoints/retired-A.pt  agent A's state when pruning retired it (pruning.py)
+    RUN_DIR/pruning.jsonl             every decision of the pruning rule (avtd.prune)
     RUN_DIR/checkpoints/replay/       the Ray service's persisted replay (sealed blocks and the timeline)
     RUN_DIR/metrics-endpoint          where the Ray service's Prometheus endpoint listens (JSON)
 """
@@ -22,11 +24,32 @@ CONFIG, METRICS, CHECKPOINTS = "config.json", "metrics.jsonl", "checkpoints"
 METRICS_ENDPOINT = "metrics-endpoint"  # The Ray service's Prometheus endpoint: {"port": …, "url": …}.
 CHECKPOINT_FILE = "state.pt"  # In CHECKPOINTS: the serial runner's (and serve's) whole state.
 REPLAY_DIR = "replay"  # In CHECKPOINTS: the Ray service's replay segments.
+PRUNING_LOG = "pruning.jsonl"
 
 
 def learner_checkpoint(checkpoint_dir: Path, index: int) -> Path:
     """Where learner `index` of a Ray run keeps its checkpoint."""
     return Path(checkpoint_dir) / f"learner-{index}.pt"
+
+
+def retired_checkpoint(checkpoint_dir: Path, agent: int) -> Path:
+    """Where agent `agent`'s state is kept once pruning retired it."""
+    return Path(checkpoint_dir) / f"retired-{agent}.pt"
+
+
+def write_pruning_log(run_dir: str | Path, decisions: list[dict[str, Any]]) -> None:
+    """RUN_DIR/pruning.jsonl: the decisions, one JSON object per line (replaced whole)."""
+    path = Path(run_dir) / PRUNING_LOG
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(json.dumps(d) + "\n" for d in decisions))
+    tmp.replace(path)
+
+
+def read_pruning_log(run_dir: str | Path) -> list[dict[str, Any]]:
+    path = Path(run_dir) / PRUNING_LOG
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 class Interrupted(KeyboardInterrupt):

@@ -28,6 +28,7 @@ class Selector:
         self.scores: np.ndarray | None = None  # Lower is better; NaN marks an agent not to choose.
         self.fixed = names.index(metric[len("fixed:"):]) if metric.startswith("fixed:") else None
         self.counts = np.zeros(len(names), np.int64)  # Steps each agent acted, since the last reset_counts.
+        self.active = np.ones(len(names), bool)  # False: retired by pruning (never chosen again).
 
     @staticmethod
     def from_config(config: ExperimentConfig, rng: np.random.Generator) -> Selector:
@@ -47,7 +48,15 @@ class Selector:
         scores = np.asarray(scores, np.float64)
         if scores.shape != (len(self.names),):
             raise ValueError(f"expected {len(self.names)} scores, got shape {scores.shape}")
-        self.scores = np.where(np.isfinite(scores), scores, np.nan)
+        self.scores = np.where(np.isfinite(scores) & self.active, scores, np.nan)
+
+    def retire(self, agent: int) -> None:
+        """Agent `agent` no longer acts (pruning retired it): not greedy, not among the uniform choices."""
+        if agent == self.fixed:
+            raise ValueError(f"{self.names[agent]} is the fixed agent; it cannot be retired")
+        self.active[agent] = False
+        if self.scores is not None:
+            self.scores[agent] = np.nan
 
     def choose(self) -> int:
         """The acting agent for one environment step (draws from the selector's generator)."""
@@ -58,8 +67,8 @@ class Selector:
         if greedy is not None and explore >= self.epsilon:
             choice = greedy
         else:
-            # Uniform over the agents that have a current score (all of them before any score).
-            available = np.arange(len(self.names)) if greedy is None or self.fixed is not None \
+            # Uniform over the agents that have a current score (all active ones before any score).
+            available = np.flatnonzero(self.active) if greedy is None or self.fixed is not None \
                 else np.flatnonzero(~np.isnan(self.scores))  # type: ignore[arg-type]
             choice = int(available[int(pick * len(available))])
         self.counts[choice] += 1
@@ -71,9 +80,10 @@ class Selector:
 
     def state_dict(self) -> dict[str, object]:
         return {"scores": None if self.scores is None else self.scores.tolist(), "counts": self.counts.tolist(),
-                "rng": self.rng.bit_generator.state}
+                "rng": self.rng.bit_generator.state, "active": self.active.tolist()}
 
     def load_state_dict(self, state: dict[str, typing.Any]) -> None:
         self.scores = None if state["scores"] is None else np.asarray(state["scores"], np.float64)
         self.counts = np.asarray(state["counts"], np.int64)
         self.rng.bit_generator.state = state["rng"]
+        self.active = np.asarray(state.get("active", [True] * len(self.names)), bool)

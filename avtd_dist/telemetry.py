@@ -46,13 +46,14 @@ METRICS: dict[str, tuple[Kind, str, tuple[str, ...]]] = {
                                               "behind the learner.", ("agent",)),
     "avtd_actor_restarts_total": ("counter", "Restarts of a service actor, by component and agent.",
                                   ("component", "agent")),
+    "avtd_agent_active": ("gauge", "1 while the agent trains and may act; 0 once pruning retired it.", ("agent",)),
 }
 
 # metrics.jsonl per-agent field -> metric.
 _AGENT_FIELDS = {
     "valid_td": "avtd_validation_td_error", "train_td": "avtd_train_td_error", "q_gap": "avtd_q_gap",
     "eval_return": "avtd_eval_return", "updates": "avtd_learner_updates_total", "mc_bias": "avtd_mc_bias",
-    "selected_frac": "avtd_selection_ratio", "resets": "avtd_agent_resets_total",
+    "selected_frac": "avtd_selection_ratio", "resets": "avtd_agent_resets_total", "active": "avtd_agent_active",
 }
 _SPLITS = ("train", "heldout")
 # Two default scrape intervals (15 s): long enough for Prometheus to read a run's final record.
@@ -130,6 +131,7 @@ class Telemetry:
                 self._store.set(name, (agent,), math.nan)
             self._store.set("avtd_learner_updates_total", (agent,), 0.0)
             self._store.set("avtd_agent_resets_total", (agent,), 0.0)
+            self._store.set("avtd_agent_active", (agent,), 1.0)
         self.set_greedy(None)
         self.set_env_steps(0)
         for split in _SPLITS:

@@ -1,4 +1,4 @@
-"""`avtd-dist analyze export|tandem|tables|repro`: the paper's analysis from the command line."""
+"""`avtd-dist analyze export|tandem|tables|repro|sanity|prune`: the analysis from the command line."""
 
 from __future__ import annotations
 
@@ -18,7 +18,8 @@ subcommands:
   tandem   --dataset FILE --mode streaming|shuffled --utd 1,3,9,20 --agents none --out DIR
   tables   --runs DIR... --tandem DIR... --out DIR  Table 1, Table 2, aggregate IQM score, plots
   repro    --scale smoke|hour|paper --out DIR --docs DIR   the reproduction suite end to end
-  sanity   --out DIR [--seeds 0,1,2] [--steps 4000]  the selection sanity study (broken agents on purpose)"""
+  sanity   --out DIR [--seeds 0,1,2] [--steps 4000]  the selection sanity study (broken agents on purpose)
+  prune    RUNS_DIR [--prune-at 0.1,0.2,0.4] [--out FILE.json]   what pruning would have done to recorded runs"""
 
 
 def _ints(text: str, field: str) -> tuple[int, ...]:
@@ -149,7 +150,8 @@ def cmd_sanity(argv: Sequence[str]) -> int:
     p.add_argument("--out", required=True, help="folder for the runs and sanity.json (re-running reuses finished runs)")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=4000)
-    p.add_argument("--selections", default="valid_td,train_td")
+    p.add_argument("--selections", default="valid_td,train_td",
+                   help=f"comma-separated: valid_td, train_td, q_gap, {sanity.PRUNED} (valid_td with pruning)")
     args = p.parse_args(list(argv))
     if args.steps < 1000:
         raise ConfigError("steps", f"must be ≥ 1000 (warm-up 500, four evaluations); got {args.steps}")
@@ -157,11 +159,47 @@ def cmd_sanity(argv: Sequence[str]) -> int:
                                tuple(s.strip() for s in args.selections.split(",") if s.strip()))
     print(json.dumps({k: {c: v[c] for c in ("greedy", "broken_rank_higher", "sound_selected", "not_below_median")}
                       for k, v in results["runs"].items()}))
+    if "pruning" in results:
+        print(json.dumps({"pruning": results["pruning"]}))
+    return 0
+
+
+def _fractions(text: str, field: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise ConfigError(field, f"needs comma-separated fractions; got {text!r}") from None
+
+
+def cmd_prune(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import prune
+    from avtd_dist.config import AVTDConfig
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze prune", description="Replays recorded runs' validation TD "
+                                "through the pruning rule: would it have retired the agent each run selected, "
+                                "and how many agent-updates would it have saved?")
+    p.add_argument("runs_dir", help="a run directory or a folder holding run directories")
+    p.add_argument("--prune-at", default="0.1,0.2,0.4", help="fractions of each run's step budget")
+    p.add_argument("--confidence", type=float, default=0.95)
+    p.add_argument("--min-agents", type=int, default=2)
+    p.add_argument("--out", default=None, help="also write the whole result to this JSON file")
+    args = p.parse_args(list(argv))
+    if not Path(args.runs_dir).is_dir():
+        raise ConfigError("runs_dir", f"{args.runs_dir} is not a directory")
+    rule = AVTDConfig(prune="halving", prune_at=_fractions(args.prune_at, "prune_at"),
+                      prune_confidence=args.confidence, min_agents=args.min_agents)  # Validates the settings.
+    result = prune.analyze(Path(args.runs_dir), rule.prune_at, rule.prune_confidence, rule.min_agents)
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result["summary"]))
+    for r in result["runs"]:
+        print(json.dumps({k: r[k] for k in ("run", "skipped", "final_greedy", "retired", "retired_final_greedy",
+                                            "saved_fraction") if k in r}))
     return 0
 
 
 SUBCOMMANDS = {"export": cmd_export, "tandem": cmd_tandem, "tables": cmd_tables, "repro": cmd_repro,
-               "sanity": cmd_sanity}
+               "sanity": cmd_sanity, "prune": cmd_prune}
 
 
 def main(argv: Sequence[str]) -> int:

@@ -6,9 +6,11 @@ evaluated at every evaluation (`eval_all_agents`), so each run also verifies tha
 learn worse. The study checks, per seed, that validation-TD selection (a) ranks every broken agent's
 validation TD above every sound agent's at the last evaluation, (b) ends with a sound agent selected,
 and (c) reports a return no worse than the median of the agents' own returns; and it runs the same
-study with `train_td` selection beside it, for comparison.
+study with `train_td` selection beside it, for comparison. `valid_td+halving` is validation-TD
+selection with pruning (`avtd.prune halving` at PRUNE_AT of the budget): `pruning_comparison` sets it
+against the full run of the same seed (the greedy agent, agent-updates, wall time, return).
 
-    avtd-dist analyze sanity --out DIR [--seeds 0,1,2] [--steps 4000]
+    avtd-dist analyze sanity --out DIR [--seeds 0,1,2] [--steps 4000] [--selections valid_td,valid_td+halving]
 """
 
 from __future__ import annotations
@@ -24,34 +26,60 @@ from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig
 
 SOUND = ("ln", "ln+wd0.01")
 BROKEN = ("wd30", "do0.9")  # AdamW decay 30 shrinks the critic ×(1 − 3e-4·30) per update; dropout 0.9.
+PRUNED = "valid_td+halving"  # The study's name for validation-TD selection with pruning.
+PRUNE_AT = (0.3, 0.5)  # The first point is past the warm-up (500 of the study's ≥ 1000 steps) and a held-out episode.
 
 
 def study_config(seed: int, steps: int, selection: str, run_dir: Path) -> ExperimentConfig:
     """Pendulum-v1, the sound and the broken agents, UTD 2, held-out 1 episode in 3 (so validation TD
-    exists from the third episode on), every agent evaluated."""
+    exists from the third episode on), every agent evaluated. `selection` PRUNED: valid_td with pruning."""
+    avtd = AVTDConfig(selection="valid_td", heldout_every=2, validate_every=100, prune="halving", prune_at=PRUNE_AT) \
+        if selection == PRUNED else AVTDConfig(selection=selection, heldout_every=2, validate_every=100)
     return ExperimentConfig(
         env="Pendulum-v1", agents=SOUND + BROKEN, utd=2, steps=steps, warmup=500, seed=seed,
         eval_every=steps // 4, eval_episodes=3, eval_all_agents=True, mc_trajectories=1, checkpoint_every=0,
         progress=False, torch_threads=None, run_dir=str(run_dir),
-        sac=SACConfig(hidden_dims=(64, 64), batch_size=128),
-        avtd=AVTDConfig(selection=selection, heldout_every=2, validate_every=100))
+        sac=SACConfig(hidden_dims=(64, 64), batch_size=128), avtd=avtd)
 
 
 def verdict(record: dict[str, Any]) -> dict[str, Any]:
-    """The checks on one run's last record."""
+    """The checks on one run's last record. A retired agent (pruning) has no figures there: its
+    validation TD and return are those of its retirement (the last it had), and a broken agent
+    retired while every sound one stayed counts as ranked above them."""
     agents = record["agents"]
-    valid = {a: agents[a]["valid_td"] for a in agents}
-    returns = {a: agents[a]["eval_return"] for a in agents}
-    worst_sound = max(valid[a] for a in SOUND)
+    retired = {a: agents[a].get("retired") for a in agents if agents[a].get("retired")}
+    valid = {a: agents[a]["valid_td"] if a not in retired else retired[a]["valid_td"] for a in agents}
+    returns = {a: agents[a]["eval_return"] for a in agents if agents[a]["eval_return"] is not None}
+    active_sound = [a for a in SOUND if a not in retired]
+    worst_sound = max((valid[a] for a in active_sound), default=float("inf"))
     median = statistics.median(returns.values())
     return {
         "greedy": record["greedy_agent"], "eval_return": record["eval_return"], "valid_td": valid,
-        "returns": returns, "median_return": median,
-        "broken_rank_higher": all(valid[b] > worst_sound for b in BROKEN),
+        "returns": returns, "median_return": median, "retired": sorted(retired),
+        "broken_rank_higher": all(b in retired or valid[b] > worst_sound for b in BROKEN) and
+        len(active_sound) == len(SOUND),
         "sound_selected": record["greedy_agent"] in SOUND,
         "not_below_median": record["eval_return"] >= median,
-        "broken_learn_worse": all(returns[b] < min(returns[s] for s in SOUND) for b in BROKEN),
+        "broken_learn_worse": all(returns[b] < min(returns[s] for s in SOUND if s in returns) for b in BROKEN
+                                  if b in returns),
     }
+
+
+def total_updates(record: dict[str, Any]) -> int:
+    """Critic updates all agents ran by this record (a retired agent's stop at its retirement)."""
+    return sum(int(a["updates"]) for a in record["agents"].values())
+
+
+def pruning_comparison(full: dict[str, Any], pruned: dict[str, Any]) -> dict[str, Any]:
+    """One seed's pruned run against its full run, from their last records."""
+    updates_full, updates_pruned = total_updates(full), total_updates(pruned)
+    return {"greedy_full": full["greedy_agent"], "greedy_pruned": pruned["greedy_agent"],
+            "same_greedy": full["greedy_agent"] == pruned["greedy_agent"],
+            "updates_full": updates_full, "updates_pruned": updates_pruned,
+            "updates_saved": 1.0 - updates_pruned / max(1, updates_full),
+            "wall_full_s": full["wall_time_s"], "wall_pruned_s": pruned["wall_time_s"],
+            "return_full": full["eval_return"], "return_pruned": pruned["eval_return"],
+            "retired": sorted(a for a, v in pruned["agents"].items() if not v.get("active", True))}
 
 
 def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[str] = ("valid_td", "train_td"),
@@ -64,6 +92,7 @@ def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[
     out = Path(out)
     results: dict[str, Any] = {"steps": steps, "seeds": list(seeds), "sound": list(SOUND), "broken": list(BROKEN),
                                "runs": {}}
+    last: dict[tuple[str, int], dict[str, Any]] = {}
     for selection in selections:
         for seed in seeds:
             run_dir = out / selection / f"seed{seed}"
@@ -75,5 +104,9 @@ def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[
                 SerialRunner(dataclasses.replace(config, run_dir=str(path)), path).run()
                 records = rundir.MetricsLog(path).read()
             results["runs"][f"{selection}/seed{seed}"] = verdict(records[-1])
+            last[selection, seed] = records[-1]
+    if "valid_td" in selections and PRUNED in selections:
+        results["pruning"] = {f"seed{seed}": pruning_comparison(last["valid_td", seed], last[PRUNED, seed])
+                              for seed in seeds}
     (out / "sanity.json").write_text(json.dumps(results, indent=2) + "\n")
     return results

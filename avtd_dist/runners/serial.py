@@ -19,6 +19,7 @@ from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import env_dims, make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, evaluation_videos, metrics_record
 from avtd_dist.learner import Learner, learner_groups
+from avtd_dist.pruning import NO_UPDATES, Decision, Pruner
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch, headless_rendering
 from avtd_dist.schedule import EpisodeSchedule
@@ -50,9 +51,11 @@ class SerialRunner:
         self.heldout = ReplayBuffer(self.obs_dim, self.act_dim, config.steps)
         self.collector = Collector(self.env, EpisodeSchedule(config.avtd.heldout_every), config.seed)
         self.selector = Selector.from_config(config, np.random.default_rng([config.seed, 5]))
-        self.learners = [Learner(config, g, self.obs_dim, self.act_dim) for g in learner_groups(config)]
-        self.slots = [(learner, m) for learner in self.learners for m in range(len(learner.indices))]
-        self.algorithm = AlgorithmStep(config, self.learners)
+        self.pruner = Pruner.from_config(config)
+        # Agents pruning retired → (their frozen learner, member) and their decision's record entry.
+        self.retired: dict[int, tuple[Learner, int]] = {}
+        self.retirements: dict[int, dict[str, Any]] = {}
+        self._set_learners([Learner(config, g, self.obs_dim, self.act_dim) for g in learner_groups(config)])
         self.act_generator = torch.Generator().manual_seed(config.seed * 7 + 4)
         self.env_steps = 0
         self.episodes = {"train": 0, "heldout": 0}
@@ -64,6 +67,28 @@ class SerialRunner:
         self._stop = False
         self.stopped_by: int | None = None  # The signal that stopped the run before its budget.
         self.resumed_steps = self.resumed_updates = 0  # What a resumed run had done (for rates).
+
+    def _set_learners(self, learners: list[Learner]) -> None:
+        """The active learners; `slots[a]` is agent a's (learner, member), a retired agent's frozen one."""
+        self.learners = learners
+        self.slots: list[tuple[Learner, int]] = [None] * len(self.config.agents)  # type: ignore[list-item]
+        for learner in learners:
+            for m, i in enumerate(learner.indices):
+                self.slots[i] = (learner, m)
+        for a, slot in self.retired.items():
+            self.slots[a] = slot
+        self.algorithm = AlgorithmStep(self.config, learners)
+
+    def _all_agents(self, scores: np.ndarray) -> np.ndarray:
+        """Scores of the active agents (AlgorithmStep.agents' order) → one per agent, NaN for the retired."""
+        out = np.full(len(self.config.agents), np.nan)
+        out[self.algorithm.agents] = scores
+        return out
+
+    def total_updates(self) -> int:
+        """Critic updates all agents have run, the retired ones' included."""
+        return sum(lr.updates * len(lr.indices) for lr in self.learners) + sum(
+            lr.updates for lr, _ in self.retired.values())
 
     # ----------------------------------------------------------------- one step of Algorithm 1
     def policy(self, agent: int, deterministic: bool):  # noqa: ANN201
@@ -94,7 +119,9 @@ class SerialRunner:
         self.episodes = {"train": counts.train_episodes, "heldout": counts.heldout_episodes}
         outcome = self.algorithm(counts, self.train, self.heldout)
         if outcome.scores is not None:
-            self.selector.update_scores(outcome.scores)
+            self.selector.update_scores(self._all_agents(outcome.scores))
+        if self.pruner is not None and self.pruner.due(counts.env_steps):
+            self.prune(counts.env_steps)
         if outcome.evaluate:
             self.evaluate(counts)
         return outcome
@@ -103,8 +130,56 @@ class SerialRunner:
         """Recomputes the selection scores on the buffers as they are (when the metric has a value)."""
         if self.algorithm.schedule.scores_measurable(self.train.inserted, self.heldout.inserted):
             metric = self.config.avtd.selection
-            self.selector.update_scores(np.concatenate([lr.score(metric, self.train, self.heldout)
-                                                        for lr in self.learners]))
+            self.selector.update_scores(self._all_agents(np.concatenate(
+                [lr.score(metric, self.train, self.heldout) for lr in self.learners])))
+
+    # ----------------------------------------------------------------- pruning
+    def prune(self, env_steps: int) -> Decision:
+        """The pruning rule after env step `env_steps` (pruning.py): retires the agents it rules out."""
+        assert self.pruner is not None
+        blocks: dict[int, np.ndarray] = {}
+        if len(self.heldout):
+            for lr in self.learners:
+                for m, b in zip(lr.indices, lr.valid_td_blocks(self.heldout)):
+                    blocks[m] = b
+        else:
+            blocks = {i: np.zeros(0) for i in self.algorithm.agents}
+        protected = [a for a in (self.selector.greedy, self.selector.fixed) if a is not None]
+        # Untrained critics' validation TD says nothing about the regularizers: none before the first updates.
+        not_ready = None if self.algorithm.schedule.updates_due(self.train.inserted) > 0 else NO_UPDATES
+        decision = self.pruner.decide(env_steps, blocks, protected, not_ready)
+        if decision.retired:
+            self.retire(decision)
+        self.write_pruning_log()
+        return decision
+
+    def retire(self, decision: Decision) -> None:
+        """Takes the decision's agents out of training and acting; each one's state goes to
+        RUN_DIR/checkpoints/retired-<index>.pt (and stays in the run's checkpoint)."""
+        gone = set(decision.retired)
+        learners = []
+        for lr in self.learners:
+            keep = [i for i in lr.indices if i not in gone]
+            for i in lr.indices:
+                if i in gone:
+                    frozen = lr if len(lr.indices) == 1 else lr.subset([i])
+                    self.retired[i] = (frozen, 0)
+                    self.retirements[i] = decision.record(self.config.agents, i, frozen.updates,
+                                                          frozen.group.resets[0])
+                    self.selector.retire(i)
+                    checkpoint.save({"names": frozen.names, "learner": frozen.state_dict(),
+                                     "env_steps": decision.env_steps, "retired": self.retirements[i]},
+                                    rundir.retired_checkpoint(self.run_dir / rundir.CHECKPOINTS, i))
+            if keep == lr.indices:
+                learners.append(lr)
+            elif keep:
+                learners.append(lr.subset(keep))
+        self._set_learners(learners)
+
+    def write_pruning_log(self) -> None:
+        """RUN_DIR/pruning.jsonl: every decision the rule made so far, one per line."""
+        if self.pruner is not None:
+            rundir.write_pruning_log(self.run_dir, self.pruner.log_lines(self.config.agents, self.retirements))
 
     # ----------------------------------------------------------------- evaluation and logging
     def evaluate(self, counts: Counts | None = None) -> dict[str, Any]:
@@ -117,20 +192,22 @@ class SerialRunner:
             counts = Counts(self.env_steps, self.train.inserted, self.heldout.inserted, self.episodes["train"],
                             self.episodes["heldout"])
         greedy = self.selector.greedy
-        diag: dict[str, list[float]] = {}
+        diag: dict[str, list[Any]] = {}
         for lr in self.learners:
             for key, vals in lr.diagnostics(self.train, self.heldout).items():
-                diag.setdefault(key, []).extend(vals.tolist())
+                column = diag.setdefault(key, [None] * len(cfg.agents))
+                for i, v in zip(lr.indices, vals.tolist()):
+                    column[i] = v
         groups = [(lr.group, m) for lr, m in self.slots]
-        returns, biases = evaluate_agents(self.eval_env, groups, evaluated_agents(greedy, len(self.slots),
-                                                                                  cfg.eval_all_agents),
-                                          cfg.eval_episodes, cfg.seed, cfg.mc_trajectories, cfg.sac.gamma)
+        evaluated = evaluated_agents(greedy, len(self.slots), cfg.eval_all_agents, self.retired)
+        returns, biases = evaluate_agents(self.eval_env, groups, evaluated, cfg.eval_episodes, cfg.seed,
+                                          cfg.mc_trajectories, cfg.sac.gamma)
         evaluation_videos(cfg, groups, greedy, counts.env_steps)
         point = EvalPoint(counts.env_steps, greedy, self.selector.selected_fractions(), counts.train_episodes,
                           counts.heldout_episodes, counts.train_transitions, counts.heldout_transitions,
                           self.collector.nan_rejections, self.wall_time())
         record = metrics_record(cfg.agents, point, diag, returns, biases, [lr.updates for lr, _ in self.slots],
-                                [lr.group.resets[m] for lr, m in self.slots])
+                                [lr.group.resets[m] for lr, m in self.slots], self.retirements)
         self.log.write(record)
         self.last_eval = record
         return record
@@ -173,7 +250,7 @@ class SerialRunner:
     def progress(self) -> dict[str, Any]:
         elapsed = max(1e-9, time.perf_counter() - self.started)
         greedy = self.selector.greedy
-        updates = sum(lr.updates for lr in self.learners) - self.resumed_updates
+        updates = self.total_updates() - self.resumed_updates
         return {"sps": f"{(self.env_steps - self.resumed_steps) / elapsed:.0f}",
                 "ups": f"{updates / elapsed:.0f}",
                 "greedy": "-" if greedy is None else self.config.agents[greedy],
@@ -187,6 +264,9 @@ class SerialRunner:
         return {
             "env_steps": self.env_steps, "episodes": dict(self.episodes),
             "learners": [lr.state_dict() for lr in self.learners],
+            "retired": {a: {"learner": lr.state_dict(), "record": self.retirements[a]}
+                        for a, (lr, _) in self.retired.items()},
+            "pruning": None if self.pruner is None else self.pruner.state_dict(),
             "train": self.train.state_dict(), "heldout": self.heldout.state_dict(),
             "schedule": self.collector.schedule.episodes_started,
             "collector_rng": self.collector.rng.bit_generator.state,
@@ -236,8 +316,10 @@ class SerialRunner:
         state = checkpoint.load(path)
         self.env_steps = state["env_steps"]
         self.episodes = state["episodes"]
-        for lr, s in zip(self.learners, state["learners"]):
-            lr.load_state_dict(s)
+        self.retired, self.retirements, active = restore_learners(self.config, state, self.obs_dim, self.act_dim)
+        self._set_learners(active)
+        if self.pruner is not None and state.get("pruning"):
+            self.pruner.load_state_dict(state["pruning"])
         self.train.load_state_dict(state["train"])
         self.heldout.load_state_dict(state["heldout"])
         self.collector.schedule.episodes_started = state["schedule"]
@@ -250,7 +332,28 @@ class SerialRunner:
         self._resume_open_episode(state.get("open_episode"))
         if resume:
             self.log.truncate_after(self.env_steps)
+            self.write_pruning_log()
         self.resumed_steps = self.env_steps
         self.elapsed_before, self.started = float(state.get("wall_time_s", 0.0)), time.perf_counter()
-        self.resumed_updates = sum(lr.updates for lr in self.learners)
+        self.resumed_updates = self.total_updates()
         return True
+
+
+def restore_learners(config: ExperimentConfig, state: dict[str, Any], obs_dim: int, act_dim: int,
+                     ) -> tuple[dict[int, tuple[Learner, int]], dict[int, dict[str, Any]], list[Learner]]:
+    """The learners of a serial checkpoint: (retired agent → (its learner, 0), retired agent → its
+    decision's record entry, the active learners: learner_groups without the retired agents)."""
+    retired: dict[int, tuple[Learner, int]] = {}
+    records: dict[int, dict[str, Any]] = {}
+    for a, entry in (state.get("retired") or {}).items():
+        lr = Learner(config, [int(a)], obs_dim, act_dim)
+        lr.load_state_dict(entry["learner"])
+        retired[int(a)], records[int(a)] = (lr, 0), entry["record"]
+    groups = [[i for i in g if i not in retired] for g in learner_groups(config)]
+    active = [Learner(config, g, obs_dim, act_dim) for g in groups if g]
+    if len(active) != len(state["learners"]):
+        raise ValueError(f"the checkpoint holds {len(state['learners'])} active learners; its agents and "
+                         f"retirements make {len(active)}")
+    for lr, s in zip(active, state["learners"]):
+        lr.load_state_dict(s)
+    return retired, records, active

@@ -99,6 +99,8 @@ class Service:
         self.handles: list[Any] = []
         self.replay: Any = None  # Actor handles (Ray's types say little; Any keeps mypy honest here).
         self.learners: list[Any] = []
+        self.released: set[int] = set()  # Learners pruning ended (their actors are gone).
+        self.learner_threads: list[int] = []  # Each learner's torch threads.
         self.env_worker: Any = None
         self.selector: Any = None
         self.evaluator: Any = None
@@ -117,6 +119,7 @@ class Service:
                                                       name=names["replay"], **common).remote(
             self.obs_dim, self.act_dim, cfg.steps, str(ckpt / rundir.REPLAY_DIR), self.block_size)
         threads = cfg.torch_threads or p.torch_threads
+        self.learner_threads = [threads] * len(self.groups)
         self.learners = [
             ray.remote(LearnerActor).options(num_cpus=p.learner_cpus, num_gpus=p.learner_gpus, max_concurrency=8,
                                              name=names["learners"][j], **common).remote(
@@ -129,7 +132,7 @@ class Service:
                    "evaluator": f"avtd-eval-{tag}", **{f"learner{j}": n for j, n in enumerate(names["learners"])}}
         self.selector = ray.remote(SelectorActor).options(num_cpus=p.small["selector"], max_concurrency=4,
                                                           name=watched["selector"], **common).remote(
-            c, names["learners"], names["env"], watched)
+            c, names["learners"], names["env"], watched, str(self.run_dir))
         self.evaluator = ray.remote(EvaluatorActor).options(num_cpus=p.small["evaluator"],
                                                             name=watched["evaluator"], **common).remote(
             c, self.obs_dim, self.act_dim, names["learners"])
@@ -142,7 +145,35 @@ class Service:
 
     def pids(self) -> dict[str, int]:
         names = ["replay", *[f"learner{j}" for j in range(len(self.learners))], "env_worker", "selector", "evaluator"]
-        return {n: call(lambda h=h: h.pid.remote(), n) for n, h in zip(names, self.handles, strict=True)}
+        gone = {f"learner{j}" for j in self.released}
+        return {n: call(lambda h=h: h.pid.remote(), n) for n, h in zip(names, self.handles, strict=True)
+                if n not in gone}
+
+    def active_learners(self) -> list[tuple[int, Any]]:
+        return [(j, h) for j, h in enumerate(self.learners) if j not in self.released]
+
+    def release_ended(self) -> list[int]:
+        """Ends the learners whose agents pruning all retired: each writes its final checkpoint, its
+        actor is killed (Ray frees its CPUs and GPUs), and the learners left on its node take its torch
+        threads. The learners released now."""
+        if self.config.avtd.prune == "none":
+            return []
+        ended = [j for j in call(lambda: self.selector.status.remote(), "selector")["ended"] if j not in self.released]
+        for j in ended:
+            h = self.learners[j]
+            node = call(lambda h=h: h.node_id.remote(), f"learner {j}")
+            call(lambda h=h: h.stop.remote(), f"learner {j}", timeout=300)
+            ray.kill(h, no_restart=True)
+            self.released.add(j)
+            same_node = [(i, g) for i, g in self.active_learners()
+                         if call(lambda g=g: g.node_id.remote(), f"learner {i}") == node]
+            freed = self.learner_threads[j]
+            for n, (i, g) in enumerate(same_node):
+                self.learner_threads[i] += freed // len(same_node) + (1 if n < freed % len(same_node) else 0)
+                call(lambda g=g, t=self.learner_threads[i]: g.set_threads.remote(t), f"learner {i}")
+            print(f"avtd-dist: learner {j} ({', '.join(self.config.agents[a] for a in self.groups[j])}) retired; "
+                  f"its {freed} threads go to learners {[i for i, _ in same_node]}", file=sys.stderr)
+        return ended
 
     # ----------------------------------------------------------------- the run
     def _log_points(self) -> None:
@@ -155,7 +186,7 @@ class Service:
             # Waited for (best effort): the endpoint has the record before a later stop() closes it.
             with contextlib.suppress(RayActorError, GetTimeoutError):
                 ray.get(self.selector.observe_record.remote(record), timeout=10)
-            for learner in self.learners:
+            for _, learner in self.active_learners():
                 learner.release.remote(t)
 
     def run(self) -> dict[str, Any]:
@@ -167,6 +198,7 @@ class Service:
         if previous:  # A resumed run: snapshots its checkpoints kept of logged evaluations can go.
             for learner in self.learners:
                 learner.release.remote(self.last_record["env_steps"])
+        self.release_ended()  # A resumed run whose pruning had ended learners: they go again.
         bar = None
         if cfg.progress:
             from tqdm import tqdm
@@ -175,6 +207,7 @@ class Service:
         try:
             while not self.stop_requested:
                 self._log_points()
+                self.release_ended()
                 status = call(lambda: self.env_worker.status.remote(), "env worker")
                 self.env_steps_reached = status["env_steps"]
                 if bar is not None:
@@ -222,7 +255,7 @@ class Service:
         does not cost the others theirs; the first failure is raised once all were asked.
         """
         steps = [("env worker", lambda: self.env_worker.stop.remote(), 300.0),
-                 *[(f"learner {j}", lambda h=h: h.stop.remote(), 300.0) for j, h in enumerate(self.learners)],
+                 *[(f"learner {j}", lambda h=h: h.stop.remote(), 300.0) for j, h in self.active_learners()],
                  ("selector", lambda: self.selector.stop.remote(), 120.0)]
         failed: list[str] = []
         for what, ref, timeout in steps:

@@ -31,6 +31,7 @@ class PolicyBank:
 
     def __init__(self, config: ExperimentConfig, obs_dim: int, act_dim: int) -> None:
         groups = learner_groups(config)
+        self.dims, self.hidden = (obs_dim, act_dim), config.sac.hidden_dims
         self.actors = [TanhGaussianActor(len(g), obs_dim, act_dim, config.sac.hidden_dims) for g in groups]
         for actor in self.actors:  # Until the first sync: a zero policy (uniform-ish noise), never garbage.
             for p in actor.parameters():
@@ -38,7 +39,13 @@ class PolicyBank:
         self.slots = [(j, m) for j, g in enumerate(groups) for m in range(len(g))]
         self.versions = [-1] * len(groups)  # Learner update count each copy was taken at.
 
-    def load(self, j: int, weights: dict[str, torch.Tensor], updates: int) -> None:
+    def load(self, j: int, weights: dict[str, torch.Tensor], updates: int, indices: list[int] | None = None) -> None:
+        """Learner j's actor weights at `updates`, of agents `indices` (None: its whole group; fewer
+        once pruning retired some of them)."""
+        if indices is not None and len(indices) != self.actors[j].members:
+            self.actors[j] = TanhGaussianActor(len(indices), *self.dims, self.hidden)
+            for m, i in enumerate(indices):
+                self.slots[i] = (j, m)
         self.actors[j].load_state_dict(weights)
         self.versions[j] = updates
 
@@ -84,6 +91,7 @@ class EnvCore:
         self.nan_base = int(state["nan_rejections"])  # The collector counts this incarnation's.
         self.resend = ResendBuffer(s)
         self.score_tag = 0  # Env step of the scores in use.
+        self.retired: dict[int, Any] = {}  # Agents pruning retired → their record entries (the selector's).
         # An evaluation due at step s whose point the replay never got (the previous incarnation died
         # after step s's records were acknowledged, before its event was): this one sends it.
         self.eval_missing = s > 0 and Schedule(config).eval_due(s) and not state["event_at_n"]
@@ -110,7 +118,11 @@ class EnvCore:
                                   "done": step.rejected or step.terminated or step.truncated}
         self.resend.append(record)
 
-    def set_scores(self, tag: int, scores: list[float]) -> None:
+    def set_scores(self, tag: int, scores: list[float], retired: dict[int, Any] | None = None) -> None:
+        for a, entry in (retired or {}).items():
+            if int(a) not in self.retired:
+                self.selector.retire(int(a))
+                self.retired[int(a)] = entry
         self.selector.update_scores(np.asarray(scores, np.float64))
         self.score_tag = tag
 
@@ -120,7 +132,8 @@ class EnvCore:
         return {"env_steps": self.env_steps, "greedy": greedy, "fractions": self.selector.selected_fractions(),
                 "train_episodes": self.episodes["train"], "heldout_episodes": self.episodes["heldout"],
                 "train_transitions": self.train_inserted, "heldout_transitions": self.heldout_inserted,
-                "nan_rejections": self.nan_base + self.collector.nan_rejections, "time": time.time()}
+                "nan_rejections": self.nan_base + self.collector.nan_rejections, "time": time.time(),
+                "retired": dict(self.retired)}
 
     def chunk(self) -> tuple[int, dict[str, np.ndarray], dict[int, dict[str, Any]]]:
         """The unacknowledged records as one columnar chunk, with the unacknowledged events."""

@@ -20,6 +20,7 @@ from typing import Any
 
 from avtd_dist.algorithm import Schedule
 from avtd_dist.config import ExperimentConfig
+from avtd_dist.learner import learner_groups
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.peers import Peer, PeerDown
 from avtd_dist.service.rate_limiter import RateLimiter
@@ -49,9 +50,10 @@ class EnvLoop:
         self.schedule = Schedule(config)
         self.lockstep = config.service.tolerance == 0 and config.service.weight_sync_every == 1
         n = len(self.learners)
+        self.groups = learner_groups(config)
         self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
         self.cond = threading.Condition()
-        self.pending_scores: tuple[int, list[float]] | None = None
+        self.pending_scores: tuple[int, list[float], dict[int, Any]] | None = None
         self.score_order = PushOrder()  # The newest push taken (set_scores).
         self.stopping, self.finished = False, False
         self.wait_time = 0.0  # Seconds blocked on learners (the rate limiter).
@@ -73,9 +75,12 @@ class EnvLoop:
                 return
 
     def live(self) -> list[int]:
-        """The learners currently waited for (those that answered, or whose retry time has come)."""
+        """The learners currently waited for (those that answered, or whose retry time has come; never one
+        whose agents pruning all retired)."""
         now = time.monotonic()
-        return [j for j in range(len(self.learners)) if self.retry_at[j] <= now]
+        retired = self.core.retired
+        return [j for j in range(len(self.learners)) if self.retry_at[j] <= now
+                and not all(i in retired for i in self.groups[j])]
 
     def sync(self, js: list[int], min_steps: int = 0, min_updates: int = 0, weights: bool = False,
              wait_s: float = 0.0) -> None:
@@ -91,7 +96,7 @@ class EnvLoop:
                 continue
             self.updates[j], self.steps_done[j] = info["updates"], info["steps_done"]
             if weights:
-                self.core.bank.load(j, info["weights"], info["updates"])
+                self.core.bank.load(j, info["weights"], info["updates"], info.get("indices"))
 
     def rate_limit(self) -> None:
         """Blocks while a live learner is more than `tolerance` updates behind (the limiter's env side)."""
@@ -106,8 +111,10 @@ class EnvLoop:
             self.sync([j for j in live if self.updates[j] < need], min_updates=need, wait_s=1.0)
         self.wait_time += time.perf_counter() - t
 
-    def set_scores(self, tag: int, scores: list[float], order: tuple[int, int] | None = None) -> None:
-        """The selector's scores (NaN: not to be chosen), tagged with the step they were measured at.
+    def set_scores(self, tag: int, scores: list[float], order: tuple[int, int] | None = None,
+                   retired: dict[int, Any] | None = None) -> None:
+        """The selector's scores (NaN: not to be chosen), tagged with the step they were measured at, and
+        the agents pruning retired (agent → its record entry).
 
         `order` is (selector incarnation, push number). Pushes can arrive out of order; an older one
         (a partial board from before the last report) must not replace a newer one, or the env worker
@@ -116,7 +123,7 @@ class EnvLoop:
         with self.cond:
             if not self.score_order.accept(order):
                 return
-            self.pending_scores = (tag, scores)
+            self.pending_scores = (tag, scores, dict(retired or {}))
             self.cond.notify_all()
 
     def apply_scores(self, wait_for: int | None = None) -> None:

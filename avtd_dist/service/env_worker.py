@@ -38,8 +38,9 @@ class EnvWorker:
             self.error = repr(e)
             os._exit(1)
 
-    def set_scores(self, tag: int, scores: list[float], order: tuple[int, int] | None = None) -> None:
-        self.loop.set_scores(tag, scores, order)
+    def set_scores(self, tag: int, scores: list[float], order: tuple[int, int] | None = None,
+                   retired: dict[int, Any] | None = None) -> None:
+        self.loop.set_scores(tag, scores, order, retired)
 
     def status(self) -> dict[str, Any]:
         return {**self.loop.status(), "error": self.error}

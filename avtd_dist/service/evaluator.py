@@ -10,8 +10,8 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Callable, Collection, Sequence
+from typing import TYPE_CHECKING, Any
 
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.envs import make_env
@@ -19,6 +19,9 @@ from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, e
 from avtd_dist.learner import Learner, learner_groups
 from avtd_dist.runtime import configure_torch, headless_rendering, torch_settings
 from avtd_dist.service.peers import Peer, PeerDown, RayPeer
+
+if TYPE_CHECKING:
+    from avtd_dist.agent import SACGroup
 
 SNAPSHOT_TIMEOUT_S = 600.0
 
@@ -32,59 +35,86 @@ class EvaluatorCore:
     def __init__(self, config: ExperimentConfig, obs_dim: int, act_dim: int) -> None:
         config = dataclasses.replace(config, device="cpu")  # Snapshots arrive as CPU tensors.
         self.config = config
+        self.dims = (obs_dim, act_dim)
         self.groups = learner_groups(config)
         self.eval_env = make_env(config.env, config.seed + 1, config.env_options)
-        # Model containers only: each learner's networks, loaded from its snapshot before use.
-        self.models = [Learner(config, g, obs_dim, act_dim).group for g in self.groups]
-        self.slots = [(j, m) for j, g in enumerate(self.groups) for m in range(len(g))]
+        # Model containers only, per set of agents a learner hosts (pruning makes a group smaller):
+        # each learner's networks, loaded from its snapshot before use.
+        self.models: dict[tuple[int, ...], SACGroup] = {}
 
-    def record(self, point: dict[str, Any], snapshots: list[dict[str, Any]], started: float) -> dict[str, Any]:
+    def model(self, indices: Sequence[int]) -> SACGroup:
+        key = tuple(indices)
+        if key not in self.models:
+            self.models[key] = Learner(self.config, list(key), *self.dims).group
+        return self.models[key]
+
+    def ended(self, retired: Collection[int]) -> list[bool]:
+        """Per learner: whether pruning retired all its agents (it has no snapshot to give)."""
+        return [all(i in retired for i in g) for g in self.groups]
+
+    def record(self, point: dict[str, Any], snapshots: Sequence[dict[str, Any] | None],
+               started: float) -> dict[str, Any]:
         """One metrics.jsonl record.
 
         Args:
-            point: EnvCore.eval_point() of the step.
-            snapshots: LearnerCore.snapshot() of that step, one per learner.
+            point: EnvCore.eval_point() of the step (with the agents retired by then).
+            snapshots: LearnerCore.snapshot() of that step, one per learner (None for a learner whose
+                agents are all retired).
             started: the time (time.time()) the service started, for wall_time_s.
         """
         cfg = self.config
-        for model, snap in zip(self.models, snapshots, strict=True):
+        k = len(cfg.agents)
+        retired = {int(a): e for a, e in point.get("retired", {}).items()}
+        slots: list[Any] = [None] * k
+        updates, resets = [0] * k, [0] * k
+        diag: dict[str, list[Any]] = {}
+        for j, snap in enumerate(snapshots):
+            if snap is None:
+                continue
+            indices = snap.get("indices", self.groups[j])
+            model = self.model(indices)
             model.actor.load_state_dict(snap["actor"])
             model.critic.load_state_dict(snap["critic"])
-        greedy = point["greedy"]
-        diag: dict[str, list[float]] = {}
-        for snap in snapshots:
+            for m, i in enumerate(indices):
+                slots[i], updates[i], resets[i] = (model, m), snap["updates"], snap["resets"][m]
             for key, vals in snap["diag"].items():
-                diag.setdefault(key, []).extend(vals)
-        slots = [(self.models[j], m) for j, m in self.slots]
-        evaluated = evaluated_agents(greedy, len(slots), cfg.eval_all_agents)
+                column = diag.setdefault(key, [None] * k)
+                for i, v in zip(indices, vals):
+                    column[i] = v
+        for a, entry in retired.items():
+            updates[a], resets[a] = int(entry["updates"]), int(entry["resets"])
+        greedy = point["greedy"]
+        evaluated = evaluated_agents(greedy, k, cfg.eval_all_agents, retired)
         returns, biases = evaluate_agents(self.eval_env, slots, evaluated, cfg.eval_episodes, cfg.seed,
                                           cfg.mc_trajectories, cfg.sac.gamma)
-        evaluation_videos(cfg, slots, greedy, point["env_steps"])
+        if slots[0 if greedy is None else greedy] is not None:
+            evaluation_videos(cfg, slots, greedy, point["env_steps"])
         data = EvalPoint(point["env_steps"], greedy, point["fractions"], point["train_episodes"],
                          point["heldout_episodes"], point["train_transitions"], point["heldout_transitions"],
                          point["nan_rejections"], max(0.0, point["time"] - started))
-        return metrics_record(cfg.agents, data, diag, returns, biases,
-                              [snapshots[j]["updates"] for j, _ in self.slots],
-                              [snapshots[j]["resets"][m] for j, m in self.slots])
+        return metrics_record(cfg.agents, data, diag, returns, biases, updates, resets, retired)
 
 
 def gather_snapshots(learners: Sequence[Peer], env_steps: int, timeout_s: float = SNAPSHOT_TIMEOUT_S,
-                     sleep: Callable[[float], None] = time.sleep) -> list[dict[str, Any]]:
-    """Every learner's snapshot of step `env_steps`, asking again those that are down (a restarted
-    learner reaches the step again from its checkpoint and snapshots it anew)."""
+                     sleep: Callable[[float], None] = time.sleep,
+                     skip: Sequence[bool] | None = None) -> list[dict[str, Any] | None]:
+    """Every learner's snapshot of step `env_steps` (None for those `skip` names: pruning ended them),
+    asking again those that are down (a restarted learner reaches the step again from its checkpoint
+    and snapshots it anew)."""
     deadline = time.monotonic() + timeout_s
     snapshots: list[dict[str, Any] | None] = [None] * len(learners)
-    while any(s is None for s in snapshots):
+    wanted = [not (skip and skip[j]) for j in range(len(learners))]
+    while any(s is None and w for s, w in zip(snapshots, wanted)):
         if time.monotonic() > deadline:
-            missing = [j for j, s in enumerate(snapshots) if s is None]
+            missing = [j for j, s in enumerate(snapshots) if s is None and wanted[j]]
             raise RuntimeError(f"learners {missing} gave no snapshot of step {env_steps}")
         for j, learner in enumerate(learners):
-            if snapshots[j] is None:
+            if snapshots[j] is None and wanted[j]:
                 try:
                     snapshots[j] = learner.call("eval_snapshot", env_steps, 5.0).result(60)
                 except PeerDown:
                     sleep(0.5)
-    return snapshots  # type: ignore[return-value]
+    return snapshots
 
 
 class EvaluatorActor:
@@ -99,7 +129,8 @@ class EvaluatorActor:
         self.learners = [RayPeer(h) for h in learners]
 
     def evaluate(self, point: dict[str, Any], started: float) -> dict[str, Any]:
-        return self.core.record(point, gather_snapshots(self.learners, point["env_steps"]), started)
+        skip = self.core.ended([int(a) for a in point.get("retired", {})])
+        return self.core.record(point, gather_snapshots(self.learners, point["env_steps"], skip=skip), started)
 
     def torch_settings(self) -> dict[str, Any]:
         return torch_settings()

@@ -52,6 +52,27 @@ class LearnerActor:
     def release(self, env_steps: int) -> None:
         self.loop.release(env_steps)
 
+    def prune_blocks(self, env_steps: int, wait_s: float = 0.0) -> dict[str, Any] | None:
+        return self.loop.prune_blocks(env_steps, wait_s)
+
+    def retire(self, agents: list[int]) -> list[int]:
+        return self.loop.retire(agents)
+
+    def set_threads(self, threads: int) -> int | None:
+        """torch's intra-op threads for the training thread (the CPUs of a learner pruning ended)."""
+        import torch
+
+        def apply() -> int:
+            torch.set_num_threads(max(1, int(threads)))
+            return torch.get_num_threads()
+
+        return self.loop.in_training_thread(apply)
+
+    def node_id(self) -> str:
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
+
     def stop(self) -> dict[str, Any]:
         """Stops training and writes a final checkpoint."""
         self.loop.stopping = True

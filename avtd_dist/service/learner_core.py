@@ -21,6 +21,7 @@ from avtd_dist import checkpoint, rundir
 from avtd_dist.algorithm import AlgorithmStep, Counts
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.learner import Learner, restore_learner
+from avtd_dist.pruning import prune_steps
 from avtd_dist.service.blocks import BlockBuffer
 from avtd_dist.service.rate_limiter import RateLimiter
 from avtd_dist.service.timeline import TRAIN
@@ -45,9 +46,16 @@ class LearnerCore:
     def __init__(self, config: ExperimentConfig, index: int, indices: Sequence[int], obs_dim: int, act_dim: int,
                  block_size: int, checkpoint_dir: Path | None) -> None:
         self.config, self.index = config, index
-        self.learner = Learner(config, indices, obs_dim, act_dim)
-        self.algorithm = AlgorithmStep(config, [self.learner])  # Algorithm 1's step, for the agents hosted here.
-        self.names = self.learner.names
+        self.hosted = list(indices)  # The agents this learner was made for (pruning may retire some).
+        self.dims = (obs_dim, act_dim)
+        self.checkpoint_dir = checkpoint_dir
+        self._set_learner(Learner(config, indices, obs_dim, act_dim))
+        self.retired: list[int] = []  # Hosted agents pruning retired.
+        # Pruning's points: the validation TD per held-out block of each is kept for the selector.
+        avtd = config.avtd
+        self.prune_points = set(prune_steps(avtd.prune_at, config.steps, avtd.validate_every)) \
+            if avtd.prune != "none" else set()
+        self.prune_data: dict[int, dict[str, Any]] = {}
         self.limiter = RateLimiter.from_config(config)
         self.train = BlockBuffer(obs_dim, act_dim, block_size)
         self.heldout = BlockBuffer(obs_dim, act_dim, block_size)
@@ -65,6 +73,16 @@ class LearnerCore:
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)  # A node that has not seen the run directory.
         self.restored = self.load_checkpoint()
+
+    def _set_learner(self, learner: Learner) -> None:
+        self.learner = learner
+        self.algorithm = AlgorithmStep(self.config, [learner])  # Algorithm 1's step, for the agents hosted here.
+        self.names = learner.names
+
+    @property
+    def done(self) -> bool:
+        """Every agent hosted here is retired: nothing more to train."""
+        return len(self.retired) == len(self.hosted)
 
     @property
     def updates(self) -> int:
@@ -96,6 +114,8 @@ class LearnerCore:
 
     def step_once(self) -> bool:
         """One unit of work (one update, or the bookkeeping that ends a step); False when idle."""
+        if self.done:
+            return False
         if self.pending == 0:
             # Nothing new: a learner may run ahead of the ratio by the tolerance (Reverb's slack).
             if self.train.available >= self.train.inserted > 0 and \
@@ -121,9 +141,12 @@ class LearnerCore:
         outcome = self.algorithm.finish(Counts(s, self.train.inserted, self.heldout.inserted), self.train,
                                         self.heldout)
         if outcome.scores is not None:
-            self.report = {"env_steps": s, "scores": [float(x) for x in outcome.scores], "updates": self.updates}
+            self.report = {"env_steps": s, "scores": [float(x) for x in outcome.scores], "updates": self.updates,
+                           "indices": list(self.learner.indices)}
         if outcome.evaluate:
             self.snapshots[s] = self.snapshot(s)
+        if s in self.prune_points:
+            self.prune_data[s] = self.prune_blocks(s)
         self.steps_done, self.pos, self.exposed = s, self.pos + 1, False
         if self.path is not None and self.every and self.updates >= self.next_checkpoint:
             self.save_checkpoint()
@@ -133,15 +156,50 @@ class LearnerCore:
         """What the evaluation of step s needs from this learner, taken at s (evaluation.metrics_record)."""
         diag = self.learner.diagnostics(self.train, self.heldout)  # type: ignore[arg-type]
         group = self.learner.group
-        return {"env_steps": s, "diag": {k: [float(x) for x in v] for k, v in diag.items()},
+        return {"env_steps": s, "diag": {k: v.tolist() for k, v in diag.items()}, "indices": list(self.learner.indices),
                 "updates": self.updates, "resets": list(group.resets),
                 "actor": _clone(group.actor.state_dict()), "critic": _clone(group.critic.state_dict())}
+
+    # ----------------------------------------------------------------- pruning
+    def prune_blocks(self, s: int) -> dict[str, Any]:
+        """What the pruning rule needs from this learner at step s: its agents' validation TD per
+        held-out block, and whether updates have run yet."""
+        ready = self.algorithm.schedule.updates_due(self.train.inserted) > 0
+        blocks: Any = [[] for _ in self.learner.indices]
+        if len(self.heldout):
+            blocks = self.learner.valid_td_blocks(self.heldout)  # type: ignore[arg-type]
+        return {"env_steps": s, "indices": list(self.learner.indices), "updates": self.updates,
+                "resets": list(self.learner.group.resets), "ready": ready,
+                "blocks": [list(map(float, b)) for b in blocks]}
+
+    def retire(self, agents: Sequence[int]) -> list[int]:
+        """Retires those of `agents` hosted here: each one's state goes to its retired-<agent>.pt, and
+        the others go on as a group without it. The agents retired here so far."""
+        gone = [i for i in agents if i in self.learner.indices and i not in self.retired]
+        if not gone:
+            return list(self.retired)
+        keep = [i for i in self.learner.indices if i not in gone]
+        if self.checkpoint_dir is not None:
+            for i in gone:
+                path = rundir.retired_checkpoint(self.checkpoint_dir, i)
+                if path.exists():  # Retired before a restart from an older checkpoint: that state stays.
+                    continue
+                frozen = self.learner if len(self.learner.indices) == 1 else self.learner.subset([i])
+                checkpoint.save({"names": frozen.names, "learner": frozen.state_dict(), "env_steps": self.steps_done},
+                                path)
+        self.retired = sorted([*self.retired, *gone])
+        if keep:
+            self._set_learner(self.learner.subset(keep))
+        if self.path is not None:
+            self.save_checkpoint()
+        return list(self.retired)
 
     def sync_info(self, weights: bool) -> dict[str, Any]:
         """Progress for the env worker's rate limiter, with the actor weights if asked."""
         info: dict[str, Any] = {"steps_done": self.steps_done, "updates": self.updates}
         if weights:
             info["weights"] = self.learner.group.actor_state()
+            info["indices"] = list(self.learner.indices)  # The agents of those weights (pruning may drop some).
         return info
 
     # ----------------------------------------------------------------- checkpoints
@@ -156,7 +214,8 @@ class LearnerCore:
                 heldout -= 1
         return {"learner": self.learner.state_dict(), "steps_done": self.steps_done,
                 "train_visible": train, "heldout_visible": heldout,
-                "snapshots": self.snapshots, "next_checkpoint": self.next_checkpoint, "names": self.names}
+                "snapshots": self.snapshots, "next_checkpoint": self.next_checkpoint, "names": self.names,
+                "retired": list(self.retired), "prune_data": self.prune_data}
 
     def save_checkpoint(self) -> None:
         assert self.path is not None
@@ -166,7 +225,13 @@ class LearnerCore:
         """Restores the last checkpoint; the replica is then refilled from the replay up to it."""
         if self.path is None or not self.path.exists():
             return False
+        retired = list(checkpoint.load(self.path).get("retired", []))
+        keep = [i for i in self.hosted if i not in retired]
+        if retired and keep:  # A group pruning left smaller: rebuilt as it was, then loaded.
+            self._set_learner(Learner(self.config, keep, *self.dims))
+        self.retired = retired
         state = restore_learner(self.learner, self.path)
+        self.prune_data = state.get("prune_data", {})
         self.steps_done = state["steps_done"]
         self.train.inserted, self.heldout.inserted = state["train_visible"], state["heldout_visible"]
         self.snapshots = state["snapshots"]

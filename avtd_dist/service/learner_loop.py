@@ -42,6 +42,8 @@ class LearnerLoop:
         self.started = time.perf_counter()
         self.wait_time = 0.0  # Seconds spent waiting for the replay.
         self.replay_id: str | None = None
+        self.queued: list[Callable[[], Any]] = []  # in_training_thread's calls.
+        self.threads = torch.get_num_threads()  # The training thread's intra-op threads.
 
     # ----------------------------------------------------------------- the training thread
     def fetch(self, wait_s: float) -> None:
@@ -82,6 +84,10 @@ class LearnerLoop:
                 return idle, units, fetched
             units, fetched = 0, time.monotonic()
         with self.cond:
+            while self.queued:
+                self.queued.pop(0)()
+                self.threads = torch.get_num_threads()
+                self.cond.notify_all()
             steps = self.core.steps_done
             idle = not self.core.step_once()
             # Waiters want a finished step (its report, its snapshot) or an update count: wake them only
@@ -95,6 +101,7 @@ class LearnerLoop:
     def run(self) -> None:
         """Trains until `stop`."""
         state = (True, FETCH_EVERY, 0.0)
+        self.threads = torch.get_num_threads()
         while not self.stopping:
             state = self.run_once(*state)
 
@@ -102,8 +109,8 @@ class LearnerLoop:
     def sync(self, min_steps: int = 0, min_updates: int = 0, weights: bool = False, wait_s: float = 0.0) -> dict:
         """Progress (and actor weights), once at least min_steps steps and min_updates updates are done."""
         def ready() -> bool:
-            if self.core.steps_done >= min_steps and self.core.updates >= min_updates:
-                return True
+            if self.core.done or self.core.steps_done >= min_steps and self.core.updates >= min_updates:
+                return True  # (A learner whose agents pruning all retired has nothing more to do.)
             if self.core.updates < min_updates:  # The loop wakes us at that count; a step's end wakes us anyway.
                 self.wake_at = min(self.wake_at, min_updates)
             return False
@@ -124,6 +131,29 @@ class LearnerLoop:
         with self.cond:
             self.cond.wait_for(lambda: env_steps in self.core.snapshots, timeout=wait_s)
             return self.core.snapshots.get(env_steps)
+
+    def prune_blocks(self, env_steps: int, wait_s: float = 0.0) -> dict[str, Any] | None:
+        """The pruning rule's data of step `env_steps` (LearnerCore.prune_blocks), once the step is done
+        (None after wait_s)."""
+        with self.cond:
+            self.cond.wait_for(lambda: env_steps in self.core.prune_data, timeout=wait_s)
+            return self.core.prune_data.get(env_steps)
+
+    def retire(self, agents: list[int]) -> list[int]:
+        """Retires those of `agents` hosted here (LearnerCore.retire), between two units of work."""
+        with self.cond:
+            out = self.core.retire(agents)
+            self.cond.notify_all()
+            return out
+
+    def in_training_thread(self, fn: Callable[[], Any], wait_s: float = 30.0) -> Any:
+        """Runs `fn` on the training thread between two units of work (what must happen on that thread,
+        as OpenMP's thread count, which is per thread); its result, or None if the loop did not get to it."""
+        box: dict[str, Any] = {}
+        with self.cond:
+            self.queued.append(lambda: box.setdefault("out", fn()))
+            self.cond.wait_for(lambda: "out" in box or self.stopping, timeout=wait_s)
+        return box.get("out")
 
     def release(self, env_steps: int) -> None:
         """The evaluation of env_steps is logged: its snapshot (and older ones) can go."""
@@ -146,4 +176,5 @@ class LearnerLoop:
                     "update_s": self.core.update_time, "wait_s": self.wait_time,
                     "wall_s": time.perf_counter() - self.started, "restored": self.core.restored,
                     "replica_private_bytes": self.core.train.private_bytes() + self.core.heldout.private_bytes(),
-                    "thread_cpu_s": self.thread_cpu, "threads": torch.get_num_threads()}
+                    "thread_cpu_s": self.thread_cpu, "threads": self.threads,
+                    "agents": list(self.core.learner.indices), "retired": list(self.core.retired)}

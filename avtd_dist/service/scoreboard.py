@@ -15,6 +15,7 @@ class Report:
     env_steps: int
     scores: list[float]
     received: float  # time.monotonic() when it arrived.
+    indices: list[int] | None = None  # The agents scored (None: the learner's whole group).
 
 
 class ScoreBoard:
@@ -34,6 +35,14 @@ class ScoreBoard:
         self.k = sum(len(g) for g in groups)
         self.reports: list[Report | None] = [None] * len(groups)
         self.down: list[bool] = [False] * len(groups)
+        self.retired: set[int] = set()  # Agents pruning retired: never scored again.
+
+    def retire(self, agents: list[int]) -> None:
+        self.retired.update(agents)
+
+    def ended(self, j: int) -> bool:
+        """Whether every agent of learner j is retired (it is not waited for, polled or asked again)."""
+        return all(i in self.retired for i in self.groups[j])
 
     def offer(self, j: int, report: dict[str, Any] | None) -> bool:
         """A learner's answer to a poll (None: it has no report, e.g. it just restarted). True if new."""
@@ -45,7 +54,9 @@ class ScoreBoard:
         old = self.reports[j]
         if old is not None and old.env_steps == report["env_steps"] and old.scores == report["scores"]:
             return False
-        self.reports[j] = Report(int(report["env_steps"]), list(report["scores"]), time.monotonic())
+        indices = report.get("indices")
+        self.reports[j] = Report(int(report["env_steps"]), list(report["scores"]), time.monotonic(),
+                                 None if indices is None else [int(i) for i in indices])
         return True
 
     def mark_down(self, j: int) -> bool:
@@ -55,7 +66,7 @@ class ScoreBoard:
 
     @property
     def newest(self) -> int:
-        return max((r.env_steps for r in self.reports if r is not None), default=0)
+        return max((r.env_steps for j, r in enumerate(self.reports) if r is not None and not self.ended(j)), default=0)
 
     def fresh(self, j: int) -> bool:
         r = self.reports[j]
@@ -70,6 +81,8 @@ class ScoreBoard:
         """
         steps = []
         for j, r in enumerate(self.reports):
+            if self.ended(j):
+                continue
             if r is None and not self.down[j]:
                 steps.append(0)
             elif r is not None and self.fresh(j):
@@ -80,9 +93,10 @@ class ScoreBoard:
         out = [math.nan] * self.k
         for j, group in enumerate(self.groups):
             r = self.reports[j]
-            if r is not None and self.fresh(j):
-                for i, s in zip(group, r.scores, strict=True):
-                    out[i] = s
+            if r is not None and self.fresh(j) and not self.ended(j):
+                for i, s in zip(group if r.indices is None else r.indices, r.scores, strict=True):
+                    if i not in self.retired:
+                        out[i] = s
         return out
 
     def greedy(self) -> int | None:

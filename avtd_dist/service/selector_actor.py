@@ -41,16 +41,17 @@ def restart_counts(names: dict[str, str]) -> dict[str, int] | None:
 
 class SelectorActor:
     def __init__(self, config: dict[str, Any], learners: list[Any], env_worker: Any,
-                 actor_names: dict[str, str] | None = None) -> None:
+                 actor_names: dict[str, str] | None = None, run_dir: str | None = None) -> None:
         """`actor_names`: component ("replay", "learner0", …, "env_worker", "selector", "evaluator") → the
-        Ray actor name whose restarts `avtd_actor_restarts_total` counts."""
+        Ray actor name whose restarts `avtd_actor_restarts_total` counts; `run_dir`: the run directory
+        (absolute), where the pruning decisions are logged."""
         self.config = cfg = ExperimentConfig.from_dict(config)
         names = dict(actor_names or {})
         self.telemetry = self._telemetry(cfg)
         if self.telemetry is not None:
             self._announce(cfg)
         self.loop = SelectorLoop(cfg, [RayPeer(h) for h in learners], RayPeer(env_worker), self.telemetry,
-                                 lambda: restart_counts(names))
+                                 lambda: restart_counts(names), run_dir)
         self.thread = threading.Thread(target=self._run, name="selector", daemon=True)
         self.thread.start()
 

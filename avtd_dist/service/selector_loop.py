@@ -14,8 +14,12 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
+
+from avtd_dist import rundir
 from avtd_dist.config import ExperimentConfig
 from avtd_dist.learner import learner_groups
+from avtd_dist.pruning import NO_UPDATES, Pruner
 from avtd_dist.service.peers import Call, Peer, PeerDown, wait_any
 from avtd_dist.service.scoreboard import ScoreBoard
 
@@ -32,10 +36,18 @@ class SelectorLoop:
         env_worker: the env worker's peer (`set_scores`, `status`).
         telemetry: the Prometheus exporter (telemetry.Exporter) or None.
         restarts: component → restart count, or None when unknown (the service's actor restarts).
+        run_dir: where the pruning decisions are logged (RUN_DIR/pruning.jsonl) and, after a restart,
+            read back; None: not kept.
+
+    With `avtd.prune`, the selector also runs the pruning rule (pruning.py): once the scores of a
+    prune point are complete (the board's tag reaches it), it asks each learner for its agents'
+    validation TD per held-out block at that step, decides, tells the learners which agents retire
+    (they save them and leave them out), and only then pushes the scores of that step, marking the
+    retired agents, so a lockstep env worker takes the decision where the serial runner does.
     """
 
     def __init__(self, config: ExperimentConfig, learners: Sequence[Peer], env_worker: Peer, telemetry: Any = None,
-                 restarts: Callable[[], dict[str, int] | None] | None = None) -> None:
+                 restarts: Callable[[], dict[str, int] | None] | None = None, run_dir: str | None = None) -> None:
         self.config, self.learners, self.env_worker = config, list(learners), env_worker
         self.telemetry, self.restarts = telemetry, restarts
         # Pushes are ordered by (start time, count): a restarted selector's come after the old one's.
@@ -45,11 +57,17 @@ class SelectorLoop:
         self.stopping = False
         self.outstanding: dict[int, tuple[Call, float]] = {}  # Learner → (its poll, when it was sent).
         self.last_push = self.last_ops = 0.0
+        self.run_dir = run_dir
+        self.pruner = Pruner.from_config(config)
+        self.retirements: dict[int, dict[str, Any]] = {}  # Retired agent → its record entry.
+        if self.pruner is not None and run_dir is not None:
+            self.retirements = self.pruner.load_log(rundir.read_pruning_log(run_dir), config.agents)
+            self.board.retire(list(self.retirements))
 
     def poll_once(self) -> None:
         """Polls every learner not being polled, takes the answers that came, pushes when they changed."""
         for j, learner in enumerate(self.learners):
-            if j not in self.outstanding:
+            if j not in self.outstanding and not self.board.ended(j):
                 r = self.board.reports[j]
                 self.outstanding[j] = (learner.call("report", -1 if r is None else r.env_steps, POLL_WAIT_S),
                                        time.monotonic())
@@ -71,7 +89,8 @@ class SelectorLoop:
             if now - since > POLL_WAIT_S + DOWN_AFTER_S:
                 with self.lock:
                     changed |= self.board.mark_down(j)
-        if changed or now - self.last_push > REPUSH_S:
+        changed |= self.maybe_prune()
+        if (changed or now - self.last_push > REPUSH_S) and not self.pruning_pending():
             self.push()
             self.last_push = now
         if self.telemetry is not None and now - self.last_ops > OPS_EVERY_S:
@@ -83,13 +102,81 @@ class SelectorLoop:
             self.poll_once()
 
     def push(self) -> None:
-        """The board's scores to the env worker (fire and forget: the next push repeats it)."""
+        """The board's scores to the env worker (fire and forget: the next push repeats it), with the
+        retired agents; the retirements go again to the learners that host one (a restarted learner
+        would otherwise train its retired agents again)."""
         with self.lock:
             tag, vector, greedy = self.board.tag(), self.board.vector(), self.board.greedy()
+            retired = dict(self.retirements)
         self.pushes += 1  # Numbered, as calls may overtake each other.
-        self.env_worker.call("set_scores", tag, vector, (self.incarnation, self.pushes))
+        self.env_worker.call("set_scores", tag, vector, (self.incarnation, self.pushes), retired)
+        if retired:
+            for j, learner in enumerate(self.learners):
+                if not self.board.ended(j) and any(i in retired for i in self.board.groups[j]):
+                    learner.call("retire", sorted(retired))
         if self.telemetry is not None:
             self.telemetry.set_greedy(None if greedy is None else self.config.agents[greedy])
+
+    # ----------------------------------------------------------------- pruning
+    def maybe_prune(self) -> bool:
+        """Runs the rule at every prune point the scores have reached and it has not decided yet; True if
+        it decided one (the board changed)."""
+        if self.pruner is None:
+            return False
+        with self.lock:
+            tag = self.board.tag()
+        decided = False
+        for point in self.pruner.points:
+            if point <= tag and self.pruner.due(point):
+                if not self.prune(point):
+                    break  # A learner could not answer yet: again at the next poll.
+                decided = True
+        return decided
+
+    def pruning_pending(self) -> bool:
+        """A prune point the scores have reached is still undecided: its scores are not pushed yet."""
+        if self.pruner is None:
+            return False
+        with self.lock:
+            tag = self.board.tag()
+        return any(point <= tag and self.pruner.due(point) for point in self.pruner.points)
+
+    def prune(self, point: int) -> bool:
+        """The rule at `point` (class docstring); False if a learner did not give its data."""
+        assert self.pruner is not None
+        data = {}
+        for j, learner in enumerate(self.learners):
+            if self.board.ended(j):
+                continue
+            try:
+                answer = learner.call("prune_blocks", point, POLL_WAIT_S).result(POLL_WAIT_S + DOWN_AFTER_S)
+            except PeerDown:
+                return False
+            if answer is None:
+                return False
+            data[j] = answer
+        blocks = {int(i): np.asarray(b, np.float64) for d in data.values() for i, b in zip(d["indices"], d["blocks"])
+                  if int(i) not in self.retirements}
+        with self.lock:
+            greedy = self.board.greedy()
+        ready = all(d["ready"] for d in data.values())
+        decision = self.pruner.decide(point, blocks, [] if greedy is None else [greedy], None if ready else NO_UPDATES)
+        names = self.config.agents
+        for a in decision.retired:
+            d = next(d for d in data.values() if a in d["indices"])
+            self.retirements[a] = decision.record(names, a, int(d["updates"]), int(d["resets"][d["indices"].index(a)]))
+        for j, d in data.items():
+            hosted = [a for a in decision.retired if a in d["indices"]]
+            if hosted:
+                try:
+                    self.learners[j].call("retire", hosted).result(POLL_WAIT_S + DOWN_AFTER_S)
+                except PeerDown:
+                    pass  # Restarting: the next push sends the retirements again.
+        with self.lock:
+            self.board.retire(decision.retired)
+        if self.run_dir is not None:
+            rundir.write_pruning_log(self.run_dir, self.pruner.log_lines(names, self.retirements))
+        return True
 
     def observe_ops(self) -> None:
         """Live operator numbers between evaluations; a learner that does not answer is skipped."""
@@ -101,6 +188,8 @@ class SelectorLoop:
             status = None
         updates: dict[int, int] = {}
         for j, learner in enumerate(self.learners):
+            if self.board.ended(j):
+                continue
             try:
                 stats = learner.call("stats").result(1.0)
             except Exception:  # noqa: BLE001 - down or busy: its numbers stay as they were.
@@ -134,4 +223,6 @@ class SelectorLoop:
         with self.lock:
             greedy = self.board.greedy()
             return {"tag": self.board.tag(), "scores": self.board.vector(), "down": list(self.board.down),
-                    "greedy": None if greedy is None else self.config.agents[greedy]}
+                    "greedy": None if greedy is None else self.config.agents[greedy],
+                    "retired": sorted(self.retirements),
+                    "ended": [j for j in range(len(self.learners)) if self.board.ended(j)]}

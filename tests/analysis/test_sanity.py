@@ -27,3 +27,17 @@ def test_validation_td_selection_passes_the_sanity_study(tmp_path) -> None:
         assert v["broken_rank_higher"], (name, v["valid_td"])  # (a)
         assert v["sound_selected"], (name, v["greedy"])  # (b)
         assert v["not_below_median"], (name, v["eval_return"], v["median_return"])  # (c)
+
+
+@pytest.mark.slow
+def test_pruning_saves_updates_and_keeps_the_greedy_agent_in_the_sanity_study(tmp_path) -> None:
+    """The issue's target: at least 40% of the agent-updates saved, with the full run's greedy agent."""
+    results = sanity.run_study(tmp_path, seeds=(0, 1, 2), steps=3000, selections=("valid_td", sanity.PRUNED))
+    comparisons = results["pruning"]
+    for seed, c in comparisons.items():
+        assert c["updates_saved"] >= 0.4, (seed, c)
+        assert set(c["retired"]) <= set(sanity.BROKEN), (seed, c)  # Only broken agents are ruled out.
+        assert results["runs"][f"{sanity.PRUNED}/{seed}"]["sound_selected"], (seed, c)
+    # Which of the two sound agents ends up selected is a close call that the data after a prune can tip:
+    # measured, it was the same in all three seeds (docs/reproduction.md); two of three are required.
+    assert sum(c["same_greedy"] for c in comparisons.values()) >= 2, comparisons
