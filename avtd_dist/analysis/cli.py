@@ -151,7 +151,8 @@ def cmd_sanity(argv: Sequence[str]) -> int:
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--selections", default="valid_td,train_td",
-                   help=f"comma-separated: valid_td, train_td, q_gap, {sanity.PRUNED} (valid_td with pruning)")
+                   help=f"comma-separated: valid_td, train_td, q_gap, {sanity.PRUNED} (valid_td with pruning), "
+                   f"{sanity.DETERMINISTIC} (valid_td against the deterministic backup)")
     args = p.parse_args(list(argv))
     if args.steps < 1000:
         raise ConfigError("steps", f"must be ≥ 1000 (warm-up 500, four evaluations); got {args.steps}")

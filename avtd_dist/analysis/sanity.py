@@ -27,14 +27,21 @@ from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig
 SOUND = ("ln", "ln+wd0.01")
 BROKEN = ("wd30", "do0.9")  # AdamW decay 30 shrinks the critic ×(1 − 3e-4·30) per update; dropout 0.9.
 PRUNED = "valid_td+halving"  # The study's name for validation-TD selection with pruning.
+DETERMINISTIC = "valid_td+deterministic"  # Validation TD against the deterministic backup (avtd.valid_backup).
 PRUNE_AT = (0.3, 0.5)  # The first point is past the warm-up (500 of the study's ≥ 1000 steps) and a held-out episode.
 
 
 def study_config(seed: int, steps: int, selection: str, run_dir: Path) -> ExperimentConfig:
     """Pendulum-v1, the sound and the broken agents, UTD 2, held-out 1 episode in 3 (so validation TD
-    exists from the third episode on), every agent evaluated. `selection` PRUNED: valid_td with pruning."""
-    avtd = AVTDConfig(selection="valid_td", heldout_every=2, validate_every=100, prune="halving", prune_at=PRUNE_AT) \
-        if selection == PRUNED else AVTDConfig(selection=selection, heldout_every=2, validate_every=100)
+    exists from the third episode on), every agent evaluated. `selection`: an avtd.selection metric, or
+    PRUNED (valid_td with pruning) or DETERMINISTIC (valid_td against the deterministic backup)."""
+    common = {"heldout_every": 2, "validate_every": 100}
+    if selection == PRUNED:
+        avtd = AVTDConfig(selection="valid_td", prune="halving", prune_at=PRUNE_AT, **common)  # type: ignore[arg-type]
+    elif selection == DETERMINISTIC:
+        avtd = AVTDConfig(selection="valid_td", valid_backup="deterministic", **common)  # type: ignore[arg-type]
+    else:
+        avtd = AVTDConfig(selection=selection, **common)  # type: ignore[arg-type]
     return ExperimentConfig(
         env="Pendulum-v1", agents=SOUND + BROKEN, utd=2, steps=steps, warmup=500, seed=seed,
         eval_every=steps // 4, eval_episodes=3, eval_all_agents=True, mc_trajectories=1, checkpoint_every=0,
@@ -93,8 +100,8 @@ def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[
     results: dict[str, Any] = {"steps": steps, "seeds": list(seeds), "sound": list(SOUND), "broken": list(BROKEN),
                                "runs": {}}
     last: dict[tuple[str, int], dict[str, Any]] = {}
-    for selection in selections:
-        for seed in seeds:
+    for seed in seeds:  # Each seed's selections side by side, so wall times compare under like conditions.
+        for selection in selections:
             run_dir = out / selection / f"seed{seed}"
             config = study_config(seed, steps, selection, run_dir)
             if (run_dir / rundir.CONFIG).exists():  # Done in an earlier sitting: read its records.

@@ -19,10 +19,18 @@ def test_verdict_checks_each_claim() -> None:
     assert not v["broken_rank_higher"] and not v["sound_selected"] and not v["not_below_median"]
 
 
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):  # noqa: ANN201
+    """The study over seeds 0, 1, 2 at 3,000 steps, full and pruned (one sitting for both tests)."""
+    return sanity.run_study(tmp_path_factory.mktemp("sanity"), seeds=(0, 1, 2), steps=3000,
+                            selections=("valid_td", sanity.PRUNED))
+
+
 @pytest.mark.slow
-def test_validation_td_selection_passes_the_sanity_study(tmp_path) -> None:
-    results = sanity.run_study(tmp_path, seeds=(0, 1, 2), steps=3000, selections=("valid_td",))
-    for name, v in results["runs"].items():
+def test_validation_td_selection_passes_the_sanity_study(study) -> None:
+    for name, v in study["runs"].items():
+        if not name.startswith("valid_td/"):
+            continue
         assert v["broken_learn_worse"], (name, v["returns"])  # The construction holds: they are broken.
         assert v["broken_rank_higher"], (name, v["valid_td"])  # (a)
         assert v["sound_selected"], (name, v["greedy"])  # (b)
@@ -30,9 +38,9 @@ def test_validation_td_selection_passes_the_sanity_study(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_pruning_saves_updates_and_keeps_the_greedy_agent_in_the_sanity_study(tmp_path) -> None:
-    """The issue's target: at least 40% of the agent-updates saved, with the full run's greedy agent."""
-    results = sanity.run_study(tmp_path, seeds=(0, 1, 2), steps=3000, selections=("valid_td", sanity.PRUNED))
+def test_pruning_saves_updates_and_keeps_the_greedy_agent_in_the_sanity_study(study) -> None:
+    """At least 40% of the agent-updates saved, with the full run's greedy agent."""
+    results = study
     comparisons = results["pruning"]
     for seed, c in comparisons.items():
         assert c["updates_saved"] >= 0.4, (seed, c)

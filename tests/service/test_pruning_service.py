@@ -24,6 +24,21 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 KEYS = ("env_steps", "greedy_agent", "train_episodes", "heldout_episodes", "train_transitions", "heldout_transitions")
 
 
+def assert_same_run(serial: list[dict], serial_log: list[dict], ours: list[dict], log: list[dict],
+                    agents: tuple[str, ...]) -> None:
+    """The same decisions at the same steps for the same reasons, and the same records (TD to 1e-4)."""
+    assert [(d["env_steps"], d["retired"], d["best"], d["reason"]) for d in log] == \
+        [(d["env_steps"], d["retired"], d["best"], d["reason"]) for d in serial_log]
+    for a, b in zip(serial, ours, strict=True):
+        assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
+        for name in agents:
+            x, y = a["agents"][name], b["agents"][name]
+            assert (x["updates"], x["selected_frac"], x["active"]) == (y["updates"], y["selected_frac"], y["active"])
+            assert (x["valid_td"] is None) == (y["valid_td"] is None)
+            assert x["valid_td"] is None or y["valid_td"] == pytest.approx(x["valid_td"], rel=1e-4)
+            assert (x["retired"] is None) == (y["retired"] is None)
+
+
 def test_the_service_prunes_as_the_serial_runner_and_frees_the_retired_learner(ray_local, tmp_path) -> None:
     ray = ray_local
     config = pruned_config(tmp_path / "serial", torch_threads=None)
@@ -52,19 +67,8 @@ def test_the_service_prunes_as_the_serial_runner_and_frees_the_retired_learner(r
         threads = [call(lambda h=h: h.stats.remote(), "learner")["threads"] for h in service.learners]
         service.run()
         ours, log = rundir.MetricsLog(ray_dir).read(), rundir.read_pruning_log(ray_dir)
-        # The same decisions at the same steps, for the same reasons.
-        assert [(d["env_steps"], d["retired"], d["best"], d["reason"]) for d in log] == \
-            [(d["env_steps"], d["retired"], d["best"], d["reason"]) for d in serial_log]
+        assert_same_run(serial, serial_log, ours, log, config.agents)
         retired = set(log[1]["retired"])
-        for a, b in zip(serial, ours, strict=True):
-            assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
-            for name in config.agents:
-                x, y = a["agents"][name], b["agents"][name]
-                assert (x["updates"], x["selected_frac"], x["active"]) == \
-                    (y["updates"], y["selected_frac"], y["active"])
-                assert (x["valid_td"] is None) == (y["valid_td"] is None)
-                assert x["valid_td"] is None or y["valid_td"] == pytest.approx(x["valid_td"], rel=1e-4)
-                assert (x["retired"] is None) == (y["retired"] is None)
         assert {n for n, v in ours[-1]["agents"].items() if not v["active"]} == retired
         assert gauges == {n: 0.0 if n in retired else 1.0 for n in config.agents}
         # One learner per agent: each retired agent's learner is gone, and its threads went to the others.
@@ -117,3 +121,28 @@ def test_a_service_resumed_after_a_prune_keeps_its_agents_retired(ray_local, tmp
     for name, agent in records[-1]["agents"].items():
         if name not in retired:
             assert agent["active"] and agent["updates"] == 2 * (records[-1]["train_transitions"] - config.warmup)
+
+
+def test_a_fused_learner_goes_on_without_its_retired_members_as_the_serial_runner_does(ray_local, tmp_path) -> None:
+    config = pruned_config(tmp_path / "serial", torch_threads=None, steps=800,
+                           service=ServiceConfig(agents_per_learner=3))
+    serial_dir = rundir.create(config)
+    SerialRunner(dataclasses.replace(config, run_dir=str(serial_dir)), serial_dir).run()
+    serial = rundir.MetricsLog(serial_dir).read()
+    ray_config = dataclasses.replace(config, backend="ray", run_dir=str(tmp_path / "ray"))
+    ray_dir = rundir.create(ray_config)
+    service = Service(dataclasses.replace(ray_config, run_dir=str(ray_dir)), ray_dir)
+    try:
+        service.start()
+        service.run()
+        stats = call(lambda: service.learners[0].stats.remote(), "learner")
+    finally:
+        service.kill()
+    ours, log = rundir.MetricsLog(ray_dir).read(), rundir.read_pruning_log(ray_dir)
+    retired = set(log[-1]["retired"])
+    assert retired, log
+    assert_same_run(serial, rundir.read_pruning_log(serial_dir), ours, log, config.agents)
+    assert not service.released  # One learner hosts all three agents: it stays, without the retired ones.
+    assert [config.agents[i] for i in stats["agents"]] == [n for n in config.agents if n not in retired]
+    for j in sorted(config.agents.index(n) for n in retired):
+        assert (ray_dir / "checkpoints" / f"retired-{j}.pt").exists()
