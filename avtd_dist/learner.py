@@ -106,11 +106,12 @@ class Learner:
     def td_error(self, buffer: ReplayBuffer, samples: int | None, dropout: bool = False) -> np.ndarray:
         """Mean squared TD error of each agent on `buffer` (all of it, or `samples` of it), [K], against
         the target `avtd.valid_backup` names."""
-        return self.td_errors(buffer, samples, dropout)[0]
+        return self.td_errors(buffer, samples, dropout, per_transition=False)[0]
 
-    def td_errors(self, buffer: ReplayBuffer, samples: int | None,
-                  dropout: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """`td_error` [K] and its per-transition errors [K, N] (in the order measured)."""
+    def td_errors(self, buffer: ReplayBuffer, samples: int | None, dropout: bool = False,
+                  per_transition: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """`td_error` [K] and, with `per_transition`, its per-transition errors [K, N] in the order
+        measured (else [K, 0]: the scores need only the mean)."""
         chunks = self._chunks(buffer, samples)
         if not chunks:
             return np.full(len(self.names), np.nan), np.zeros((len(self.names), 0))
@@ -118,6 +119,8 @@ class Learner:
         errors = [self.group.td_errors(c, dropout, backup) for c in chunks]
         total = sum(e.mean(dim=1) * e.shape[1] for e in errors)
         mean = (total / sum(e.shape[1] for e in errors)).cpu().numpy()  # type: ignore[union-attr]
+        if not per_transition:
+            return mean, np.zeros((len(self.names), 0))
         return mean, torch.cat(errors, dim=1).cpu().numpy()
 
     def valid_td_blocks(self, heldout: ReplayBuffer) -> np.ndarray:
@@ -142,7 +145,8 @@ class Learner:
         from avtd_dist.pruning import split_blocks
 
         avtd = self.config.avtd
-        valid, errors = self.td_errors(heldout, avtd.valid_samples, avtd.valid_dropout)
+        valid, errors = self.td_errors(heldout, avtd.valid_samples, avtd.valid_dropout,
+                                       per_transition=avtd.valid_samples is None)
         # With all of D_heldout measured, its block means are what pruning compares (analyze prune).
         blocks = {"valid_td_blocks": split_blocks(errors, avtd.prune_blocks)} if avtd.valid_samples is None else {}
         return {

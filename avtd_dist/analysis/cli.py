@@ -23,10 +23,18 @@ subcommands:
 
 
 def _ints(text: str, field: str) -> tuple[int, ...]:
+    return _numbers(text, field, int, "integers")
+
+
+def _fractions(text: str, field: str) -> tuple[float, ...]:
+    return _numbers(text, field, float, "fractions")
+
+
+def _numbers(text: str, field: str, kind: type, what: str) -> tuple:
     try:
-        return tuple(int(t) for t in text.split(",") if t.strip())
+        return tuple(kind(t) for t in text.split(",") if t.strip())
     except ValueError:
-        raise ConfigError(field, f"needs comma-separated integers; got {text!r}") from None
+        raise ConfigError(field, f"needs comma-separated {what}; got {text!r}") from None
 
 
 def cmd_export(argv: Sequence[str]) -> int:
@@ -163,13 +171,6 @@ def cmd_sanity(argv: Sequence[str]) -> int:
     if "pruning" in results:
         print(json.dumps({"pruning": results["pruning"]}))
     return 0
-
-
-def _fractions(text: str, field: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(t) for t in text.split(",") if t.strip())
-    except ValueError:
-        raise ConfigError(field, f"needs comma-separated fractions; got {text!r}") from None
 
 
 def cmd_prune(argv: Sequence[str]) -> int:

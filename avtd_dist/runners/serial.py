@@ -137,13 +137,7 @@ class SerialRunner:
     def prune(self, env_steps: int) -> Decision:
         """The pruning rule after env step `env_steps` (pruning.py): retires the agents it rules out."""
         assert self.pruner is not None
-        blocks: dict[int, np.ndarray] = {}
-        if len(self.heldout):
-            for lr in self.learners:
-                for m, b in zip(lr.indices, lr.valid_td_blocks(self.heldout)):
-                    blocks[m] = b
-        else:
-            blocks = {i: np.zeros(0) for i in self.algorithm.agents}
+        blocks = {i: b for lr in self.learners for i, b in zip(lr.indices, lr.valid_td_blocks(self.heldout))}
         protected = [a for a in (self.selector.greedy, self.selector.fixed) if a is not None]
         # Untrained critics' validation TD says nothing about the regularizers: none before the first updates.
         not_ready = None if self.algorithm.schedule.updates_due(self.train.inserted) > 0 else NO_UPDATES

@@ -165,9 +165,7 @@ class LearnerCore:
         """What the pruning rule needs from this learner at step s: its agents' validation TD per
         held-out block, and whether updates have run yet."""
         ready = self.algorithm.schedule.updates_due(self.train.inserted) > 0
-        blocks: Any = [[] for _ in self.learner.indices]
-        if len(self.heldout):
-            blocks = self.learner.valid_td_blocks(self.heldout)  # type: ignore[arg-type]
+        blocks = self.learner.valid_td_blocks(self.heldout)  # type: ignore[arg-type]
         return {"env_steps": s, "indices": list(self.learner.indices), "updates": self.updates,
                 "resets": list(self.learner.group.resets), "ready": ready,
                 "blocks": [list(map(float, b)) for b in blocks]}
