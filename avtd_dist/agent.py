@@ -122,7 +122,7 @@ class SACGroup:
         self.generators = [torch.Generator(device=self.device).manual_seed(int(s)) for s in seeds]
         # Diagnostics draw from their own streams, so measuring never changes training.
         self.diag_generators = [torch.Generator(device=self.device).manual_seed(int(s) + 7919) for s in seeds]
-        self.actor = TanhGaussianActor(self.k, obs_dim, act_dim, config.hidden_dims).to(self.device)
+        self.actor = TanhGaussianActor(self.k, obs_dim, act_dim, config.hidden_dims, config.log_std).to(self.device)
         self.critic = EnsembleCritic([s.regs for s in specs], obs_dim, act_dim, config.hidden_dims,
                                      NUM_CRITICS).to(self.device)
         self.log_alpha = torch.nn.Parameter(torch.zeros(self.k, device=self.device))
@@ -362,14 +362,22 @@ class SACGroup:
         return self.td_errors(batch, dropout, backup).mean(dim=1)
 
     @torch.no_grad()
-    def td_errors(self, batch: Batch, dropout: bool = False, backup: str | None = None) -> torch.Tensor:
-        """`td_error` per transition: each agent's squared TD error averaged over its critics, [K, B]."""
+    def td_parts(self, batch: Batch, dropout: bool = False, backup: str | None = None,
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """What a TD error compares, drawn from the diagnostic streams: each agent's twin-critic values
+        [K, 2, B] and its target [K, B]."""
         batch = self.broadcast(batch)
         n = batch.reward.shape[-1]
         gens = self.diag_generators if dropout else None
         next_noise = self._noise((n, self.act_dim), self.diag_generators)
         target = self.target(batch, next_noise, self._dropout_noise(n, gens), backup)
         q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
+        return q, target
+
+    @torch.no_grad()
+    def td_errors(self, batch: Batch, dropout: bool = False, backup: str | None = None) -> torch.Tensor:
+        """`td_error` per transition: each agent's squared TD error averaged over its critics, [K, B]."""
+        q, target = self.td_parts(batch, dropout, backup)
         return (q - target.unsqueeze(1)).pow(2).mean(dim=1)
 
     @torch.no_grad()

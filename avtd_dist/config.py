@@ -51,6 +51,9 @@ class SACConfig:
     """Target entropy H̄; None means −|A|/2 (jaxrl's default)."""
     backup: Literal["entropy", "deterministic"] = "entropy"
     """Critic target: SAC's entropy backup, or a′ = tanh(mean) with no entropy term (offline analysis)."""
+    log_std: Literal["clip", "tanh"] = "clip"
+    """How the policy's log-std head is bounded to [−10, 2]: "clip" clamps it (jaxrl; σ ≈ 1 at init),
+    "tanh" maps it through −10 + 12·(1 + tanh(x))/2 (rl_with_resets; σ ≈ e⁻⁴ at init)."""
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",
@@ -63,6 +66,9 @@ class SACConfig:
         _require(0 < self.gamma <= 1, "sac.gamma", f"must be in (0, 1]; got {self.gamma}")
         _require(0 < self.tau <= 1, "sac.tau", f"must be in (0, 1]; got {self.tau}")
         _require(self.batch_size > 0, "sac.batch_size", f"must be > 0; got {self.batch_size}")
+        _require(self.backup in ("entropy", "deterministic"), "sac.backup",
+                 f"must be entropy or deterministic; got {self.backup!r}")
+        _require(self.log_std in ("clip", "tanh"), "sac.log_std", f"must be clip or tanh; got {self.log_std!r}")
 
 
 # On the 2-core CPU compiling the critic update takes about 25 s and saves about 1-2 ms per update.

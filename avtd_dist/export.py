@@ -36,6 +36,7 @@ class StandaloneActor(nn.Module):
         self.head = self._linear(actor.head.weight[m], actor.head.bias[m])
         self.act_dim = actor.act_dim
         self.log_std_min, self.log_std_max = LOG_STD_MIN, LOG_STD_MAX  # Attributes: TorchScript sees no globals.
+        self.squash_log_std = actor.log_std_form == "tanh"
 
     @staticmethod
     def _linear(weight: torch.Tensor, bias: torch.Tensor) -> nn.Linear:
@@ -51,7 +52,10 @@ class StandaloneActor(nn.Module):
         for layer in self.hidden:
             x = F.relu(layer(x))
         mean, log_std = self.head(x).chunk(2, dim=-1)
-        log_std = log_std.clamp(self.log_std_min, self.log_std_max)
+        if self.squash_log_std:  # networks.bound_log_std, written out: the file must not need avtd-dist.
+            log_std = self.log_std_min + (self.log_std_max - self.log_std_min) * 0.5 * (1.0 + torch.tanh(log_std))
+        else:
+            log_std = log_std.clamp(self.log_std_min, self.log_std_max)
         return torch.tanh(mean), torch.tanh(mean + log_std.exp() * noise)
 
     @torch.jit.export
@@ -81,7 +85,7 @@ def export_actor(actor: TanhGaussianActor, m: int, path: Path, fmt: str, spec: M
         torch.onnx.export(module, example, str(path), input_names=["obs", "noise"],
                           output_names=["deterministic", "stochastic"],
                           dynamic_shapes={"obs": {0: batch}, "noise": {0: batch}}, dynamo=True, verbose=False)
-    meta = {**spec, "format": fmt, "obs_dim": obs_dim, "act_dim": actor.act_dim,
+    meta = {**spec, "format": fmt, "obs_dim": obs_dim, "act_dim": actor.act_dim, "log_std": actor.log_std_form,
             "inputs": {"obs": [None, obs_dim], "noise": [None, actor.act_dim]},
             "outputs": {"deterministic": [None, actor.act_dim], "stochastic": [None, actor.act_dim]},
             "action_range": [-1.0, 1.0]}

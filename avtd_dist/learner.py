@@ -123,6 +123,27 @@ class Learner:
             return mean, np.zeros((len(self.names), 0))
         return mean, torch.cat(errors, dim=1).cpu().numpy()
 
+    def scale_stats(self, buffer: ReplayBuffer) -> dict[str, np.ndarray]:
+        """Whether a critic is scale-starved, on all of `buffer` (D_heldout), against the validation TD's
+        target: `zero_td` = E[r²], the TD error of the predictor Q ≡ 0 (the same for every agent), and
+        per agent `target_var` (the variance of its targets: the TD error of the best constant Q),
+        `target_abs` (their mean |y|) and `q_abs` (the critics' mean |Q|). A validation TD near
+        `zero_td` or `target_var` says the critic explains little of its targets; `q_abs` far below
+        `target_abs`, that it has not grown to their scale. NaN while the buffer is empty."""
+        chunks = self._chunks(buffer, None)
+        k = len(self.names)
+        if not chunks:
+            nan = np.full(k, np.nan)
+            return {"zero_td": nan, "target_var": nan, "target_abs": nan, "q_abs": nan}
+        backup = "entropy" if self.config.avtd.valid_backup == "soft" else "deterministic"
+        parts = [self.group.td_parts(c, False, backup) for c in chunks]
+        q = torch.cat([p[0].mean(dim=1) for p in parts], dim=1).double()
+        y = torch.cat([p[1] for p in parts], dim=1).double()
+        r = torch.cat([c.reward.reshape(-1) for c in chunks]).double()
+        return {"zero_td": np.full(k, float(r.pow(2).mean())),
+                "target_var": y.var(dim=1, unbiased=False).cpu().numpy(),
+                "target_abs": y.abs().mean(dim=1).cpu().numpy(), "q_abs": q.abs().mean(dim=1).cpu().numpy()}
+
     def valid_td_blocks(self, heldout: ReplayBuffer) -> np.ndarray:
         """Each agent's validation TD on all of D_heldout per block of `avtd.prune_blocks` contiguous
         blocks, [K, B]: what the pruning rule compares (the same blocks for every learner)."""

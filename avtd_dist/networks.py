@@ -25,8 +25,22 @@ from torch import nn
 from avtd_dist.regularizers.base import Regularizer, Site, WeightSite, body_of
 from avtd_dist.regularizers.paper import LN_EPS
 
-LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # jaxrl's NormalTanhPolicy clipping.
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0  # The log-std range of jaxrl's and rl_with_resets' NormalTanhPolicy.
+LOG_STD_FORMS = ("clip", "tanh")
 HIDDEN_GAIN = math.sqrt(2.0)  # Orthogonal init gain, as in the Reset paper's code.
+MEAN_GAIN, LOG_STD_GAIN = math.sqrt(2.0), 1.0  # The policy's two heads, as jaxrl and rl_with_resets init them.
+
+
+def bound_log_std(raw: torch.Tensor, form: str) -> torch.Tensor:
+    """The log-std head's output mapped into [LOG_STD_MIN, LOG_STD_MAX]:
+    - "clip" (jaxrl): clamp, so a head output near 0 at initialization gives σ ≈ 1;
+    - "tanh" (rl_with_resets): min + (max − min)·(1 + tanh(x))/2, smooth, −4 at x = 0 (σ ≈ 0.018).
+    """
+    if form == "clip":
+        return raw.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    if form == "tanh":
+        return LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) * 0.5 * (1.0 + torch.tanh(raw))
+    raise ValueError(f"log-std form must be one of {', '.join(LOG_STD_FORMS)}; got {form!r}")
 
 
 def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -> None:
@@ -59,23 +73,33 @@ class EnsembleLinear(nn.Module):
 
 
 class TanhGaussianActor(nn.Module):
-    """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ clipped to [-10, 2]."""
+    """π(a|s) = tanh(N(μ(s), σ(s))), μ and log σ state-dependent, log σ bounded to [-10, 2] by
+    `bound_log_std` in the form `log_std` names.
+
+    The mean and the log-std are two heads (orthogonal init, gains √2 and 1, as in jaxrl and
+    rl_with_resets), stored side by side in one [M, hidden, 2·act_dim] matrix so one product runs both.
+    """
 
     hidden: Sequence[EnsembleLinear]  # An nn.ModuleList (typed for the checker, which sees Module | Tensor).
 
-    def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int]) -> None:
+    def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int],
+                 log_std: str = "clip") -> None:
         super().__init__()
+        if log_std not in LOG_STD_FORMS:
+            raise ValueError(f"log-std form must be one of {', '.join(LOG_STD_FORMS)}; got {log_std!r}")
         dims = [obs_dim, *hidden]
-        self.members, self.act_dim = members, act_dim
+        self.members, self.act_dim, self.log_std_form = members, act_dim, log_std
         self.hidden = typing.cast("Sequence[EnsembleLinear]", nn.ModuleList(
             EnsembleLinear(members, i, o) for i, o in zip(dims[:-1], dims[1:])))
-        self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)  # Mean and log-std from one head.
+        self.head = EnsembleLinear(members, dims[-1], 2 * act_dim)  # [mean head | log-std head].
 
     def init_member(self, m: int, generator: torch.Generator) -> None:
         for layer in self.hidden:
             layer.init_member(m, HIDDEN_GAIN, generator)
-        # jaxrl initializes the policy head with gain 1 (final_fc_init_scale).
-        self.head.init_member(m, 1.0, generator)
+        a = self.act_dim
+        orthogonal_(self.head.weight.data[m, :, :a], MEAN_GAIN, generator)
+        orthogonal_(self.head.weight.data[m, :, a:], LOG_STD_GAIN, generator)
+        self.head.bias.data[m].zero_()
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """obs [M, B, obs_dim] → (mean, log_std), each [M, B, act_dim]."""
@@ -83,7 +107,7 @@ class TanhGaussianActor(nn.Module):
         for layer in self.hidden:
             x = F.relu(layer(x))
         mean, log_std = self.head(x).chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return mean, bound_log_std(log_std, self.log_std_form)
 
     def forward_member(self, m: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One member on obs [B, obs_dim] (acting): does not run the other members."""
@@ -91,7 +115,7 @@ class TanhGaussianActor(nn.Module):
         for layer in self.hidden:
             x = F.relu(torch.addmm(layer.bias[m], x, layer.weight[m]))
         mean, log_std = torch.addmm(self.head.bias[m], x, self.head.weight[m]).chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return mean, bound_log_std(log_std, self.log_std_form)
 
 
 # ---------------------------------------------------------------------------------- critic bodies

@@ -63,6 +63,8 @@ def hand_actor(actor, m: int, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     for layer in actor.hidden:
         x = F.relu(x @ layer.weight[m] + layer.bias[m])
     mean, log_std = (x @ actor.head.weight[m] + actor.head.bias[m]).chunk(2, -1)
+    if actor.log_std_form == "tanh":
+        return mean, -10 + 12 * (1 + torch.tanh(log_std)) / 2
     return mean, log_std.clamp(-10, 2)
 
 
@@ -338,7 +340,7 @@ def test_reset_reinitializes_the_whole_agent_but_not_the_buffer_nor_the_other_ag
         assert torch.equal(new[other], old[other]), f"{key}: the other agent changed"
         if key.startswith(("copt.", "aopt.", "alopt.")):
             assert torch.count_nonzero(new[mine]) == 0, f"{key}: optimizer state not reset"
-    # Fresh networks: orthogonal weights (gain √2; the policy head gain 1), zero biases, LN (1, 0).
+    # Fresh networks: orthogonal weights (gain √2; the policy's log-std head gain 1), zero biases, LN (1, 0).
     for layer in group.critic.body.layers:
         assert all(_orthogonal(layer.weight[c].detach(), math.sqrt(2)) for c in (0, 1))
         assert torch.count_nonzero(layer.bias[:2]) == 0
@@ -347,7 +349,8 @@ def test_reset_reinitializes_the_whole_agent_but_not_the_buffer_nor_the_other_ag
         scale, bias = group.critic.site_params[f"s{i}_ln_scale"], group.critic.site_params[f"s{i}_ln_bias"]
         assert torch.all(scale[:2] == 1) and torch.count_nonzero(bias[:2]) == 0
     assert all(_orthogonal(layer.weight[0].detach(), math.sqrt(2)) for layer in group.actor.hidden)
-    assert _orthogonal(group.actor.head.weight[0].detach(), 1.0)
+    head = group.actor.head.weight[0].detach()
+    assert _orthogonal(head[:, :ACT_DIM], math.sqrt(2)) and _orthogonal(head[:, ACT_DIM:], 1.0)
     assert not torch.equal(after["actor.hidden.0.weight"][0], before["actor.hidden.0.weight"][0])
     # Targets equal the fresh critics; α is back to its initial value.
     for n, t in group.target_critic.state_dict().items():

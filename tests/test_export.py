@@ -83,3 +83,27 @@ def test_the_default_is_the_selected_agent(trained, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info["agent"] == (model.greedy_agent or "ln")
     assert json.loads(Path(info["files"][1]).read_text())["selected"] == (model.greedy_agent is not None)
+
+
+@pytest.mark.parametrize("form", ["clip", "tanh"])
+def test_the_exported_actor_bounds_the_log_std_as_the_agent_does(form, tmp_path):
+    """Each log-std form (sac.log_std) is written into the file: a scripted export, loaded back by
+    torch alone, gives the stochastic action of the actor it came from."""
+    from avtd_dist.export import export_actor
+    from avtd_dist.networks import TanhGaussianActor
+
+    actor = TanhGaussianActor(2, 3, 2, (16, 16), log_std=form)
+    g = torch.Generator().manual_seed(3)
+    for m in range(2):
+        actor.init_member(m, g)
+    with torch.no_grad():  # Log-std head outputs spread over both bounds, where the forms differ most.
+        actor.head.bias[1, 0, 2:] = torch.tensor([-1.5, 0.7])
+    files = export_actor(actor, 1, tmp_path / "p.pt", "torchscript", {"agent": "a"})
+    assert json.loads(files[1].read_text())["log_std"] == form
+    loaded = torch.jit.load(str(files[0]))
+    obs, noise = torch.randn(5, 3, generator=g), torch.randn(5, 2, generator=g)
+    with torch.no_grad():
+        mean, log_std = actor.forward_member(1, obs)
+        det, sto = loaded(obs, noise)
+    torch.testing.assert_close(det, torch.tanh(mean), atol=1e-6, rtol=0)
+    torch.testing.assert_close(sto, torch.tanh(mean + log_std.exp() * noise), atol=1e-6, rtol=0)

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig
-from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
+from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN, EnsembleCritic, TanhGaussianActor, bound_log_std
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, H = 4, 2, 16
@@ -134,8 +134,9 @@ def test_spectral_norm_needs_two_hidden_layers() -> None:
         ExperimentConfig(agents=("sn",), sac=SACConfig(hidden_dims=(8,)))
 
 
-def test_actor_log_std_is_clipped_and_member_forward_agrees() -> None:
-    actor = TanhGaussianActor(2, OBS, ACT, (H, H))
+@pytest.mark.parametrize("form", ["clip", "tanh"])
+def test_actor_log_std_is_bounded_and_member_forward_agrees(form: str) -> None:
+    actor = TanhGaussianActor(2, OBS, ACT, (H, H), log_std=form)
     g = torch.Generator().manual_seed(0)
     for m in range(2):
         actor.init_member(m, g)
@@ -147,4 +148,41 @@ def test_actor_log_std_is_clipped_and_member_forward_agrees() -> None:
     for m in range(2):
         mm, ls = actor.forward_member(m, obs[m])
         assert torch.allclose(mm, mean[m], atol=1e-6) and torch.allclose(ls, log_std[m])
-    assert math.isclose(float(actor.head.weight[0].norm()), float(actor.head.weight[1].norm()), rel_tol=0.5)
+
+
+def test_the_policy_heads_have_their_reference_inits() -> None:
+    """Mean head orthogonal with gain √2, log-std head orthogonal with gain 1, zero biases (jaxrl)."""
+    actor = TanhGaussianActor(2, OBS, 3, (H, H))
+    g = torch.Generator().manual_seed(1)
+    for m in range(2):
+        actor.init_member(m, g)
+    for m in range(2):
+        w = actor.head.weight[m].detach()
+        assert torch.allclose(w[:, :3].T @ w[:, :3], 2 * torch.eye(3), atol=1e-5)
+        assert torch.allclose(w[:, 3:].T @ w[:, 3:], torch.eye(3), atol=1e-5)
+        assert not torch.allclose(w[:, :3] / math.sqrt(2), w[:, 3:])  # Two draws, not one matrix rescaled.
+        assert torch.count_nonzero(actor.head.bias[m]) == 0
+
+
+def test_the_two_log_std_forms() -> None:
+    x = torch.tensor([-100.0, -3.0, 0.0, 0.5, 3.0, 100.0])
+    assert torch.equal(bound_log_std(x, "clip"), x.clamp(LOG_STD_MIN, LOG_STD_MAX))
+    squashed = bound_log_std(x, "tanh")
+    assert float(squashed[2]) == pytest.approx(-4.0)  # rl_with_resets' σ at a zero head output: e⁻⁴.
+    assert float(squashed[0]) == pytest.approx(LOG_STD_MIN) and float(squashed[-1]) == pytest.approx(LOG_STD_MAX)
+    assert torch.all(squashed[1:] > squashed[:-1])
+    assert float(squashed[3]) == pytest.approx(-10 + 6 * (1 + math.tanh(0.5)))
+    # Smooth: the gradient at the bounds is small but the clip form's is exactly 0 outside them.
+    y = x.clone().requires_grad_(True)
+    bound_log_std(y, "tanh").sum().backward()
+    assert y.grad is not None and torch.all(y.grad[1:-1] > 0) and float(y.grad[2]) == pytest.approx(6.0)
+    with pytest.raises(ValueError, match="log-std form"):
+        bound_log_std(x, "softplus")
+    with pytest.raises(ValueError, match="log-std form"):
+        TanhGaussianActor(1, OBS, ACT, (H,), log_std="softplus")
+
+
+def test_sac_log_std_is_a_config_field() -> None:
+    assert SACConfig().log_std == "clip"
+    with pytest.raises(ConfigError, match="sac.log_std"):
+        ExperimentConfig(sac=SACConfig(log_std="softplus"))  # type: ignore[arg-type]

@@ -1,4 +1,4 @@
-"""`avtd-dist analyze export|tandem|tables|repro|sanity|prune`: the analysis from the command line."""
+"""`avtd-dist analyze export|tandem|tables|repro|sanity|prune|parity`: the analysis from the command line."""
 
 from __future__ import annotations
 
@@ -17,9 +17,10 @@ subcommands:
   export   RUN_DIR --out FILE.npz                 a run's training + held-out data as a dataset file
   tandem   --dataset FILE --mode streaming|shuffled --utd 1,3,9,20 --agents none --out DIR
   tables   --runs DIR... --tandem DIR... --out DIR  Table 1, Table 2, aggregate IQM score, plots
-  repro    --scale smoke|hour|paper --out DIR --docs DIR   the reproduction suite end to end
+  repro    --scale smoke|hour|night|paper --out DIR --docs DIR   the reproduction suite end to end
   sanity   --out DIR [--seeds 0,1,2] [--steps 4000]  the selection sanity study (broken agents on purpose)
-  prune    RUNS_DIR [--prune-at 0.1,0.2,0.4] [--out FILE.json]   what pruning would have done to recorded runs"""
+  prune    RUNS_DIR [--prune-at 0.1,0.2,0.4] [--out FILE.json]   what pruning would have done to recorded runs
+  parity   --out DIR [--forms clip,tanh] [--seeds 0,1,2] [--steps 100000]  SAC against rl_with_resets' curves"""
 
 
 def _ints(text: str, field: str) -> tuple[int, ...]:
@@ -117,7 +118,7 @@ def cmd_repro(argv: Sequence[str]) -> int:
     from avtd_dist.analysis import repro, tables
 
     p = argparse.ArgumentParser(prog="avtd-dist analyze repro")
-    p.add_argument("--scale", default="smoke", help="smoke | hour | paper")
+    p.add_argument("--scale", default="smoke", help="smoke | hour | night | paper")
     p.add_argument("--out", required=True, help="folder for run directories, datasets and tandem logs")
     p.add_argument("--docs", default=None, help="folder for the tables and plots (default OUT/report)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (serial backend: processes)")
@@ -144,7 +145,7 @@ def cmd_repro(argv: Sequence[str]) -> int:
         repro.run_tandem(jobs, args.backend, args.workers, args.ray_address)
         tandem_dirs = [d for _, d in jobs]
     docs = Path(args.docs) if args.docs else out / "report"
-    tables.build([out / "runs"], tandem_dirs, docs, scale.normalize, scale.rank_steps,
+    tables.build([out / "runs"] if scale.seeds else [], tandem_dirs, docs, scale.normalize, scale.rank_steps,
                  table2_modes=scale.table2_modes)
     print(json.dumps({"runs": len(dirs), "tandem": len(tandem_dirs), "report": str(docs)}))
     return 0
@@ -161,13 +162,18 @@ def cmd_sanity(argv: Sequence[str]) -> int:
     p.add_argument("--selections", default="valid_td,train_td",
                    help=f"comma-separated: valid_td, train_td, q_gap, {sanity.PRUNED} (valid_td with pruning), "
                    f"{sanity.DETERMINISTIC} (valid_td against the deterministic backup)")
+    p.add_argument("--candidates", choices=sanity.CANDIDATES, default="broken",
+                   help=f"broken: {', '.join(sanity.BROKEN)} beside the sound agents at UTD 2; overfit: "
+                   f"{', '.join(sanity.OVERFIT)} beside them at UTD {sanity.OVERFIT_UTD}")
     args = p.parse_args(list(argv))
     if args.steps < 1000:
         raise ConfigError("steps", f"must be ≥ 1000 (warm-up 500, four evaluations); got {args.steps}")
     results = sanity.run_study(Path(args.out), _ints(args.seeds, "seeds"), args.steps,
-                               tuple(s.strip() for s in args.selections.split(",") if s.strip()))
-    print(json.dumps({k: {c: v[c] for c in ("greedy", "broken_rank_higher", "sound_selected", "not_below_median")}
-                      for k, v in results["runs"].items()}))
+                               tuple(s.strip() for s in args.selections.split(",") if s.strip()), args.candidates)
+    keys = ("greedy", "broken_rank_higher", "sound_selected", "not_below_median") if args.candidates == "broken" \
+        else ("greedy", "overfit_lowest_train_td", "overfit_largest_gap", "overfit_highest_valid_td",
+              "overfit_selected")
+    print(json.dumps({k: {c: v[c] for c in keys} for k, v in results["runs"].items()}))
     if "pruning" in results:
         print(json.dumps({"pruning": results["pruning"]}))
     return 0
@@ -200,8 +206,36 @@ def cmd_prune(argv: Sequence[str]) -> int:
     return 0
 
 
+def cmd_parity(argv: Sequence[str]) -> int:
+    from avtd_dist.analysis import parity, repro
+
+    p = argparse.ArgumentParser(prog="avtd-dist analyze parity", description="SAC (one `none` agent, UTD 1, nothing "
+                                "held out) in each log-std form against rl_with_resets' published SAC returns")
+    p.add_argument("--out", required=True, help="folder for the runs, parity.json and parity.md (re-running "
+                   "resumes unfinished runs)")
+    p.add_argument("--forms", default=",".join(parity.FORMS), help="comma-separated sac.log_std forms")
+    p.add_argument("--envs", default="fish-swim,quadruped-run", help="comma-separated DMC tasks")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--steps", type=int, default=parity.REFERENCE_STEPS)
+    p.add_argument("--workers", type=int, default=2, help="runs at a time (one torch thread each)")
+    p.add_argument("--table-only", action="store_true", help="write the table from the runs as they are")
+    args = p.parse_args(list(argv))
+    if args.steps < 1000:
+        raise ConfigError("steps", f"must be ≥ 1000; got {args.steps}")
+    forms = tuple(f.strip() for f in args.forms.split(",") if f.strip())
+    envs = tuple(parity.env_id(e.strip()) for e in args.envs.split(",") if e.strip())
+    seeds, out = _ints(args.seeds, "seeds"), Path(args.out)
+    dirs = parity.plan(out, envs, forms, seeds, args.steps)
+    if not args.table_only:
+        repro.run_grid(dirs, workers=args.workers)
+    rows = parity.table(out, envs, forms, seeds, args.steps)
+    parity.write(out, rows, forms, args.steps)
+    print(parity.markdown(rows, forms, args.steps), end="")
+    return 0
+
+
 SUBCOMMANDS = {"export": cmd_export, "tandem": cmd_tandem, "tables": cmd_tables, "repro": cmd_repro,
-               "sanity": cmd_sanity, "prune": cmd_prune}
+               "sanity": cmd_sanity, "prune": cmd_prune, "parity": cmd_parity}
 
 
 def main(argv: Sequence[str]) -> int:

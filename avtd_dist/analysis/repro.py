@@ -31,6 +31,8 @@ DMC_TASKS = tuple(f"dm_control/{t}-v0" for t in (
 # tasks its offline-analysis figures (Appendix, DMC analysis) name. acrobot-swingup is not among them.
 TABLE2_TASKS = tuple(f"dm_control/{t}-v0" for t in (
     "finger-turn_hard", "fish-swim", "hopper-hop", "hopper-stand", "humanoid-run", "humanoid-stand", "quadruped-run"))
+# The night scale's tasks: SAC learns both within its 25k steps, and their physics is cheap.
+NIGHT_TASKS = ("dm_control/cheetah-run-v0", "dm_control/walker-walk-v0")
 SELECTIONS = ("valid_td", "random", "train_td", "q_gap")  # AVTD, uniform ensemble, train-TD, Q-gap.
 NO_HELDOUT = 10**9  # heldout_every for the single-regularizer baselines: they collect no held-out set.
 
@@ -62,8 +64,12 @@ class Scale:
     tandem_eval_every: int | None = None
     """Replayed steps between tandem evaluations (None: eval_every); the paper's Table 2 uses 5000."""
     tandem_source: str = "avtd"
-    """Whose data the tandem experiments replay: the first seed's AVTD run ("avtd"), or, as in the paper,
-    one run of a resetting SAC agent at the suite's UTD that holds out episodes ("reset")."""
+    """Whose data the tandem experiments replay: the first seed's AVTD run ("avtd"); as in the paper,
+    one run of a resetting SAC agent at the suite's UTD that holds out episodes ("reset"); or one run
+    of a plain SAC agent (`none`) at the suite's UTD that holds out episodes ("sac")."""
+    checkpoint_every: int | None = None
+    """Env steps between checkpoints of each run (None: at the end only for reduced scales, the preset's
+    otherwise), so a long run resumes where it was stopped."""
     normalize: Normalization = "max"
     """max (the paper) or minmax (tasks with negative returns)."""
     rank_steps: int | None = None
@@ -81,6 +87,14 @@ SCALES = {
                   utd=2, hidden_dims=(64, 64), eval_every=500, eval_episodes=5, mc_trajectories=5,
                   validate_every=250, heldout_every=4, tandem_utds=(1, 3, 9), tandem_seeds=(0, 1, 2),
                   tandem_modes=("shuffled",), tandem_limit=3000, normalize="minmax"),
+    # About 3 hours on 2 cores, offline only (Table 2 and the critics' scale): one SAC run per DMC task
+    # makes the data (25k steps, one held-out episode after every 10, as the paper), then shuffled
+    # streaming at UTD 1, 3, 9 with width-256 critics, 2 seeds. No online grid (seeds=()).
+    "night": Scale(name="night", envs=NIGHT_TASKS, seeds=(), steps=25_000, warmup=2_500, utd=1,
+                   hidden_dims=(256, 256), batch_size=256, eval_every=5_000, eval_episodes=5, mc_trajectories=5,
+                   validate_every=1_000, heldout_every=10, tandem_utds=(1, 3, 9), tandem_seeds=(0, 1),
+                   tandem_modes=("shuffled",), table2_modes=("shuffled",), tandem_eval_every=2_500,
+                   tandem_source="sac", checkpoint_every=5_000),
     # The paper: 4 Gym + 9 DMC tasks, 8 seeds, the paper-gym / paper-dmc presets; ranks over 300k steps.
     # Table 2 as in the paper: shuffled streaming on 7 DMC tasks, 7 seeds, ranks every 5000 steps
     # (streaming runs too, for the plots).
@@ -114,8 +128,10 @@ def base_config(scale: Scale, env: str, seed: int) -> ExperimentConfig:
                                              if getattr(scale, k) is not None})
     # Reduced runs checkpoint only at the end (export reads that one); paper-scale runs keep the
     # preset's periodic checkpoints so a preempted cluster task resumes.
+    checkpoint_every = scale.checkpoint_every if scale.checkpoint_every is not None else \
+        0 if scale.steps else base.checkpoint_every
     return dataclasses.replace(base, env=env, seed=seed, sac=sac, avtd=avtd, progress=False, torch_threads=1,
-                               checkpoint_every=0 if scale.steps else base.checkpoint_every, **over)
+                               checkpoint_every=checkpoint_every, **over)
 
 
 def methods(base: ExperimentConfig) -> dict[str, ExperimentConfig]:
@@ -143,12 +159,13 @@ def plan(scale: Scale, out: Path, device: str = "cpu") -> list[Path]:
                 if not (d / rundir.CONFIG).exists():
                     rundir.create(dataclasses.replace(config, run_dir=str(d)))
                 dirs.append(d)
-        if scale.tandem_source == "reset" and env in tandem_envs(scale):
+        if scale.tandem_source in ("reset", "sac") and env in tandem_envs(scale):
             d = data_run(scale, out, env)
             if not (d / rundir.CONFIG).exists():
-                # Paper, Section 3: the logged data comes from one run of SAC with resets (200k DMC, 100k Gym).
                 base = dataclasses.replace(base_config(scale, env, 0), device=device)
-                agent = "reset200k" if env.startswith("dm_control/") else "reset100k"
+                # Paper, Section 3: the logged data comes from one run of SAC with resets (200k DMC, 100k Gym).
+                agent = "none" if scale.tandem_source == "sac" else \
+                    "reset200k" if env.startswith("dm_control/") else "reset100k"
                 rundir.create(dataclasses.replace(base, agents=(agent,), run_dir=str(d),
                                                   avtd=dataclasses.replace(base.avtd, selection=f"fixed:{agent}")))
             dirs.append(d)
@@ -202,8 +219,8 @@ def run_grid(dirs: list[Path], backend: str = "serial", workers: int = 2, addres
 
 def data_run(scale: Scale, out: Path, env: str) -> Path:
     """The run directory whose data the task's tandem experiments replay."""
-    if scale.tandem_source == "reset":
-        return out / "data" / env.replace("/", "_") / "reset" / "seed0"  # Outside runs/: not a compared method.
+    if scale.tandem_source in ("reset", "sac"):  # Outside runs/: not a compared method.
+        return out / "data" / env.replace("/", "_") / scale.tandem_source / "seed0"
     return out / "runs" / env.replace("/", "_") / "select-valid_td" / f"seed{scale.seeds[0]}"
 
 
@@ -237,7 +254,7 @@ def _tandem_job(config: Any, out_dir: str) -> str:
     from avtd_dist.analysis import tandem
 
     torch.set_num_threads(1)
-    tandem.run(config, out_dir)
+    tandem.run(config, out_dir, resume=True)  # An interrupted job keeps the UTDs it finished.
     return out_dir
 
 

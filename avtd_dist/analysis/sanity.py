@@ -22,19 +22,26 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig
+from avtd_dist.config import AVTDConfig, ConfigError, ExperimentConfig, SACConfig
 
 SOUND = ("ln", "ln+wd0.01")
 BROKEN = ("wd30", "do0.9")  # AdamW decay 30 shrinks the critic ×(1 − 3e-4·30) per update; dropout 0.9.
 PRUNED = "valid_td+halving"  # The study's name for validation-TD selection with pruning.
 DETERMINISTIC = "valid_td+deterministic"  # Validation TD against the deterministic backup (avtd.valid_backup).
+OVERFIT = ("none",)  # With the `overfit` candidates: an unregularized critic at a UTD where it overfits.
+OVERFIT_UTD = 20  # The paper's Gym UTD, at which its Figure has `none` overfit most.
+CANDIDATES = ("broken", "overfit")
 PRUNE_AT = (0.3, 0.5)  # The first point is past the warm-up (500 of the study's ≥ 1000 steps) and a held-out episode.
 
 
-def study_config(seed: int, steps: int, selection: str, run_dir: Path) -> ExperimentConfig:
-    """Pendulum-v1, the sound and the broken agents, UTD 2, held-out 1 episode in 3 (so validation TD
-    exists from the third episode on), every agent evaluated. `selection`: an avtd.selection metric, or
-    PRUNED (valid_td with pruning) or DETERMINISTIC (valid_td against the deterministic backup)."""
+def study_config(seed: int, steps: int, selection: str, run_dir: Path, candidates: str = "broken",
+                 ) -> ExperimentConfig:
+    """Pendulum-v1, held-out 1 episode in 3 (so validation TD exists from the third episode on), every
+    agent evaluated. `candidates`: "broken", the sound and the broken agents at UTD 2; "overfit", the
+    sound agents and OVERFIT at UTD 20. `selection`: an avtd.selection metric, or PRUNED (valid_td with
+    pruning) or DETERMINISTIC (valid_td against the deterministic backup)."""
+    if candidates not in CANDIDATES:
+        raise ConfigError("candidates", f"must be one of {', '.join(CANDIDATES)}; got {candidates!r}")
     common = {"heldout_every": 2, "validate_every": 100}
     if selection == PRUNED:
         avtd = AVTDConfig(selection="valid_td", prune="halving", prune_at=PRUNE_AT, **common)  # type: ignore[arg-type]
@@ -43,7 +50,8 @@ def study_config(seed: int, steps: int, selection: str, run_dir: Path) -> Experi
     else:
         avtd = AVTDConfig(selection=selection, **common)  # type: ignore[arg-type]
     return ExperimentConfig(
-        env="Pendulum-v1", agents=SOUND + BROKEN, utd=2, steps=steps, warmup=500, seed=seed,
+        env="Pendulum-v1", agents=SOUND + (BROKEN if candidates == "broken" else OVERFIT),
+        utd=2 if candidates == "broken" else OVERFIT_UTD, steps=steps, warmup=500, seed=seed,
         eval_every=steps // 4, eval_episodes=3, eval_all_agents=True, mc_trajectories=1, checkpoint_every=0,
         progress=False, torch_threads=None, run_dir=str(run_dir),
         sac=SACConfig(hidden_dims=(64, 64), batch_size=128), avtd=avtd)
@@ -72,6 +80,27 @@ def verdict(record: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def overfit_verdict(record: dict[str, Any]) -> dict[str, Any]:
+    """The `overfit` candidates' last record: each agent's training and validation TD and their ratio
+    (the generalization gap), whether OVERFIT has the lowest training TD and the largest ratio (the
+    construction), and whether it was selected."""
+    agents = record["agents"]
+    train = {a: agents[a]["train_td"] for a in agents}
+    valid = {a: agents[a]["valid_td"] for a in agents}
+    ratio = {a: valid[a] / train[a] if train[a] else float("inf") for a in agents}
+    returns = {a: agents[a]["eval_return"] for a in agents if agents[a]["eval_return"] is not None}
+    over = OVERFIT[0]
+    return {
+        "greedy": record["greedy_agent"], "eval_return": record["eval_return"], "train_td": train, "valid_td": valid,
+        "valid_over_train": ratio, "returns": returns,
+        "overfit_lowest_train_td": all(train[over] < train[a] for a in SOUND),
+        "overfit_largest_gap": all(ratio[over] > ratio[a] for a in SOUND),
+        "overfit_highest_valid_td": all(valid[over] > valid[a] for a in SOUND),
+        "overfit_learns_worse": over in returns and all(returns[over] < returns[a] for a in SOUND if a in returns),
+        "overfit_selected": record["greedy_agent"] == over,
+    }
+
+
 def total_updates(record: dict[str, Any]) -> int:
     """Critic updates all agents ran by this record (a retired agent's stop at its retirement)."""
     return sum(int(a["updates"]) for a in record["agents"].values())
@@ -90,27 +119,30 @@ def pruning_comparison(full: dict[str, Any], pruned: dict[str, Any]) -> dict[str
 
 
 def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[str] = ("valid_td", "train_td"),
-              ) -> dict[str, Any]:
-    """Runs every (selection, seed) on the serial backend into OUT/<selection>/seed<k>; the verdicts,
-    also written to OUT/sanity.json."""
+              candidates: str = "broken") -> dict[str, Any]:
+    """Runs every (selection, seed) on the serial backend into OUT/<selection>/seed<k>; the verdicts
+    (`verdict`, or `overfit_verdict` for the overfit candidates), also written to OUT/sanity.json."""
     from avtd_dist import rundir
     from avtd_dist.runners.serial import SerialRunner
 
     out = Path(out)
-    results: dict[str, Any] = {"steps": steps, "seeds": list(seeds), "sound": list(SOUND), "broken": list(BROKEN),
-                               "runs": {}}
+    results: dict[str, Any] = {"steps": steps, "seeds": list(seeds), "candidates": candidates, "sound": list(SOUND),
+                               "broken": list(BROKEN if candidates == "broken" else OVERFIT), "runs": {}}
+    judge = verdict if candidates == "broken" else overfit_verdict
     last: dict[tuple[str, int], dict[str, Any]] = {}
     for seed in seeds:  # Each seed's selections side by side, so wall times compare under like conditions.
         for selection in selections:
             run_dir = out / selection / f"seed{seed}"
-            config = study_config(seed, steps, selection, run_dir)
+            config = study_config(seed, steps, selection, run_dir, candidates)
             if (run_dir / rundir.CONFIG).exists():  # Done in an earlier sitting: read its records.
+                if rundir.open_existing(run_dir) != config:
+                    raise ConfigError("out", f"{run_dir} holds a run of another study; use another --out")
                 records = rundir.MetricsLog(run_dir).read()
             else:
                 path = rundir.create(config)
                 SerialRunner(dataclasses.replace(config, run_dir=str(path)), path).run()
                 records = rundir.MetricsLog(path).read()
-            results["runs"][f"{selection}/seed{seed}"] = verdict(records[-1])
+            results["runs"][f"{selection}/seed{seed}"] = judge(records[-1])
             last[selection, seed] = records[-1]
     if "valid_td" in selections and PRUNED in selections:
         results["pruning"] = {f"seed{seed}": pruning_comparison(last["valid_td", seed], last[PRUNED, seed])

@@ -81,9 +81,45 @@ def build(run_paths: Sequence[str | Path], tandem_paths: Sequence[str | Path], o
         texts["table2"] = report.write_table(
             t2, out / "table2_selection_rank", ["tasks", *metrics, "n"], pm={m: f"{m}_se" for m in metrics},
             titles={**ranks.METRIC_TITLES, "n": "units (seeds × tasks × modes)"})
+        scale = critic_scale(tandem)
+        if scale:
+            texts["critic_scale"] = report.write_table(
+                scale, out / "critic_scale", ["task", "mode", "utd", "agent", "step", "valid_td", "zero_td",
+                                               "target_var", "valid_over_var", "q_abs", "target_abs", "n"],
+                pm={"valid_td": "valid_td_se", "valid_over_var": "valid_over_var_se"},
+                titles={"valid_td": "validation TD", "zero_td": "E[r²] (Q ≡ 0)", "target_var": "Var[y]",
+                        "valid_over_var": "validation TD / Var[y]", "q_abs": "mean |Q|",
+                        "target_abs": "mean |y|", "n": "seeds"})
         if plots:
             report.plot_tandem(tandem, out / "tandem.png")
     return texts
+
+
+def critic_scale(tandem: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Is each tandem critic scale-starved? Per task × mode × UTD × agent at its last evaluation, over
+    seeds: the validation TD beside the held-out split's E[r²] (the TD error of Q ≡ 0) and its targets'
+    variance (that of the best constant Q), and the critics' mean |Q| beside the targets' mean |y|.
+    Empty for logs made before these figures were recorded."""
+    last: dict[tuple, dict[Any, dict[str, Any]]] = {}
+    for r in tandem:
+        if r.get("target_var") is None:
+            continue
+        key = (r["env"], r["mode"], r["utd"], r["agent"])
+        seen = last.setdefault(key, {})
+        if r["seed"] not in seen or r["step"] > seen[r["seed"]]["step"]:
+            seen[r["seed"]] = r
+    rows = []
+    for (env, mode, utd, agent), by_seed in sorted(last.items()):
+        rs = list(by_seed.values())
+        valid, valid_se, n = ranks.mean_se(r["valid_td"] for r in rs)
+        ratio, ratio_se, _ = ranks.mean_se(r["valid_td"] / r["target_var"] for r in rs)
+        row = {"task": env, "mode": mode, "utd": utd, "agent": agent, "step": max(r["step"] for r in rs),
+               "valid_td": valid, "valid_td_se": valid_se, "valid_over_var": ratio, "valid_over_var_se": ratio_se,
+               "n": n}
+        for k in ("zero_td", "target_var", "q_abs", "target_abs"):
+            row[k] = ranks.mean_se(r[k] for r in rs)[0]
+        rows.append(row)
+    return rows
 
 
 def _final_returns(runs: Sequence[dict[str, Any]], max_step: int | None) -> list[dict[str, Any]]:

@@ -3,7 +3,9 @@
 For each UTD a fused group of all agents streams the dataset into its own buffer, takes UTD critic
 updates per replayed transition past the warm-up, and every `eval_every` steps logs, per agent: the
 online return of its deterministic policy in the real environment, training TD error (on a sample of
-what it has seen), validation TD error (on the growing held-out split), ΔQ and the Monte-Carlo bias.
+what it has seen), validation TD error (on the growing held-out split), ΔQ and the Monte-Carlo bias,
+and, to tell a critic that generalizes from one too small for its targets, the held-out split's
+`zero_td` (E[r²]), `target_var`, `target_abs` and `q_abs` (`Learner.scale_stats`).
 Offline, the critic target uses the deterministic backup without the entropy term, and every critic
 except DroQ's gets feature normalization (paper, Section 3, "Experimental setup").
 """
@@ -170,6 +172,7 @@ def evaluate(config: TandemConfig, exp: ExperimentConfig, learner: Learner, trai
              heldout: ReplayBuffer, eval_env: Any, step: int) -> list[dict[str, Any]]:
     """One record per agent: online return and the four diagnostics."""
     diag = learner.diagnostics(train, heldout)
+    scale = learner.scale_stats(heldout)
     out = []
     for m, name in enumerate(learner.names):
         policy = lambda obs, m=m: learner.group.act(m, obs, True)  # noqa: E731
@@ -182,7 +185,7 @@ def evaluate(config: TandemConfig, exp: ExperimentConfig, learner: Learner, trai
             "updates": learner.updates, "resets": learner.group.resets[m], "heldout_visible": len(heldout),
             "eval_return": float(np.mean(ro.returns)), "mc_bias": mc_bias(q, ro.rewards, exp.sac.gamma),
             "train_td": float(diag["train_td"][m]), "valid_td": float(diag["valid_td"][m]),
-            "q_gap": float(diag["q_gap"][m]),
+            "q_gap": float(diag["q_gap"][m]), **{k: float(v[m]) for k, v in scale.items()},
         })
     return out
 
@@ -192,15 +195,33 @@ def _utd_task(config: TandemConfig, utd: int) -> list[dict[str, Any]]:
     return run_utd(config, utd)
 
 
+def utd_done(out: Path, utd: int) -> Path:
+    """The marker a finished UTD leaves in a tandem output folder (what `resume` keeps)."""
+    return out / f"done-utd{utd}"
+
+
 def run(config: TandemConfig, out_dir: str | Path, backend: str = "serial", ray_address: str | None = None,
-        num_cpus: int | None = None) -> list[dict[str, Any]]:
-    """Runs every UTD (one after another, or as Ray tasks) and writes OUT/tandem.jsonl and OUT/tandem.json."""
+        num_cpus: int | None = None, resume: bool = False) -> list[dict[str, Any]]:
+    """Runs every UTD (one after another, or as Ray tasks) and writes OUT/tandem.jsonl and OUT/tandem.json.
+
+    resume: where OUT already holds this experiment (the same config and dataset), keep the records of
+    the UTDs that finished there and run only the others (a UTD left half-done starts over).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     dataset = load(config.dataset)  # Validate before any work starts.
-    (out / HEADER).write_text(json.dumps({"config": config.to_dict(), "dataset": dataset.header}, indent=2) + "\n")
+    header = json.loads(json.dumps({"config": config.to_dict(), "dataset": dataset.header}))
     log = out / LOG
-    log.write_text("")
+    finished: set[int] = set()
+    if resume and (out / HEADER).exists() and log.exists() and json.loads((out / HEADER).read_text()) == header:
+        finished = {u for u in config.utds if utd_done(out, u).exists()}
+    kept = [r for r in read_log(log) if r["utd"] in finished] if finished else []
+    for u in config.utds:
+        if u not in finished:
+            utd_done(out, u).unlink(missing_ok=True)
+    (out / HEADER).write_text(json.dumps(header, indent=2) + "\n")
+    log.write_text("".join(json.dumps(r) + "\n" for r in kept))
+    todo = [u for u in config.utds if u not in finished]
 
     def write(record: dict[str, Any]) -> None:
         with log.open("a") as f:
@@ -209,14 +230,18 @@ def run(config: TandemConfig, out_dir: str | Path, backend: str = "serial", ray_
     if backend == "ray":
         from avtd_dist.analysis.raytasks import map_tasks
 
-        results = map_tasks(_utd_task, [(config, u) for u in config.utds], address=ray_address, num_cpus=num_cpus)
-        records = [r for rs in results for r in rs]
-        for r in records:
-            write(r)
-        return records
+        results = map_tasks(_utd_task, [(config, u) for u in todo], address=ray_address, num_cpus=num_cpus)
+        for u, rs in zip(todo, results):
+            for r in rs:
+                write(r)
+            utd_done(out, u).write_text("")
+        return read_log(log)
     if backend != "serial":
         raise ConfigError("backend", f"must be serial or ray; got {backend!r}")
-    return [r for u in config.utds for r in run_utd(config, u, dataset, sink=write)]
+    for u in todo:
+        run_utd(config, u, dataset, sink=write)
+        utd_done(out, u).write_text("")
+    return read_log(log)
 
 
 def read_log(path: str | Path) -> list[dict[str, Any]]:

@@ -31,8 +31,8 @@ class PolicyBank:
 
     def __init__(self, config: ExperimentConfig, obs_dim: int, act_dim: int) -> None:
         groups = learner_groups(config)
-        self.dims, self.hidden = (obs_dim, act_dim), config.sac.hidden_dims
-        self.actors = [TanhGaussianActor(len(g), obs_dim, act_dim, config.sac.hidden_dims) for g in groups]
+        self.dims, self.hidden, self.log_std = (obs_dim, act_dim), config.sac.hidden_dims, config.sac.log_std
+        self.actors = [TanhGaussianActor(len(g), obs_dim, act_dim, self.hidden, self.log_std) for g in groups]
         for actor in self.actors:  # Until the first sync: a zero policy (uniform-ish noise), never garbage.
             for p in actor.parameters():
                 p.data.zero_()
@@ -43,7 +43,7 @@ class PolicyBank:
         """Learner j's actor weights at `updates`, of agents `indices` (None: its whole group; fewer
         once pruning retired some of them)."""
         if indices is not None and len(indices) != self.actors[j].members:
-            self.actors[j] = TanhGaussianActor(len(indices), *self.dims, self.hidden)
+            self.actors[j] = TanhGaussianActor(len(indices), *self.dims, self.hidden, self.log_std)
             for m, i in enumerate(indices):
                 self.slots[i] = (j, m)
         self.actors[j].load_state_dict(weights)

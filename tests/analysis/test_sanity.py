@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from avtd_dist.analysis import sanity
+from avtd_dist.config import ConfigError
 
 
 def test_verdict_checks_each_claim() -> None:
@@ -17,6 +18,24 @@ def test_verdict_checks_each_claim() -> None:
     record["greedy_agent"], record["eval_return"] = "do0.9", -1600.0
     v = sanity.verdict(record)
     assert not v["broken_rank_higher"] and not v["sound_selected"] and not v["not_below_median"]
+
+
+def test_the_overfit_candidates_and_their_verdict(tmp_path) -> None:  # noqa: ANN001
+    c = sanity.study_config(0, 3000, "train_td", tmp_path, candidates="overfit")
+    assert c.agents == (*sanity.SOUND, *sanity.OVERFIT) and c.utd == sanity.OVERFIT_UTD
+    assert c.avtd.selection == "train_td"
+    with pytest.raises(ConfigError, match="candidates"):
+        sanity.study_config(0, 3000, "valid_td", tmp_path, candidates="mild")
+    agents = {"ln": (2.0, 3.0, -200.0), "ln+wd0.01": (2.5, 3.5, -250.0), "none": (0.5, 6.0, -900.0)}
+    record = {"greedy_agent": "none", "eval_return": -900.0,
+              "agents": {a: {"train_td": t, "valid_td": v, "eval_return": r} for a, (t, v, r) in agents.items()}}
+    v = sanity.overfit_verdict(record)
+    assert v["overfit_lowest_train_td"] and v["overfit_largest_gap"] and v["overfit_highest_valid_td"]
+    assert v["overfit_learns_worse"] and v["overfit_selected"] and v["valid_over_train"]["none"] == 12.0
+    record["agents"]["none"]["train_td"] = 2.2  # Above ln's training TD; its gap (6 / 2.2) is still the largest.
+    record["greedy_agent"] = "ln"
+    v = sanity.overfit_verdict(record)
+    assert not v["overfit_lowest_train_td"] and v["overfit_largest_gap"] and not v["overfit_selected"]
 
 
 @pytest.fixture(scope="module")
