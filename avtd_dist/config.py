@@ -157,6 +157,11 @@ class ServiceConfig:
     metrics_host: str = "127.0.0.1"
     """Interface of the Prometheus endpoint (0.0.0.0 inside a pod, so the cluster's Prometheus can scrape)."""
 
+    @property
+    def lockstep(self) -> bool:
+        """Tolerance 0 with weights every step: the service computes what the serial runner computes."""
+        return self.tolerance == 0 and self.weight_sync_every == 1
+
     def __post_init__(self) -> None:
         _require(self.learner_cpus is None or (self.learner_cpus > 0 and math.isfinite(self.learner_cpus)),
                  "service.learner_cpus", f"must be finite and > 0, or None; got {self.learner_cpus}")

@@ -3,11 +3,14 @@
 It uses the serial runner's random streams (selector [seed, 5], collector [seed, 3], the action
 generator seed·7 + 4), so in lockstep it takes the serial runner's actions. A restarted worker
 continues from the replay's counts and the episode it was in (the environment replays the episode's
-recorded actions from its reset seed), with fresh random streams keyed by the step.
+recorded actions from its reset seed), and with the random streams the replay kept beside the last
+step it holds (`streams`), so it takes the actions an uninterrupted worker would have taken (a
+replay written before streams were kept gives fresh streams keyed by the step).
 """
 
 from __future__ import annotations
 
+import base64
 import time
 from typing import Any
 
@@ -77,7 +80,15 @@ class EnvCore:
         counts[: len(state["counts"])] += np.asarray(state["counts"], np.int64)[: len(config.agents)]
         self.selector.counts = counts
         self.act_generator = torch.Generator().manual_seed(seed * 7 + 4 if fresh else seed * 7 + 4 + 1_000_003 * s)
-        if not fresh:  # Fresh warm-up noise after a restart (the lost stream is not replayed).
+        streams = state.get("streams")
+        self.restored_score_tag = 0  # The step of the scores the previous incarnation acted on.
+        if not fresh and streams:  # The previous incarnation's streams after step s: they go on.
+            self.selector.rng.bit_generator.state = streams["selector"]
+            self.collector.rng.bit_generator.state = streams["collector"]
+            self.act_generator.set_state(torch.frombuffer(bytearray(base64.b64decode(streams["act"])),
+                                                          dtype=torch.uint8))
+            self.restored_score_tag = int(streams["score_tag"])
+        elif not fresh:  # Fresh warm-up noise after a restart (the lost stream is not replayed).
             self.collector.rng = np.random.default_rng([seed, 3, s])
         open_episode = state.get("open_episode")
         if open_episode is not None:  # The episode the previous incarnation was in goes on where it was.
@@ -117,6 +128,13 @@ class EnvCore:
                                   "inserted": inserted, "agent": agent,
                                   "done": step.rejected or step.terminated or step.truncated}
         self.resend.append(record)
+
+    def streams(self) -> dict[str, Any]:
+        """The random streams after the last step taken, and the step of the scores in use (JSON), for the
+        replay to keep beside that step."""
+        return {"selector": self.selector.rng.bit_generator.state, "collector": self.collector.rng.bit_generator.state,
+                "act": base64.b64encode(self.act_generator.get_state().numpy().tobytes()).decode("ascii"),
+                "score_tag": self.score_tag}
 
     def set_scores(self, tag: int, scores: list[float], retired: dict[int, Any] | None = None) -> None:
         for a, entry in (retired or {}).items():

@@ -8,7 +8,10 @@ step and, when scores are due, for the selector's scores of it: the serial runne
 
 Its peers (service.peers) are the replay (`insert`) and the learners (`sync`); the selector
 pushes scores through `set_scores`. A peer that does not answer is retried: the replay's records
-go again, a silent learner is not waited for until it answers (it is restarting from its checkpoint).
+go again. A silent learner (restarting from its checkpoint) is not waited for until it answers,
+except in lockstep: there the env worker waits for it to come back and catch up to the step, so the
+run goes on as if it had never stopped. Every insert carries the worker's random streams after its
+last record (EnvCore.streams), which the replay keeps for a restarted worker.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from avtd_dist.service.rate_limiter import RateLimiter
 from avtd_dist.service.scoreboard import PushOrder
 
 DOWN_RETRY_S = 2.0  # A learner that did not answer is asked again after this long.
+LOCKSTEP_DOWN_S = 600.0  # Lockstep waits this long for a restarting learner before it goes on without it.
 LEARNER_TIMEOUT_S = 30.0  # A learner this long silent is taken as down (restarting) for now.
 SCORES_TIMEOUT_S = 60.0
 INSERT_TIMEOUT_S = 120.0
@@ -48,7 +52,7 @@ class EnvLoop:
         self.sleep = sleep
         self.limiter = RateLimiter.from_config(config)
         self.schedule = Schedule(config)
-        self.lockstep = config.service.tolerance == 0 and config.service.weight_sync_every == 1
+        self.lockstep = config.service.lockstep
         n = len(self.learners)
         self.groups = learner_groups(config)
         self.updates, self.steps_done, self.retry_at = [0] * n, [0] * n, [0.0] * n
@@ -66,7 +70,7 @@ class EnvLoop:
             if not len(chunk["split"]) and not events:
                 return
             try:
-                ack = self.replay.call("insert", seq, chunk, events).result(INSERT_TIMEOUT_S)
+                ack = self.replay.call("insert", seq, chunk, events, self.core.streams()).result(INSERT_TIMEOUT_S)
             except PeerDown:
                 self.sleep(REPLAY_RETRY_S)  # The replay is restarting; the same records go again.
                 continue
@@ -139,9 +143,28 @@ class EnvLoop:
                 self.pending_scores = None
 
     def await_step(self, s: int) -> None:
-        """Lockstep: every live learner done with step s, then, when due, the selector's scores of s."""
+        """Lockstep: every learner done with step s (with its weights of s), then, when due, the
+        selector's scores of s. A learner that is down is waited for (up to LOCKSTEP_DOWN_S): it is
+        restarting from its checkpoint and will redo the steps since then exactly."""
         core = self.core
         self.sync(self.live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
+        retired = core.retired
+        since = time.monotonic()
+        while not self.stopping:
+            behind = [j for j in range(len(self.learners)) if self.steps_done[j] < s
+                      and not all(i in retired for i in self.groups[j])]
+            if not behind:
+                break
+            if time.monotonic() - since > LOCKSTEP_DOWN_S:
+                print(f"env worker: learner(s) {behind} not back at step {s} after {LOCKSTEP_DOWN_S:.0f}s; "
+                      "going on without them (the run's later course may differ)")
+                break
+            now = time.monotonic()
+            ready = [j for j in behind if self.retry_at[j] <= now]
+            if not ready:
+                self.sleep(max(0.05, min(self.retry_at[j] for j in behind) - now))
+                continue
+            self.sync(ready, min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
         if self.schedule.scores_due(s, core.train_inserted, core.heldout_inserted):
             self.apply_scores(wait_for=s)
 
@@ -154,13 +177,19 @@ class EnvLoop:
     def run(self) -> None:
         """Steps to the budget (or until `stopping`), then flushes."""
         cfg, sv, core = self.config, self.config.service, self.core
-        self.sync(self.live(), weights=True, wait_s=0.0)
+        if self.lockstep and core.env_steps > 0:
+            # A restarted worker, in lockstep: every learner's weights of the step reached, the scores
+            # of that step when due there (the selector pushes them again to this incarnation), and
+            # else those the previous incarnation acted on, before the next step.
+            self.await_step(core.env_steps)
+            if core.restored_score_tag > core.score_tag:
+                self.apply_scores(wait_for=core.restored_score_tag)
+        else:
+            self.sync(self.live(), weights=True, wait_s=0.0)
         if core.eval_missing:
-            # Step s's point as the loop below makes it: in lockstep once every learner is done with s
-            # and has its scores (the selector pushes them again to this incarnation).
-            if self.lockstep:
-                self.await_step(core.env_steps)
-            else:
+            # Step s's point as the loop below makes it (in lockstep once every learner is done with s
+            # and has its scores, as above).
+            if not self.lockstep:
                 self.apply_scores()
             self.send_eval(core.env_steps)
         while core.env_steps < cfg.steps and not self.stopping:

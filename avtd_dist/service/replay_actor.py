@@ -29,9 +29,10 @@ class ReplayServer:
         self.store = ReplayStore(obs_dim, act_dim, steps, None if directory is None else Path(directory),
                                  block_size, seal=seal)
 
-    def insert(self, seq: int, chunk: dict[str, np.ndarray], events: dict[int, dict[str, Any]]) -> int:
+    def insert(self, seq: int, chunk: dict[str, np.ndarray], events: dict[int, dict[str, Any]],
+               streams: dict[str, Any] | None = None) -> int:
         with self.cond:
-            ack = self.store.insert(seq, chunk, events)
+            ack = self.store.insert(seq, chunk, events, streams=streams)
             self.cond.notify_all()
             return ack
 

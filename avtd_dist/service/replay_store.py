@@ -40,6 +40,9 @@ class ReplayStore:
         self.train = BlockBuffer(obs_dim, act_dim, block_size, seal)
         self.heldout = BlockBuffer(obs_dim, act_dim, block_size, seal)
         self.events: dict[int, dict[str, Any]] = {}
+        # The env worker's random streams after the last step held (EnvCore.streams): a restarted worker
+        # continues them, so its later actions are those of an uninterrupted run.
+        self.streams: dict[str, Any] | None = None
         self.duplicates = 0  # Records received again and ignored (re-sends).
         self.directory = directory
         self.segments: list[Path] = []
@@ -51,11 +54,16 @@ class ReplayStore:
 
     # ----------------------------------------------------------------- writing
     def insert(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]] | None = None,
-               persist: bool = True) -> int:
-        """Accepts records seq, seq+1, … that are new; returns the acknowledgement (the next expected seq)."""
+               persist: bool = True, streams: dict[str, Any] | None = None) -> int:
+        """Accepts records seq, seq+1, … that are new; returns the acknowledgement (the next expected seq).
+
+        `streams`: the sender's random streams after the chunk's last record (kept with the records).
+        """
         n = len(chunk["split"])
         if seq > self.n:
             return self.n  # A gap: refuse; the sender re-sends from our acknowledgement.
+        if seq + n < self.n:
+            streams = None  # An old re-send: its streams are not those after the last step held.
         skip = self.n - seq
         self.duplicates += min(skip, n)
         fresh = {k: v[skip:] for k, v in chunk.items()} if skip else chunk
@@ -66,7 +74,7 @@ class ReplayStore:
         if m == 0 and not new_events:
             return self.n
         if persist and self.directory is not None:
-            self._write_segment(self.n, fresh, new_events)
+            self._write_segment(self.n, fresh, new_events, streams if m else None)
         sl = slice(self.n, self.n + m)
         for k in STEP_FIELDS:
             self.timeline[k][sl] = fresh[k]
@@ -76,6 +84,8 @@ class ReplayStore:
         self.heldout.append(select(fresh, ins & (fresh["split"] == HELDOUT)))
         self.n += m
         self.events.update({t: e for t, e in new_events.items() if t <= self.n})
+        if m and streams is not None:
+            self.streams = streams
         return self.n
 
     # ----------------------------------------------------------------- reading
@@ -104,6 +114,7 @@ class ReplayStore:
             # between step n's records and its event leaves it to the next incarnation.
             "event_at_n": n in self.events,
             "open_episode": self._open_episode(),
+            "streams": self.streams if n else None,
         }
 
     def _open_episode(self) -> dict[str, Any] | None:
@@ -139,23 +150,25 @@ class ReplayStore:
         }
 
     # ----------------------------------------------------------------- persistence
-    def _write_segment(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> None:
+    def _write_segment(self, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]],
+                       streams: dict[str, Any] | None) -> None:
         # Unique names: an events-only segment and the records after it share their first seq.
-        self.segments.append(self._save(f"seg-{seq:012d}-{time.time_ns():020d}.npz", seq, chunk, events))
+        self.segments.append(self._save(f"seg-{seq:012d}-{time.time_ns():020d}.npz", seq, chunk, events, streams))
         if len(self.segments) > COMPACT_EVERY:
-            self._fold(extra=(seq, chunk, events))
+            self._fold(extra=(seq, chunk, events), streams=streams)
 
-    def _save(self, name: str, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]]) -> Path:
+    def _save(self, name: str, seq: int, chunk: Arrays, events: dict[int, dict[str, Any]],
+              streams: dict[str, Any] | None = None) -> Path:
         assert self.directory is not None
         path = self.directory / name
         tmp = path.with_name(path.name + ".tmp")
         with tmp.open("wb") as f:
             np.savez(f, seq=np.int64(seq), events=np.array(json.dumps({str(t): e for t, e in events.items()})),
-                     **chunk)  # type: ignore[arg-type]
+                     streams=np.array(json.dumps(streams)), **chunk)  # type: ignore[arg-type]
         tmp.replace(path)  # Atomic: a crash mid-write leaves no half file.
         return path
 
-    def _fold(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]]) -> None:
+    def _fold(self, extra: tuple[int, Arrays, dict[int, dict[str, Any]]], streams: dict[str, Any] | None) -> None:
         """Folds the segments, and the one being inserted, into one pack of the steps since the last fold;
         past COMPACT_EVERY packs, everything into the snapshot instead.
 
@@ -171,11 +184,12 @@ class ReplayStore:
         merged = {k: np.concatenate([part[k], chunk[k]]) for k in part}
         top = self.n + len(chunk["split"])
         kept = {t: e for t, e in {**self.events, **events}.items() if t <= top}  # Events are small: all of them.
+        last = streams if len(chunk["split"]) else self.streams  # The streams after step `top`.
         if start == 0:
-            self._save("snapshot.npz", 0, merged, kept)
+            self._save("snapshot.npz", 0, merged, kept, last)
             replaced, self.packs = self.segments + self.packs, []
         else:
-            self.packs.append(self._save(f"pack-{start:012d}-{time.time_ns():020d}.npz", start, merged, kept))
+            self.packs.append(self._save(f"pack-{start:012d}-{time.time_ns():020d}.npz", start, merged, kept, last))
             replaced = self.segments
         for path in replaced:
             path.unlink(missing_ok=True)
@@ -216,6 +230,7 @@ class ReplayStore:
 
     def _load_file(self, path: Path) -> None:
         with np.load(path) as data:
-            chunk = {k: data[k] for k in data.files if k not in ("seq", "events")}
+            chunk = {k: data[k] for k in data.files if k not in ("seq", "events", "streams")}
             events = {int(t): e for t, e in json.loads(str(data["events"])).items()}
-            self.insert(int(data["seq"]), chunk, events, persist=False)
+            streams = json.loads(str(data["streams"])) if "streams" in data.files else None  # (older files: none)
+            self.insert(int(data["seq"]), chunk, events, persist=False, streams=streams)

@@ -25,13 +25,19 @@ class ScoreBoard:
     `stale_steps` env steps older than the newest report: a learner that restarted from an
     older checkpoint is not followed until it has measured again (docs/architecture.md).
 
+    In lockstep (`lockstep=True`) no report is stale and a down learner's report still counts: the
+    learners are never more than a step apart, and a learner that is down holds the tag at its last
+    report (0 if none) until it is back and has measured again, so the scores pushed for a step are
+    always every agent's scores of that step, as the serial runner has them.
+
     Args:
         groups: the agent indices of each learner.
         stale_steps: how far behind the newest report one may be.
+        lockstep: the service runs in lockstep (tolerance 0, weights every step).
     """
 
-    def __init__(self, groups: list[list[int]], stale_steps: int) -> None:
-        self.groups, self.stale_steps = groups, stale_steps
+    def __init__(self, groups: list[list[int]], stale_steps: int, lockstep: bool = False) -> None:
+        self.groups, self.stale_steps, self.lockstep = groups, stale_steps, lockstep
         self.k = sum(len(g) for g in groups)
         self.reports: list[Report | None] = [None] * len(groups)
         self.down: list[bool] = [False] * len(groups)
@@ -70,6 +76,8 @@ class ScoreBoard:
 
     def fresh(self, j: int) -> bool:
         r = self.reports[j]
+        if self.lockstep:
+            return r is not None
         return r is not None and not self.down[j] and r.env_steps >= self.newest - self.stale_steps
 
     def tag(self) -> int:
@@ -83,7 +91,7 @@ class ScoreBoard:
         for j, r in enumerate(self.reports):
             if self.ended(j):
                 continue
-            if r is None and not self.down[j]:
+            if r is None and (not self.down[j] or self.lockstep):
                 steps.append(0)
             elif r is not None and self.fresh(j):
                 steps.append(r.env_steps)

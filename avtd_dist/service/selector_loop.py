@@ -52,7 +52,8 @@ class SelectorLoop:
         self.telemetry, self.restarts = telemetry, restarts
         # Pushes are ordered by (start time, count): a restarted selector's come after the old one's.
         self.incarnation, self.pushes = time.time_ns(), 0
-        self.board = ScoreBoard(learner_groups(config), stale_steps=2 * config.avtd.validate_every)
+        self.board = ScoreBoard(learner_groups(config), stale_steps=2 * config.avtd.validate_every,
+                                lockstep=config.service.lockstep)
         self.lock = threading.Lock()
         self.stopping = False
         self.outstanding: dict[int, tuple[Call, float]] = {}  # Learner → (its poll, when it was sent).

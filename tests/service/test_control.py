@@ -46,6 +46,22 @@ def test_stale_or_missing_reports_are_not_selectable():
     assert board.greedy() == 1 and board.tag() == 250
 
 
+def test_in_lockstep_a_down_or_behind_learner_holds_the_tag_with_its_scores():
+    board = ScoreBoard([[0], [1, 2]], stale_steps=100, lockstep=True)
+    board.offer(0, {"env_steps": 100, "scores": [5.0]})
+    board.offer(1, {"env_steps": 100, "scores": [3.0, 4.0]})
+    assert board.tag() == 100
+    board.mark_down(1)  # Restarting: its scores of step 100 are still step 100's, and it holds the tag.
+    board.offer(0, {"env_steps": 200, "scores": [6.0]})
+    assert board.tag() == 100 and board.vector() == [6.0, 3.0, 4.0]
+    board.offer(1, None)  # Back from its checkpoint, no report yet: the tag waits for it.
+    assert board.tag() == 0
+    board.offer(1, {"env_steps": 50, "scores": [1.0, 1.0]})  # Catching up: far behind, yet not skipped.
+    assert board.tag() == 50 and board.vector()[1:] == [1.0, 1.0]
+    board.offer(1, {"env_steps": 200, "scores": [3.5, 4.5]})
+    assert board.tag() == 200 and board.vector() == [6.0, 3.5, 4.5]
+
+
 def test_score_pushes_that_arrive_late_are_dropped():
     order = PushOrder()
     assert order.accept((100, 1)) and order.accept((100, 3))

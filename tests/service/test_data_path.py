@@ -105,6 +105,24 @@ def test_replay_restart_reloads_everything_it_acknowledged(tmp_path, monkeypatch
     assert again.worker_state()["nan_rejections"] == 1 and again.worker_state()["next_episode"] == 11
 
 
+def test_the_env_workers_streams_are_kept_with_the_last_step_across_a_replay_restart(tmp_path, monkeypatch):
+    import avtd_dist.service.replay_store as rs
+
+    monkeypatch.setattr(rs, "COMPACT_EVERY", 3)  # Through segments, packs and the snapshot.
+    store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
+    assert store.worker_state()["streams"] is None
+    for s in range(40):
+        store.insert(s, chunk(s, 1), None, streams={"after": s + 1, "big": 2**100 + s})
+        if s % 7 == 0:  # An old re-send (a lost acknowledgement) does not take the streams back.
+            store.insert(s, chunk(s, 1), None, streams={"after": s + 1, "big": 0})
+        assert store.worker_state()["streams"] == {"after": s + 1, "big": 2**100 + s}
+    store.insert(35, chunk(35, 5), None, streams={"after": 999})  # All duplicates, ending before step 40.
+    store.insert(40, chunk(40, 0), {40: {"env_steps": 40}})  # An events-only insert keeps them too.
+    assert store.worker_state()["streams"] == {"after": 40, "big": 2**100 + 39}
+    again = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)
+    assert again.n == 40 and again.worker_state()["streams"] == {"after": 40, "big": 2**100 + 39}
+
+
 def test_replay_persistence_writes_each_step_a_bounded_number_of_times(tmp_path, monkeypatch):
     import avtd_dist.service.replay_store as rs
 
@@ -112,9 +130,9 @@ def test_replay_persistence_writes_each_step_a_bounded_number_of_times(tmp_path,
     written = [0]  # Step rows written to disk (segments, packs, snapshots).
     save = ReplayStore._save
 
-    def counting_save(self, name, seq, chunk, events):  # noqa: ANN001, ANN202
+    def counting_save(self, name, seq, chunk, events, streams=None):  # noqa: ANN001, ANN202
         written[0] += len(chunk["split"])
-        return save(self, name, seq, chunk, events)
+        return save(self, name, seq, chunk, events, streams)
 
     monkeypatch.setattr(ReplayStore, "_save", counting_save)
     store = ReplayStore(OBS, ACT, 500, tmp_path, block_size=16)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from avtd_dist import rundir
@@ -22,22 +23,41 @@ KEYS = ("env_steps", "greedy_agent", "eval_return", "train_episodes", "heldout_e
 AGENT_KEYS = ("valid_td", "train_td", "q_gap", "mc_bias", "eval_return", "updates", "selected_frac", "resets")
 
 
-def run_components(config, block_size: int) -> list[dict]:  # noqa: ANN001
-    """The service's data flow in one process: env core → replay store → learner cores → scoreboard → env core."""
+def run_components(config, block_size: int, checkpoints=None, restart_learner_at: int = 0,  # noqa: ANN001
+                   restart_env_at: int = 0, store_out: list | None = None) -> list[dict]:
+    """The service's data flow in one process: env core → replay store → learner cores → scoreboard → env core.
+
+    restart_learner_at: after that step, learner 0 is rebuilt from its last checkpoint (in `checkpoints`)
+    with an empty replica and catches up, as a restarted learner actor does; restart_env_at: after
+    that step, the env core is rebuilt from the replay's worker_state(), as a restarted env worker is,
+    and gets the weights and the scores the others have (as the selector pushes them again).
+    """
     env = EnvCore(config, ReplayStore(1, 1, 1, None, 1).worker_state())
     store = ReplayStore(env.obs_dim, env.act_dim, config.steps, None, block_size)
     groups = learner_groups(config)
-    cores = [LearnerCore(config, j, g, env.obs_dim, env.act_dim, block_size, None) for j, g in enumerate(groups)]
-    board = ScoreBoard(groups, stale_steps=2 * config.avtd.validate_every)
+    cores = [LearnerCore(config, j, g, env.obs_dim, env.act_dim, block_size, checkpoints) for j, g in enumerate(groups)]
+    board = ScoreBoard(groups, stale_steps=2 * config.avtd.validate_every, lockstep=True)
     evaluator = EvaluatorCore(config, env.obs_dim, env.act_dim)
     out = []
     for j, core in enumerate(cores):
         env.bank.load(j, core.learner.group.actor_state(), 0)
     while env.env_steps < config.steps:
+        if env.env_steps and env.env_steps == restart_learner_at:
+            cores[0] = LearnerCore(config, 0, groups[0], env.obs_dim, env.act_dim, block_size, checkpoints)
+            assert cores[0].restored and cores[0].steps_done < env.env_steps  # Behind: it redoes steps.
+            board.offer(0, cores[0].report)  # No report yet: the tag is held.
+            assert board.tag() == 0
+        if env.env_steps and env.env_steps == restart_env_at:
+            tag, vector = env.score_tag, [float(x) for x in env.selector.scores]
+            env = EnvCore(config, store.worker_state())
+            assert env.restored_score_tag == tag
+            env.set_scores(tag, vector)
+            for j, core in enumerate(cores):
+                env.bank.load(j, core.learner.group.actor_state(), core.updates)
         env.step()
         s = env.env_steps
         seq, chunk, events = env.chunk()
-        env.resend.ack(store.insert(seq, chunk, events))
+        env.resend.ack(store.insert(seq, chunk, events, streams=env.streams()))
         for j, core in enumerate(cores):
             data = store.since(*core.cursors())
             core.receive(data, data["train"][0], data["heldout"][0])  # Handles are the arrays off Ray.
@@ -53,6 +73,8 @@ def run_components(config, block_size: int) -> list[dict]:  # noqa: ANN001
             out.append(evaluator.record(env.eval_point(), [c.snapshots.pop(s) for c in cores], 0.0))
     limiter = RateLimiter.from_config(config)
     assert all(c.updates == limiter.target(store.train.available) for c in cores)
+    if store_out is not None:
+        store_out.append(store)
     return out
 
 
@@ -71,3 +93,33 @@ def test_components_reproduce_the_serial_runner(tmp_path, make_config, agents_pe
         assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
         for name in config.agents:
             assert {k: a["agents"][name][k] for k in AGENT_KEYS} == {k: b["agents"][name][k] for k in AGENT_KEYS}
+
+
+def test_restarted_learner_and_env_worker_keep_the_run_exactly(tmp_path, make_config):
+    """A learner rebuilt from its checkpoint redoes the steps since then on the replay's timeline, and an
+    env worker rebuilt from the replay continues its random streams and the open episode: the run's
+    records and every row of its replay are those of the uninterrupted run."""
+    config = make_config(steps=400, eval_every=200, warmup=60, agents=("ln", "wd0.01", "droq0.01"))
+    config = dataclasses.replace(config, service=dataclasses.replace(config.service, agents_per_learner=2,
+                                                                     learner_checkpoint_every=50))
+    full_store: list = []
+    full = [rundir._clean(r) for r in run_components(config, 64, store_out=full_store)]
+    again_store: list = []
+    # The learner restarts at 230 from its checkpoint of about 100 steps earlier; the env worker at 333,
+    # inside an episode (Pendulum's are 200 steps) and between two score steps.
+    again = [rundir._clean(r) for r in run_components(config, 64, checkpoints=tmp_path / "ckpt", restart_learner_at=230,
+                                                      restart_env_at=333, store_out=again_store)]
+    assert [r["env_steps"] for r in again] == [200, 400] and again[-1]["greedy_agent"] is not None
+    for a, b in zip(full, again, strict=True):
+        assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
+        for name in config.agents:
+            assert {k: a["agents"][name][k] for k in AGENT_KEYS} == {k: b["agents"][name][k] for k in AGENT_KEYS}
+    x, y = full_store[0], again_store[0]
+    for k, v in x.timeline.items():
+        np.testing.assert_array_equal(v, y.timeline[k], err_msg=k)
+    for buf in ("train", "heldout"):
+        a, b = getattr(x, buf), getattr(y, buf)
+        assert a.available == b.available
+        for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode"):
+            np.testing.assert_array_equal(a.field(name, np.arange(a.available)), b.field(name, np.arange(b.available)),
+                                          err_msg=f"{buf}.{name}")

@@ -92,6 +92,27 @@ def test_a_silent_learner_is_not_waited_for_until_it_answers(make_config):
     assert loop.live() == [0, 1] and loop.updates[1] >= 17
 
 
+def test_in_lockstep_a_down_learner_is_waited_for_until_it_is_back(make_config, monkeypatch):
+    import avtd_dist.service.env_loop as env_loop
+
+    monkeypatch.setattr(env_loop, "DOWN_RETRY_S", 0.01)
+    config = make_config(steps=40, avtd=dataclasses.replace(make_config().avtd, selection="random"))
+    core = EnvCore(config, FRESH)
+    weights = [{k: v.clone() for k, v in a.state_dict().items()} for a in core.bank.actors]
+    up, down = FakeLearner(weights[0]), FakeLearner(weights[1])
+    loop, _, _ = env_setup(config, learners=[up, down])
+    assert loop.lockstep
+    down.down = 10**9  # Down from the start of step 1 …
+    done = threading.Event()
+    runner = threading.Thread(target=lambda: (loop.run(), done.set()), daemon=True)
+    runner.start()
+    assert not done.wait(0.5) and loop.core.env_steps == 1  # … so the env worker waits at step 1.
+    down.down = 0  # Back (restarted from its checkpoint, caught up).
+    assert done.wait(30) and loop.core.env_steps == 40
+    asked = [c[0] for c in down.calls if c[2]]
+    assert asked[-40:] == list(range(1, 41))  # Then every step with it again, none skipped.
+
+
 def test_weights_sync_every_n_steps_and_lockstep_waits_for_every_step(make_config):
     config = make_config(steps=120, service=dataclasses.replace(make_config().service, tolerance=10**6,
                                                                 weight_sync_every=10))
