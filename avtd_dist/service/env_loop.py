@@ -32,7 +32,7 @@ from avtd_dist.service.scoreboard import PushOrder
 DOWN_RETRY_S = 2.0  # A learner that did not answer is asked again after this long.
 LOCKSTEP_DOWN_S = 600.0  # Lockstep waits this long for a restarting learner before it goes on without it.
 LEARNER_TIMEOUT_S = 30.0  # A learner this long silent is taken as down (restarting) for now.
-SCORES_TIMEOUT_S = 60.0
+SCORES_TIMEOUT_S = LOCKSTEP_DOWN_S  # Lockstep waits as long for scores (a restarting selector or learner).
 INSERT_TIMEOUT_S = 120.0
 REPLAY_RETRY_S = 0.5
 

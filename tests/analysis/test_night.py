@@ -35,6 +35,7 @@ def test_night_scale_is_offline_on_two_dmc_tasks(tmp_path: Path) -> None:
     assert scale.table2_modes == ("shuffled",) and len(scale.tandem_seeds) >= 2
 
 
+@pytest.mark.slow
 def test_a_resumed_tandem_experiment_keeps_the_utds_that_finished(tiny_dataset: Path, tmp_path: Path) -> None:
     config = tandem.TandemConfig(dataset=str(tiny_dataset), mode="shuffled", utds=(1, 2), warmup=300,
                                  eval_every=200, eval_episodes=1, mc_trajectories=1,

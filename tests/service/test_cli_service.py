@@ -158,3 +158,69 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
     assert data.header["env_steps"] == STEPS
     assert (data.header["counts"]["train"], data.header["counts"]["heldout"]) == (check["train"], check["heldout"])
     assert len(data.train["reward"]) + len(data.heldout["reward"]) == STEPS
+
+
+LOCKSTEP_STEPS = 600
+
+
+def _lockstep_args() -> list[str]:
+    """ARGS in lockstep (tolerance 0, weights every step: the default) and 600 steps."""
+    out, skip = [], 0
+    for a in ARGS:
+        if skip:
+            skip -= 1
+            continue
+        if a in ("--service.tolerance", "--service.weight-sync-every", "--steps", "--eval-every"):
+            skip = 1
+            continue
+        out.append(a)
+    return [*out, "--steps", str(LOCKSTEP_STEPS), "--eval-every", "300"]
+
+
+def test_in_lockstep_a_killed_driver_then_resume_equals_the_uninterrupted_run(tmp_path):
+    env = dict(os.environ)
+    env.pop("RAY_ADDRESS", None)
+    args = _lockstep_args()
+    full = subprocess.run([CLI, "train", *args, "--run-dir", str(tmp_path / "full")], env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert full.returncode == 0, full.stderr[-3000:]
+    run_dir = tmp_path / "killed"
+    proc = subprocess.Popen([CLI, "train", *args, "--run-dir", str(run_dir)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 600
+        while True:  # Killed once the replay holds 250 steps: inside an episode, between checkpoints.
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the run did not get under way"
+            n = ReplayStore(3, 1, LOCKSTEP_STEPS, run_dir / "checkpoints" / "replay", block_size=10**6).n \
+                if (run_dir / "checkpoints" / "replay").exists() else 0
+            if n >= 250:
+                break
+            time.sleep(0.5)
+        proc.kill()
+        proc.wait(timeout=60)
+        for pid in wait_gone(proc.pid):
+            os.kill(pid, signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    stopped = ReplayStore(3, 1, LOCKSTEP_STEPS, run_dir / "checkpoints" / "replay", block_size=10**6).n
+    assert 250 <= stopped < LOCKSTEP_STEPS
+    assert resume(run_dir)["env_steps"] == LOCKSTEP_STEPS
+
+    def course(d: Path) -> list[dict]:
+        return [{k: v for k, v in json.loads(x).items() if k != "wall_time_s"}
+                for x in (d / "metrics.jsonl").read_text().splitlines()]
+
+    assert [r["env_steps"] for r in course(run_dir)] == [300, 600]
+    assert course(run_dir) == course(tmp_path / "full")
+    a, b = (ReplayStore(3, 1, LOCKSTEP_STEPS, d / "checkpoints" / "replay", block_size=10**6)
+            for d in (tmp_path / "full", run_dir))
+    for k, v in a.timeline.items():
+        np.testing.assert_array_equal(v, b.timeline[k], err_msg=k)
+    for split in ("train", "heldout"):
+        x, y = getattr(a, split), getattr(b, split)
+        assert x.available == y.available
+        for name in ("obs", "action", "reward", "next_obs"):
+            np.testing.assert_array_equal(x.field(name, np.arange(x.available)), y.field(name, np.arange(y.available)),
+                                          err_msg=f"{split}.{name}")

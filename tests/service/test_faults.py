@@ -172,3 +172,62 @@ def test_a_stop_that_cannot_end_the_stepping_thread_says_so_and_a_later_stop_los
         service.kill()
     assert status["env_steps"] > 200 and status["acked"] == status["env_steps"]
     assert replay["env_steps"] == status["env_steps"]
+
+
+def _lockstep_run(config, run_dir, kills=()):  # noqa: ANN001, ANN202
+    """Runs the service to its budget, SIGKILLing each (actor, step) of `kills` once the replay reaches
+    the step; returns the metrics records."""
+    run = rundir.create(dataclasses.replace(config, run_dir=str(run_dir)))
+    config = dataclasses.replace(config, run_dir=str(run))
+    service = Service(config, run)
+    service.start()
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(record=service.run()), daemon=True)
+    runner.start()
+    try:
+        for name, at in kills:
+            wait_for_steps(service, at)
+            pid = service.pids()[name]
+            os.kill(pid, signal.SIGKILL)
+            deadline = time.monotonic() + 120
+            while service.pids()[name] == pid:
+                assert time.monotonic() < deadline, f"{name} was not restarted"
+                time.sleep(0.5)
+        runner.join(timeout=600)
+        assert not runner.is_alive(), "the run did not finish"
+    finally:
+        service.kill()
+    assert result["record"]["env_steps"] == config.steps
+    return rundir.MetricsLog(run).read()
+
+
+def test_in_lockstep_every_actor_kind_can_be_killed_without_changing_the_run(ray_local, tmp_path, make_config):
+    """A seeded lockstep run whose learner, selector, env worker and replay are each SIGKILLed once
+    equals the uninterrupted run: every row of D and D_heldout, the step timeline (splits, acting
+    agents, episode ends) and metrics.jsonl apart from wall times."""
+    config = make_config(backend="ray", steps=600, warmup=100, eval_every=300,
+                         avtd=AVTDConfig(validate_every=50, heldout_every=2),
+                         service=ServiceConfig(learner_checkpoint_every=100, max_restarts=2))
+    assert config.service.lockstep
+    full = _lockstep_run(config, tmp_path / "full")
+    # The learner at 250 (its checkpoint is up to 100 updates older), the env worker at 430 (inside an
+    # episode: Pendulum's are 200 steps).
+    killed = _lockstep_run(config, tmp_path / "killed",
+                           kills=(("learner0", 250), ("selector", 330), ("env_worker", 430), ("replay", 520)))
+    assert [r["env_steps"] for r in killed] == [300, 600] and killed[-1]["greedy_agent"] is not None
+
+    def course(r: dict) -> dict:
+        return {k: v for k, v in rundir._clean(r).items() if k != "wall_time_s"}
+
+    assert [course(r) for r in killed] == [course(r) for r in full]
+    stores = [ReplayStore(3, 1, config.steps, tmp_path / d / "checkpoints" / rundir.REPLAY_DIR, block_size=256)
+              for d in ("full", "killed")]
+    for k, v in stores[0].timeline.items():
+        np.testing.assert_array_equal(v, stores[1].timeline[k], err_msg=k)
+    np.testing.assert_array_equal(stores[0].episode, stores[1].episode)
+    for split in ("train", "heldout"):
+        a, b = getattr(stores[0], split), getattr(stores[1], split)
+        assert a.available == b.available
+        for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated"):
+            np.testing.assert_array_equal(a.field(name, np.arange(a.available)), b.field(name, np.arange(b.available)),
+                                          err_msg=f"{split}.{name}")

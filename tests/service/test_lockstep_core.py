@@ -95,6 +95,7 @@ def test_components_reproduce_the_serial_runner(tmp_path, make_config, agents_pe
             assert {k: a["agents"][name][k] for k in AGENT_KEYS} == {k: b["agents"][name][k] for k in AGENT_KEYS}
 
 
+@pytest.mark.slow
 def test_restarted_learner_and_env_worker_keep_the_run_exactly(tmp_path, make_config):
     """A learner rebuilt from its checkpoint redoes the steps since then on the replay's timeline, and an
     env worker rebuilt from the replay continues its random streams and the open episode: the run's
