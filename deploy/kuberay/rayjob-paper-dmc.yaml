@@ -58,8 +58,9 @@ spec:
             limits: {cpu: "1", memory: 1Gi}
   rayClusterSpec:
     rayVersion: "2.61.0"
-    # Ray token authentication, set up by the operator (KubeRay ≥ 1.5.1): it puts RAY_AUTH_MODE=token and
-    # the Secret's auth_token into every Ray container, and its own job-status calls carry the token.
+    # Ray token authentication, set up by the operator: it puts RAY_AUTH_MODE=token and the Secret's
+    # auth_token into every Ray container, and its own job-status calls carry the token. `secretName` is
+    # newer than KubeRay 1.5's API (deploy/README.md, Security, says what to do with such an operator).
     authOptions:
       mode: token
       secretName: avtd-ray-auth

@@ -186,3 +186,38 @@ def test_one_ray_version_everywhere_and_the_image_caches_its_dependencies() -> N
     assert {".git", ".venv", "runs", "tests"} <= set(ignored)
     monitor = next(d for d in load_all(PODMONITOR) if d["metadata"]["name"] == "avtd-dist")
     assert monitor["metadata"]["labels"]["release"] == "kube-prometheus-stack"  # kube-prometheus-stack's selector.
+
+
+def test_the_rayjob_uses_only_fields_and_values_kuberays_v1_api_defines() -> None:
+    """The RayJob's keys against KubeRay's v1 types (field names, required fields, the auth mode's enum;
+    kuberay_v1_fields.json says where they come from): an unknown or misspelt field fails here rather
+    than in `kubectl apply`. The full CRD (its OpenAPI schema, the pod templates) is not checked."""
+    api = json.loads((Path(__file__).parent / "kuberay_v1_fields.json").read_text())
+
+    def check(obj: dict, kind: str, where: str) -> None:
+        unknown = sorted(set(obj) - set(api[kind]["fields"]))
+        assert not unknown, f"{where}: {unknown} are not fields of KubeRay's {kind}"
+        missing = sorted(set(api[kind]["required"]) - set(obj))
+        assert not missing, f"{where}: {kind} requires {missing}"
+
+    job = {d["kind"]: d for d in load_all(RAYJOB)}["RayJob"]
+    check(job, "RayJob", "RayJob")
+    check(job["spec"], "RayJobSpec", "spec")
+    cluster = job["spec"]["rayClusterSpec"]
+    check(cluster, "RayClusterSpec", "spec.rayClusterSpec")
+    check(cluster["headGroupSpec"], "HeadGroupSpec", "headGroupSpec")
+    for i, group in enumerate(cluster["workerGroupSpecs"]):
+        check(group, "WorkerGroupSpec", f"workerGroupSpecs[{i}]")
+        assert 0 <= group["minReplicas"] <= group["replicas"] <= group["maxReplicas"], group["groupName"]
+    assert len({g["groupName"] for g in cluster["workerGroupSpecs"]}) == len(cluster["workerGroupSpecs"])
+    auth = cluster["authOptions"]
+    check(auth, "AuthOptions", "authOptions")
+    assert auth["mode"] in api["AuthOptions"]["mode"] and auth["mode"] == "token"
+    # A field newer than KubeRay 1.5's types is named in the deploy README with the version it needs.
+    readme = (DEPLOY / "README.md").read_text()
+    for field in set(auth) & set(api["AuthOptions"]["added_after_1_5"]):
+        assert f"authOptions.{field}" in readme, field
+    for key in ("rayStartParams",):
+        assert all(isinstance(v, str) for v in cluster["headGroupSpec"][key].values())  # map[string]string
+        for group in cluster["workerGroupSpecs"]:
+            assert all(isinstance(v, str) for v in group[key].values())
