@@ -51,9 +51,10 @@ class SACConfig:
     """Target entropy H̄; None means −|A|/2 (jaxrl's default)."""
     backup: Literal["entropy", "deterministic"] = "entropy"
     """Critic target: SAC's entropy backup, or a′ = tanh(mean) with no entropy term (offline analysis)."""
-    log_std: Literal["clip", "tanh"] = "clip"
-    """How the policy's log-std head is bounded to [−10, 2]: "clip" clamps it (jaxrl; σ ≈ 1 at init),
-    "tanh" maps it through −10 + 12·(1 + tanh(x))/2 (rl_with_resets; σ ≈ e⁻⁴ at init)."""
+    log_std: Literal["clip", "tanh"] = "tanh"
+    """How the policy's log-std head is bounded to [−10, 2]: "tanh" maps it through −10 + 12·(1 + tanh(x))/2
+    (rl_with_resets; σ ≈ e⁻⁴ at init), "clip" clamps it (jaxrl; σ ≈ 1 at init). docs/reproduction.md §10
+    measures both against rl_with_resets' published SAC returns."""
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",

@@ -83,7 +83,7 @@ class TanhGaussianActor(nn.Module):
     hidden: Sequence[EnsembleLinear]  # An nn.ModuleList (typed for the checker, which sees Module | Tensor).
 
     def __init__(self, members: int, obs_dim: int, act_dim: int, hidden: Sequence[int],
-                 log_std: str = "clip") -> None:
+                 log_std: str = "tanh") -> None:
         super().__init__()
         if log_std not in LOG_STD_FORMS:
             raise ValueError(f"log-std form must be one of {', '.join(LOG_STD_FORMS)}; got {log_std!r}")

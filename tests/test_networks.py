@@ -183,6 +183,6 @@ def test_the_two_log_std_forms() -> None:
 
 
 def test_sac_log_std_is_a_config_field() -> None:
-    assert SACConfig().log_std == "clip"
+    assert SACConfig().log_std == "tanh"  # The form nearer rl_with_resets' published returns (§10).
     with pytest.raises(ConfigError, match="sac.log_std"):
         ExperimentConfig(sac=SACConfig(log_std="softplus"))  # type: ignore[arg-type]

@@ -64,7 +64,7 @@ def plan(out: Path, envs: Sequence[str], forms: Sequence[str], seeds: Sequence[i
                 d = run_dir(out, env, form, seed)
                 config = run_config(env, form, seed, steps, d)
                 if (d / rundir.CONFIG).exists():
-                    if rundir.open_existing(d) != config:
+                    if dataclasses.replace(rundir.open_existing(d), run_dir=config.run_dir) != config:
                         raise ConfigError("out", f"{d} holds a run with another config; use another --out")
                 else:
                     rundir.create(config)

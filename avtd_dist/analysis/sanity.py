@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import statistics
 from collections.abc import Sequence
 from pathlib import Path
@@ -134,11 +135,15 @@ def run_study(out: Path, seeds: Sequence[int], steps: int, selections: Sequence[
         for selection in selections:
             run_dir = out / selection / f"seed{seed}"
             config = study_config(seed, steps, selection, run_dir, candidates)
+            records = []
             if (run_dir / rundir.CONFIG).exists():  # Done in an earlier sitting: read its records.
-                if rundir.open_existing(run_dir) != config:
+                if dataclasses.replace(rundir.open_existing(run_dir), run_dir=config.run_dir) != config:
                     raise ConfigError("out", f"{run_dir} holds a run of another study; use another --out")
                 records = rundir.MetricsLog(run_dir).read()
-            else:
+                if not records or records[-1]["env_steps"] < steps:  # Stopped part-way: run it again.
+                    shutil.rmtree(run_dir)
+                    records = []
+            if not records:
                 path = rundir.create(config)
                 SerialRunner(dataclasses.replace(config, run_dir=str(path)), path).run()
                 records = rundir.MetricsLog(path).read()

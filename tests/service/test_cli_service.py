@@ -177,6 +177,18 @@ def _lockstep_args() -> list[str]:
     return [*out, "--steps", str(LOCKSTEP_STEPS), "--eval-every", "300"]
 
 
+def steps_held(run_dir: Path) -> int:
+    """The steps the run's replay has persisted (0 while it has none, or while a fold replaces the files
+    being read: read again)."""
+    folder = run_dir / "checkpoints" / "replay"
+    if not any(folder.glob("seg-*.npz")):  # (Not made here: a run directory that holds one is refused.)
+        return 0
+    try:
+        return ReplayStore(3, 1, LOCKSTEP_STEPS, folder, block_size=10**6).n
+    except (OSError, ValueError, EOFError):
+        return 0
+
+
 def test_in_lockstep_a_killed_driver_then_resume_equals_the_uninterrupted_run(tmp_path):
     env = dict(os.environ)
     env.pop("RAY_ADDRESS", None)
@@ -192,9 +204,7 @@ def test_in_lockstep_a_killed_driver_then_resume_equals_the_uninterrupted_run(tm
         while True:  # Killed once the replay holds 250 steps: inside an episode, between checkpoints.
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the run did not get under way"
-            n = ReplayStore(3, 1, LOCKSTEP_STEPS, run_dir / "checkpoints" / "replay", block_size=10**6).n \
-                if (run_dir / "checkpoints" / "replay").exists() else 0
-            if n >= 250:
+            if steps_held(run_dir) >= 250:
                 break
             time.sleep(0.5)
         proc.kill()
