@@ -59,6 +59,7 @@ def test_lockstep_service_reproduces_the_serial_runner(ray_local, tmp_path, make
     assert (ray_dir / "metrics.jsonl").read_text() == logged
 
 
+@pytest.mark.slow
 def test_every_actor_that_runs_networks_takes_the_runs_torch_settings(ray_local, tmp_path, make_config):
     config = make_config(backend="ray", matmul_precision="medium", torch_threads=1)
     service = Service(config, rundir.create(dataclasses.replace(config, run_dir=str(tmp_path / "run"))))
