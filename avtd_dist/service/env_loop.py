@@ -148,9 +148,10 @@ class EnvLoop:
         restarting from its checkpoint and will redo the steps since then exactly."""
         core = self.core
         self.sync(self.live(), min_steps=s, weights=True, wait_s=LEARNER_TIMEOUT_S)
-        retired = core.retired
         since = time.monotonic()
         while not self.stopping:
+            with self.cond:  # Retired agents, those of scores pushed but not yet taken included.
+                retired = {*core.retired, *(int(a) for a in (self.pending_scores or (0, [], {}))[2])}
             behind = [j for j in range(len(self.learners)) if self.steps_done[j] < s
                       and not all(i in retired for i in self.groups[j])]
             if not behind:

@@ -94,7 +94,7 @@ def test_repro_end_to_end_micro(tmp_path: Path) -> None:
     jobs = repro.tandem_configs(MICRO, tmp_path)
     repro.run_tandem(jobs, workers=1)
     texts = tables.build([tmp_path / "runs"], [d for _, d in jobs], tmp_path / "report", "minmax", plots=False)
-    assert set(texts) == {"table1", "table1_paper", "aggregate", "returns", "table2"}
+    assert set(texts) == {"table1", "table1_paper", "aggregate", "returns", "table2", "critic_scale"}
     t2 = list(csv.DictReader((tmp_path / "report" / "table2_selection_rank.csv").open()))
     assert 1.0 <= float(t2[-1]["valid_td"]) <= 2.0  # Ranks among two UTDs.
 
