@@ -41,6 +41,17 @@ def wait_for_steps(service: Service, steps: int, timeout: float = 300) -> int:
     raise AssertionError(f"the run did not reach {steps} steps in {timeout}s")
 
 
+def kill_and_await_restart(service: Service, name: str, timeout: float = 120) -> int:
+    """SIGKILLs actor `name`'s worker process and waits until Ray has restarted it in a new one; its old pid."""
+    pid = service.pids()[name]
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + timeout
+    while service.pids()[name] == pid:
+        assert time.monotonic() < deadline, f"{name} was not restarted"
+        time.sleep(0.5)
+    return pid
+
+
 class RestartWatch:
     """Scrapes the endpoint every 0.3 s while the run lasts; keeps the highest restart count per series.
 
@@ -92,14 +103,7 @@ def test_killed_actors_recover_without_losing_or_duplicating_a_step(ray_local, t
     try:
         for name, at in (("learner0", 300), ("replay", 650), ("selector", 950), ("env_worker", 1200)):
             wait_for_steps(service, at)
-            pid = service.pids()[name]
-            os.kill(pid, signal.SIGKILL)
-            killed.append((name, pid))
-            # Ray restarts it in a new process.
-            deadline = time.monotonic() + 120
-            while service.pids()[name] == pid:
-                assert time.monotonic() < deadline, f"{name} was not restarted"
-                time.sleep(0.5)
+            killed.append((name, kill_and_await_restart(service, name)))
         runner.join(timeout=600)
         assert not runner.is_alive(), "the run did not finish after the kills"
         assert rundir.metrics_endpoint(config) == port  # The restarted selector took the same port.
@@ -187,12 +191,7 @@ def _lockstep_run(config, run_dir, kills=()):  # noqa: ANN001, ANN202
     try:
         for name, at in kills:
             wait_for_steps(service, at)
-            pid = service.pids()[name]
-            os.kill(pid, signal.SIGKILL)
-            deadline = time.monotonic() + 120
-            while service.pids()[name] == pid:
-                assert time.monotonic() < deadline, f"{name} was not restarted"
-                time.sleep(0.5)
+            kill_and_await_restart(service, name)
         runner.join(timeout=600)
         assert not runner.is_alive(), "the run did not finish"
     finally:
