@@ -213,7 +213,7 @@ class LearnerCore:
         return {"learner": self.learner.state_dict(), "steps_done": self.steps_done,
                 "train_visible": train, "heldout_visible": heldout,
                 "snapshots": self.snapshots, "next_checkpoint": self.next_checkpoint, "names": self.names,
-                "retired": list(self.retired), "prune_data": self.prune_data}
+                "retired": list(self.retired), "prune_data": self.prune_data, "report": self.report}
 
     def save_checkpoint(self) -> None:
         assert self.path is not None
@@ -230,6 +230,9 @@ class LearnerCore:
         self.retired = retired
         state = restore_learner(self.learner, self.path)
         self.prune_data = state.get("prune_data", {})
+        # The scores of the last validation before the checkpoint: a learner checkpointed right at a
+        # stop measures again only at the next validation step, and lockstep waits for its scores first.
+        self.report = state.get("report")
         self.steps_done = state["steps_done"]
         self.train.inserted, self.heldout.inserted = state["train_visible"], state["heldout_visible"]
         self.snapshots = state["snapshots"]

@@ -45,8 +45,8 @@ def run_components(config, block_size: int, checkpoints=None, restart_learner_at
         if env.env_steps and env.env_steps == restart_learner_at:
             cores[0] = LearnerCore(config, 0, groups[0], env.obs_dim, env.act_dim, block_size, checkpoints)
             assert cores[0].restored and cores[0].steps_done < env.env_steps  # Behind: it redoes steps.
-            board.offer(0, cores[0].report)  # No report yet: the tag is held.
-            assert board.tag() == 0
+            board.offer(0, cores[0].report)  # The report of its checkpoint: the tag is held there.
+            assert board.tag() < env.env_steps
         if env.env_steps and env.env_steps == restart_env_at:
             tag, vector = env.score_tag, [float(x) for x in env.selector.scores]
             env = EnvCore(config, store.worker_state())
@@ -93,6 +93,36 @@ def test_components_reproduce_the_serial_runner(tmp_path, make_config, agents_pe
         assert {k: a[k] for k in KEYS} == {k: b[k] for k in KEYS}
         for name in config.agents:
             assert {k: a["agents"][name][k] for k in AGENT_KEYS} == {k: b["agents"][name][k] for k in AGENT_KEYS}
+
+
+def test_a_learner_checkpointed_at_a_stop_keeps_its_scores(tmp_path, make_config):
+    """A learner stopped (and checkpointed) right after a validation step measures again only at the
+    next one, after the env worker's next steps; a lockstep env worker resumed there waits for the
+    scores of the step it stopped at. So the checkpoint keeps the learner's last report: without it
+    the resumed run's scoreboard would hold its tag at 0 and the run would wait for ever."""
+    config = make_config(steps=400, warmup=60, eval_every=400)
+    env = EnvCore(config, ReplayStore(1, 1, 1, None, 1).worker_state())
+    store = ReplayStore(env.obs_dim, env.act_dim, config.steps, None, 64)
+    groups = learner_groups(config)
+    cores = [LearnerCore(config, j, g, env.obs_dim, env.act_dim, 64, tmp_path) for j, g in enumerate(groups)]
+    while env.env_steps < 300:  # The held-out episode starts at 200; validations at 250 and 300.
+        env.step()
+        seq, chunk, events = env.chunk()
+        env.resend.ack(store.insert(seq, chunk, events, streams=env.streams()))
+        for core in cores:
+            data = store.since(*core.cursors())
+            core.receive(data, data["train"][0], data["heldout"][0])
+            while core.steps_done < env.env_steps:
+                core.step_once()
+    for core in cores:  # The stop: every learner writes its checkpoint where it is.
+        assert core.report is not None and core.report["env_steps"] == 300
+        core.save_checkpoint()
+    again = [LearnerCore(config, j, g, env.obs_dim, env.act_dim, 64, tmp_path) for j, g in enumerate(groups)]
+    board = ScoreBoard(groups, stale_steps=2 * config.avtd.validate_every, lockstep=True)
+    for j, (old, new) in enumerate(zip(cores, again, strict=True)):
+        assert new.restored and new.steps_done == 300 and new.report == old.report
+        board.offer(j, new.report)
+    assert board.tag() == 300 and board.vector() == [s for c in cores for s in c.report["scores"]]
 
 
 @pytest.mark.slow
