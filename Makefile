@@ -27,7 +27,7 @@ prometheus:
 
 # The whole suite, slow tests included (learning curves, Ray cluster, faults, a real Prometheus).
 test: setup prometheus
-	$(BIN)/pytest tests -m "slow or not slow" -p no:cacheprovider
+	$(BIN)/pytest tests -m "slow or not slow" -p no:cacheprovider --durations=40
 
 # The fast suite, what a bare `pytest` runs (pyproject addopts).
 test-fast: setup
