@@ -343,7 +343,7 @@ class ExperimentConfig:
 
 
 PRESETS: dict[str, ExperimentConfig] = {
-    # Learns within a few minutes on 2 CPU cores: Pendulum swings up after ~3k steps.
+    # Learns in about ten minutes on 2 CPU cores: Pendulum swings up after ~3k steps.
     "demo": ExperimentConfig(
         env="Pendulum-v1", agents=("ln", "wd0.01", "droq0.01"), utd=2, steps=6_000, warmup=500,
         eval_every=1_000, eval_episodes=5, checkpoint_every=2_000,
