@@ -23,6 +23,18 @@ KEYS = ("env_steps", "greedy_agent", "eval_return", "train_episodes", "heldout_e
 AGENT_KEYS = ("valid_td", "train_td", "q_gap", "mc_bias", "eval_return", "updates", "selected_frac", "resets")
 
 
+def step_components(env, store, cores) -> None:  # noqa: ANN001
+    """One env step into the replay store, then every learner core caught up to it."""
+    env.step()
+    seq, chunk, events = env.chunk()
+    env.resend.ack(store.insert(seq, chunk, events, streams=env.streams()))
+    for core in cores:
+        data = store.since(*core.cursors())
+        core.receive(data, data["train"][0], data["heldout"][0])  # Handles are the arrays off Ray.
+        while core.steps_done < env.env_steps:
+            core.step_once()
+
+
 def run_components(config, block_size: int, checkpoints=None, restart_learner_at: int = 0,  # noqa: ANN001
                    restart_env_at: int = 0, store_out: list | None = None) -> list[dict]:
     """The service's data flow in one process: env core → replay store → learner cores → scoreboard → env core.
@@ -54,15 +66,9 @@ def run_components(config, block_size: int, checkpoints=None, restart_learner_at
             env.set_scores(tag, vector)
             for j, core in enumerate(cores):
                 env.bank.load(j, core.learner.group.actor_state(), core.updates)
-        env.step()
+        step_components(env, store, cores)
         s = env.env_steps
-        seq, chunk, events = env.chunk()
-        env.resend.ack(store.insert(seq, chunk, events, streams=env.streams()))
         for j, core in enumerate(cores):
-            data = store.since(*core.cursors())
-            core.receive(data, data["train"][0], data["heldout"][0])  # Handles are the arrays off Ray.
-            while core.steps_done < s:
-                core.step_once()
             env.bank.load(j, core.learner.group.actor_state(), core.updates)
         if Schedule(config).scores_due(s, env.train_inserted, env.heldout_inserted):
             for j, core in enumerate(cores):
@@ -106,14 +112,7 @@ def test_a_learner_checkpointed_at_a_stop_keeps_its_scores(tmp_path, make_config
     groups = learner_groups(config)
     cores = [LearnerCore(config, j, g, env.obs_dim, env.act_dim, 64, tmp_path) for j, g in enumerate(groups)]
     while env.env_steps < 300:  # The held-out episode starts at 200; validations at 250 and 300.
-        env.step()
-        seq, chunk, events = env.chunk()
-        env.resend.ack(store.insert(seq, chunk, events, streams=env.streams()))
-        for core in cores:
-            data = store.since(*core.cursors())
-            core.receive(data, data["train"][0], data["heldout"][0])
-            while core.steps_done < env.env_steps:
-                core.step_once()
+        step_components(env, store, cores)
     for core in cores:  # The stop: every learner writes its checkpoint where it is.
         assert core.report is not None and core.report["env_steps"] == 300
         core.save_checkpoint()
