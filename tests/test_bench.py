@@ -64,7 +64,9 @@ def test_precision_times_both_precisions_and_measures_drift_against_an_exact_con
     assert control and low, out
     # Two float32 copies with the same seeds and batches are the same network; the bfloat16 one is not.
     assert float(control[1]) == float(control[2]) == 0.0
-    assert (float(low[1]) > 0) == bf16_matmuls and float(low[1]) < 0.5, out
+    # Without bfloat16 kernels `medium` may still route a shape to another float32 kernel: a rounding's
+    # drift (7e-7 on an AVX-512 BF16 host), far below bfloat16's.
+    assert (float(low[1]) > 1e-4) == bf16_matmuls and float(low[1]) < 0.5, out
     assert torch.get_float32_matmul_precision() == "highest"  # Switched around each call, then restored.
 
 

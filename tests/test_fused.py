@@ -167,4 +167,7 @@ def test_bf16_matmuls_stay_close_to_float32_and_change_the_update(bf16_matmuls: 
     if bf16_matmuls:
         assert apart > 1e-4 * moved  # The products really ran at the lower precision.
     else:
-        assert apart == 0.0
+        # float32 products either way, but `medium` may route some shapes to another float32 kernel that
+        # rounds differently (an AVX-512 BF16 host: a [8, 32, 16] × [8, 16, 7] bmm, 2e-6 apart), which
+        # parts the copies by 6e-7 of what training moved them.
+        assert apart <= 1e-5 * moved, (apart, moved)
