@@ -16,8 +16,9 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet "$(TORCH)" -e ".[all,dev]"
 	touch $@
 
+# ARGS: more `avtd-dist train` arguments, e.g. `make train ARGS="--env Hopper-v5 --steps 20000"`.
 train: setup
-	$(BIN)/avtd-dist train
+	$(BIN)/avtd-dist train $(ARGS)
 
 # The Prometheus server the observability tests scrape with (Debian's package; needs root or sudo).
 prometheus:

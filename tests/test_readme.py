@@ -101,16 +101,27 @@ def test_make_lint_is_clean():
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
 
 
+# The demo preset's own budget (6,000 steps, about ten minutes on two quiet cores and twice that on a
+# busy one) is more than a test run should spend: the test runs the README's command, preset and all,
+# with a shorter budget and an early held-out episode through `make train ARGS=...`.
+DEMO_TEST_ARGS = "--steps 1200 --eval-every 600 --avtd.heldout-every 2"
+
+
 @pytest.mark.slow
 def test_make_train_runs_the_demo():
-    done = subprocess.run(["make", "train"], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+    done = subprocess.run(["make", "train", f"ARGS={DEMO_TEST_ARGS}"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=850)
     assert done.returncode == 0, done.stderr[-3000:]
     # The run's closing line (make, called from make, may add its own "Leaving directory" lines).
     final = json.loads(next(line for line in reversed(done.stdout.splitlines()) if line.startswith("{")))
     run_dir = ROOT / final["run_dir"]
     try:
         records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-        assert final["env_steps"] == records[-1]["env_steps"] == 6_000 and final["greedy_agent"]
+        config = json.loads((run_dir / "config.json").read_text())
+        assert config["env"] == "Pendulum-v1" and config["agents"] == ["ln", "wd0.01", "droq0.01"]
+        assert config["utd"] == 2 and config["avtd"]["validate_every"] == 250
+        assert [r["env_steps"] for r in records] == [600, 1200] and final["env_steps"] == 1200
+        assert final["greedy_agent"] in config["agents"]
     finally:
         import shutil
 
