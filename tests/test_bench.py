@@ -173,12 +173,19 @@ esac
 
 
 @pytest.mark.slow
+def test_e2e_rounds_split_the_timed_steps() -> None:
+    from avtd_dist.bench.e2e import chunks
+
+    assert chunks(200, 5) == [40] * 5 and chunks(7, 3) == [3, 2, 2] and chunks(2, 5) == [1, 1]
+
+
 def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "e2e", "--env", "Pendulum-v1", "--warmup", "60", "--steps", "2", "--utd", "1",
                     "--sb3-runs", "1", "--threads", "1")
     assert code == 0, out
-    assert re.search(r"wall-time ratio avtd / sb3: \d+\.\d+", out), out
-    assert "scaled to 5" in out
+    ratio = r"wall-time ratio avtd / sb3: \d+\.\d+ \(per round: median \d+\.\d+, \d+\.\d+-\d+\.\d+\)"
+    assert re.search(ratio, out), out
+    assert "scaled to 5" in out and "interleaved in 2 rounds" in out  # Two steps: one per round.
     done, sb3 = map(int, re.search(r"critic updates in the timed steps: avtd (\d+) .*, sb3 (\d+)", out).groups())
     # The timed steps are past the warm-up, and training ones: every agent does --utd updates per step
     # on both sides (`--utd` sets AVTD's UTD too, not SB3's alone).
