@@ -172,13 +172,13 @@ esac
         assert (out / "bench.txt").read_text() == (out / "bench-tf32.txt").read_text() == "bench ran\n"
 
 
-@pytest.mark.slow
 def test_e2e_rounds_split_the_timed_steps() -> None:
     from avtd_dist.bench.e2e import chunks
 
     assert chunks(200, 5) == [40] * 5 and chunks(7, 3) == [3, 2, 2] and chunks(2, 5) == [1, 1]
 
 
+@pytest.mark.slow
 def test_e2e_prints_a_wall_time_ratio(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "e2e", "--env", "Pendulum-v1", "--warmup", "60", "--steps", "2", "--utd", "1",
                     "--sb3-runs", "1", "--threads", "1")

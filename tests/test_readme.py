@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from avtd_dist.cli import main
+from avtd_dist.config import preset
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -118,8 +119,9 @@ def test_make_train_runs_the_demo():
     try:
         records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
         config = json.loads((run_dir / "config.json").read_text())
-        assert config["env"] == "Pendulum-v1" and config["agents"] == ["ln", "wd0.01", "droq0.01"]
-        assert config["utd"] == 2 and config["avtd"]["validate_every"] == 250
+        demo = preset("demo")  # The preset the README's command runs, apart from ARGS.
+        assert (config["env"], tuple(config["agents"])) == (demo.env, demo.agents)
+        assert (config["utd"], config["avtd"]["validate_every"]) == (demo.utd, demo.avtd.validate_every)
         assert [r["env_steps"] for r in records] == [600, 1200] and final["env_steps"] == 1200
         assert final["greedy_agent"] in config["agents"]
     finally:
