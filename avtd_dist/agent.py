@@ -153,11 +153,8 @@ class SACGroup:
         self.compiled = compile
         mode = compile_mode(self.device)
         self._critic_loss: Callable[..., Any] = CompiledOrEager(self.critic_loss, mode) if compile else self.critic_loss
-        # The actor loss compiles on CUDA only: on the CPU its compiled graph ran slower than eager
-        # (see `actor_loss`), while the critic loss's ran faster (docs/performance.md).
-        compile_actor = compile and self.device.type == "cuda"
-        self._actor_loss: Callable[..., Any] = (CompiledOrEager(self.actor_loss, mode) if compile_actor
-                                                else self.actor_loss)
+        self._actor_loss: Callable[..., Any] = CompiledOrEager(self.actor_loss, mode) if compile else self.actor_loss
+        self._critic_names = [n for n, _ in self.critic.named_parameters()]
 
     def runs_compiled(self) -> bool:
         """Whether the update's compiled losses run compiled (compile=True and none fell back to eager)."""
@@ -268,25 +265,24 @@ class SACGroup:
         return losses.critic_loss(self._q(self.critic, batch.obs, batch.action, noise), target)
 
     def actor_loss(self, obs: torch.Tensor, noise: torch.Tensor, critic_noise: Noise,
+                   critic_params: dict[str, torch.Tensor] | None = None,
                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """J_π + J(α) of every agent (`losses.actor_loss`, `losses.temperature_loss`), summed.
 
         α enters J_π as a constant and log π enters J(α) as one, so one backward pass gives each
-        loss's own gradients; the update takes them for the actor and log α only (the critics'
-        gradient is the critic loss's alone).
-
-        Eagerly, autograd computes no gradient that is not asked for. Compiled (CUDA), the backward
-        graph also computes the critics' weight gradients, which the update drops. On the CPU this
-        loss runs eagerly: compiled with detached critics, the graph saves the ReLUs' masks as bool
-        tensors, whose stores inductor's CPU code makes about 20x slower than float ones (1.1 ms
-        per [2, 256, 256] mask, measured); compiled without, the dropped weight gradients cost more
-        than compiling saves.
+        loss's own gradients, for the actor and log α. `critic_params` (the critics' weights,
+        detached), where given, stand in for the critics' own: the compiled update passes them,
+        because a compiled graph differentiates every input that requires a gradient, and the
+        critics' weight gradients, which this step never uses, would cost a quarter of its
+        products. Eagerly, autograd computes no gradient that is not asked for.
         """
         mean, log_std = self.actor(obs)
         act, logp = losses.tanh_gaussian_sample(mean, log_std, noise)
         # DroQ keeps dropout on in the critic pass of the actor loss too.
-        q = self._q(self.critic, obs, act, critic_noise)
-        pi_loss, info = losses.actor_loss(q, logp, self._alpha())
+        inputs = (self._pairs(obs), self._pairs(act), critic_noise)
+        q = self.critic(*inputs) if critic_params is None else torch.func.functional_call(self.critic, critic_params,
+                                                                                           inputs)
+        pi_loss, info = losses.actor_loss(q.view(self.k, NUM_CRITICS, -1), logp, self._alpha())
         t_loss, t_info = losses.temperature_loss(self.log_alpha, logp, self.target_entropy)
         return pi_loss + t_loss, {**info, **t_info}
 
@@ -326,7 +322,9 @@ class SACGroup:
         if update_actor:
             act_noise = self._noise((n, self.act_dim), gens)
             critic_noise = self._dropout_noise(n, gens)
-            loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise)
+            critic = ({n: p.detach() for n, p in zip(self._critic_names, self.critic_params, strict=True)}
+                      if isinstance(self._actor_loss, CompiledOrEager) else None)
+            loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise, critic)
             grads = _grads(loss, [*self.actor_params, self.log_alpha])
             self.actor_opt.step(grads[:-1])
             self.alpha_opt.step(grads[-1:])

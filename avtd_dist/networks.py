@@ -43,6 +43,36 @@ def bound_log_std(raw: torch.Tensor, form: str) -> torch.Tensor:
     raise ValueError(f"log-std form must be one of {', '.join(LOG_STD_FORMS)}; got {form!r}")
 
 
+
+class _ReLU(torch.autograd.Function):
+    """max(x, 0), differentiated from its output: d/dx = sign(out), 1 where out > 0, else 0 (torch's
+    convention at 0). The same numbers as F.relu where the incoming gradient is finite.
+
+    F.relu's backward reads `out <= 0`; when nothing else keeps `out` (the critics in the actor loss,
+    their weights detached), torch.compile saves that as a bool tensor, and inductor's CPU store of
+    a bool vector ran about 20x slower than a float one (docs/performance.md). This backward needs
+    `out` itself, so a compiled graph keeps a float.
+    """
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return x.clamp_min(0.0)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: torch.Tensor) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (out,) = ctx.saved_tensors
+        return grad * torch.sign(out)
+
+
+def relu(x: torch.Tensor) -> torch.Tensor:
+    """The critics' ReLU: `_ReLU` where torch.compile traces it, F.relu's own kernels eagerly."""
+    return typing.cast(torch.Tensor, _ReLU.apply(x)) if torch.compiler.is_compiling() else F.relu(x)
+
+
 def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -> None:
     """Orthogonal init of one [in, out] matrix from an explicit generator (torch's takes none)."""
     rows, cols = weight.shape
@@ -56,7 +86,11 @@ def orthogonal_(weight: torch.Tensor, gain: float, generator: torch.Generator) -
 
 
 class EnsembleLinear(nn.Module):
-    """M independent affine maps: x [M, B, in] → [M, B, out] by one `baddbmm`."""
+    """M independent affine maps: x [M, B, in] → [M, B, out] by one `bmm` and a bias add.
+
+    Not `baddbmm`: it first copies the broadcast bias into its output, a pass torch.compile cannot
+    remove, while a separate add fuses into the kernel that reads the product.
+    """
 
     def __init__(self, members: int, in_features: int, out_features: int) -> None:
         super().__init__()
@@ -69,7 +103,7 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None, rows: slice = slice(None)) -> torch.Tensor:
         """x [m, B, in] → [m, B, out] for members `rows` (all by default), with `weight` in place of theirs."""
-        return torch.baddbmm(self.bias[rows], x, self.weight[rows] if weight is None else weight)
+        return torch.bmm(x, self.weight[rows] if weight is None else weight) + self.bias[rows]
 
 
 class TanhGaussianActor(nn.Module):
@@ -397,14 +431,14 @@ class EnsembleCritic(nn.Module):
         parameter, batched over its members), so no activation is split or joined between layers.
 
         Args:
-            noise: random bits per site and run ([run members, B, width] int16, or None for runs
-                without dropout), drawn by the caller from the agents' generators (`draw_noise`);
-                None turns dropout off.
+            noise: random bits per site and run ([run members, B, width] int32 holding 16-bit
+                signed values, or None for runs without dropout), drawn by the caller from the
+                agents' generators (`draw_noise`); None turns dropout off.
         """
         qs = []
         for (rows, f) in self._features(obs, act, noise):
             bias = self.out.bias[rows] * self.out_bias_keep[rows]
-            qs.append(torch.baddbmm(bias, f, self.out.weight[rows]).squeeze(-1))
+            qs.append((torch.bmm(f, self.out.weight[rows]) + bias).squeeze(-1))
         return qs[0] if len(qs) == 1 else torch.cat(qs)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
@@ -430,7 +464,9 @@ class EnsembleCritic(nn.Module):
 
         Each unit gets 16 random bits (four per 64-bit draw: a quarter of the generator's work for
         float uniforms, which cost more than the update's dropout arithmetic); `forward` turns
-        them into uniforms on [0, 1) in steps of 2⁻¹⁶, which is what the hooks see.
+        them into uniforms on [0, 1) in steps of 2⁻¹⁶, which is what the hooks see. The 16-bit
+        values are handed over widened to int32: torch.compile's CPU code vectorizes no int16
+        loads, and every kernel that read them ran scalar (docs/performance.md).
         """
         out: list[list[torch.Tensor | None]] = []
         for site in self.body.sites:
@@ -440,12 +476,13 @@ class EnsembleCritic(nn.Module):
                     row.append(None)
                     continue
                 n = self.per * batch * site.width
-                draws = []
-                for a in range(run.start // self.per, run.stop // self.per):
+                bits = torch.empty((run.stop - run.start, batch, site.width), dtype=torch.int32, device=device)
+                for i, a in enumerate(range(run.start // self.per, run.stop // self.per)):
                     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
                     words.random_(-(2**63), None, generator=generators[a])  # All 64 bits.
-                    draws.append(words.view(torch.int16)[:n].view(self.per, batch, site.width))
-                row.append(draws[0] if len(draws) == 1 else torch.cat(draws))
+                    draw = words.view(torch.int16)[:n].view(self.per, batch, site.width)
+                    bits[i * self.per : (i + 1) * self.per].copy_(draw)
+                row.append(bits)
             out.append(row)
         return out
 
@@ -482,4 +519,4 @@ class _CriticHooks:
         noise = None if bits is None else (bits.to(h.dtype) + 32768.0) * (1.0 / 65536.0)
         for reg in self.run.regs:
             h = reg.pre_activation(h, site, params, noise)
-        return F.relu(h)
+        return relu(h)

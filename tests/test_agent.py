@@ -500,8 +500,7 @@ def test_a_compiled_group_computes_what_the_eager_group_computes(device: str, ma
             compiled.update(batch, update_actor=True)
     assert not [r for r in caplog.records if r.name == "avtd_dist.agent"]  # Compiled, not fallen back.
     assert compiled.runs_compiled() and not eager.runs_compiled()
-    assert all(t is None or t > 0 for t in compiled.compile_seconds().values())
-    assert compiled.compile_seconds()["critic"] is not None
+    assert all(t is not None and t > 0 for t in compiled.compile_seconds().values())  # Both losses, every device.
     for pe, pc in zip([*eager.critic_params, *eager.actor_params], [*compiled.critic_params, *compiled.actor_params],
                       strict=True):
         assert torch.allclose(pe, pc, atol=1e-5)

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig
-from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN, EnsembleCritic, TanhGaussianActor, bound_log_std
+from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN, EnsembleCritic, TanhGaussianActor, bound_log_std, relu
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, H = 4, 2, 16
@@ -92,6 +92,33 @@ def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:
     kept = ((noise[0][0].float() + 32768) / 65536 >= 0.2).float().mean()
     assert 0.75 < kept < 0.85
     assert not torch.allclose(q, critic(obs, act))  # Dropout off without noise.
+
+
+def test_the_dropout_bits_are_int32_holding_16_bit_values() -> None:
+    # int32, not int16: torch.compile's CPU code vectorizes no int16 loads.
+    critic = critic_of("droq0.2", "ln")
+    noise = critic.draw_noise(64, [torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)],
+                              torch.device("cpu"))
+    bits = noise[0][0]
+    assert bits.dtype == torch.int32 and bits.shape == (2, 64, H) and noise[0][1] is None
+    assert -32768 <= int(bits.min()) < -30000 and 30000 < int(bits.max()) <= 32767
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_the_critics_relu_has_f_relus_values_and_gradient(compiled: bool) -> None:
+    x = torch.tensor([[-2.0, -0.0, 0.0, 1e-30, 3.0]]).repeat(3, 1) * torch.tensor([[1.0], [2.0], [-1.0]])
+    upstream = torch.arange(15.0).view(3, 5) - 7
+
+    def value_and_grad(f):  # noqa: ANN001, ANN202
+        def loss(x: torch.Tensor) -> torch.Tensor:
+            return (f(x) * upstream).sum()
+        xx = x.clone().requires_grad_(True)
+        out = (torch.compile(loss, backend="inductor") if compiled else loss)(xx)
+        (g,) = torch.autograd.grad(out, xx)
+        return out, g
+
+    ours, ref = value_and_grad(relu), value_and_grad(F.relu)
+    assert torch.equal(ours[0], ref[0]) and torch.equal(ours[1], ref[1])  # Zero gradient at 0, as torch's.
 
 
 def test_feature_norm_gives_unit_norm_features_only_for_fn_members() -> None:

@@ -153,10 +153,11 @@ def test_matmul_precision_is_validated_and_set_for_the_run(tmp_path: Path, bf16_
     assert torch.get_float32_matmul_precision() == "highest"
     assert {a["updates"] for r in (low[-1], exact[-1]) for a in r["agents"].values()} == {200}
     td = [[r["agents"][a]["valid_td"] for a in ("ln", "droq0.01")] for r in (low[-1], exact[-1])]
-    if bf16_matmuls:  # 200 updates with bfloat16 products: close to the float32 run, not equal.
-        assert td[0] != td[1] and np.allclose(td[0], td[1], rtol=0.05), td
-    else:
-        assert td[0] == td[1]
+    # 200 updates with bfloat16 products: close to the float32 run, not equal. Without them, `medium`
+    # may still send a product to another float32 kernel (oneDNN's), whose sums round differently.
+    assert np.allclose(td[0], td[1], rtol=0.05), td
+    if bf16_matmuls:
+        assert td[0] != td[1], td
 
 
 def test_a_run_stopped_mid_episode_resumes_that_episode_exactly(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ from avtd_dist.runtime import MatmulPrecision
 
 class AVTDSide:
     """A paper-gym AVTD run at UTD `utd`, warmed up and past its first training step, which is timed on
-    its own (`first`): its first update compiles the critic loss (seconds to tens of seconds, once
+    its own (`first`): its first update compiles the losses (seconds to tens of seconds, once
     per run; a 300k-step run amortizes it). `advance(n)` times the next n env steps."""
 
     def __init__(self, env: str, warmup: int, steps: int, agents_per_learner: int, utd: int, tmp: Path,

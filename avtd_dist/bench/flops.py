@@ -5,7 +5,7 @@ cannot avoid; elementwise work (ReLU, LayerNorm, Adam) is the overhead the utili
 The bench also records every matrix product one update really runs (shapes, from the dispatcher),
 checks their FLOPs against the analytic count, and times those products alone, interleaved with
 the updates: the matmul floor, and so how much of the update's time is not matmul work.
-The update runs as `bench update` runs it by default (the critic loss compiled).
+The update runs as `bench update` runs it by default (its losses compiled).
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def main(argv: list[str]) -> int:
                      f"{matmul_flops(recorded[name]) / 1e6:.0f}", f"{times[name] * 1e3:.2f}", f"{floor * 1e3:.2f}",
                      f"{floor / times[name]:.0%}", f"{achieved / 1e9:.1f}", f"{achieved / rate:.0%}"])
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}, "
-          f"{'eager' if args.eager else 'critic loss compiled'}; {machine()}")
+          f"{'eager' if args.eager else 'losses compiled'}; {machine()}")
     kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
     print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, torch.mm, median, interleaved): "
           f"{rate / 1e9:.1f} GFLOP/s")

@@ -68,7 +68,7 @@ def main(argv: list[str]) -> int:
     rows.append(["sb3 (one agent)", f"{t['sb3'] * 1e3 * k:.2f} (x{k})", f"{per_sb3 * 1e3:.2f}", "1.00x"])
     kind = "full" if actor else "critic"
     print(f"{k} agents ({', '.join(args.agents)}), {kind} update, batch {args.batch}, hidden {args.hidden}, "
-          f"dims {args.obs_dim}/{args.act_dim}, {'critic loss compiled' if compiled else 'eager'}, sampling "
+          f"dims {args.obs_dim}/{args.act_dim}, {'losses compiled' if compiled else 'eager'}, sampling "
           f"included, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["case", f"ms per update of all {k}", "ms per agent-update", "speed-up vs sb3"], rows))
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")

@@ -2,8 +2,8 @@
 
 Same network (twin critics and actor of `--hidden`), batch, and dimensions (Hopper's by default);
 the full update takes the actor and temperature step every time, as SB3 does. Both sides sample
-their minibatch from their own replay buffer inside the timed region. The default path (the
-critic loss compiled) and the eager update are timed in the same interleaved run.
+their minibatch from their own replay buffer inside the timed region. The default path (both
+losses compiled) and the eager update are timed in the same interleaved run.
 """
 
 from __future__ import annotations
