@@ -37,8 +37,10 @@ def test_update_prints_critic_and_full_ratios_vs_sb3(capsys: pytest.CaptureFixtu
 def test_update_compiles_and_prints_the_compile_time(capsys: pytest.CaptureFixture[str]) -> None:
     code, out = run(capsys, "update", *TINY)
     assert code == 0, out
-    m = re.search(r"first-update compile time: critic (\d+\.\d+) s \(total (\d+\.\d+) s\); first update", out)
-    assert m and float(m.group(1)) > 0, out
+    m = re.search(r"first-update compile time: critic (\d+\.\d+) s, actor (\d+\.\d+) s \(total (\d+\.\d+) s, "
+                  r"forward graphs\); first update (\d+\.\d+) s, backward graphs included", out)
+    assert m and float(m.group(1)) > 0 and float(m.group(2)) > 0, out
+    assert float(m.group(4)) >= float(m.group(3)), out
     assert "fell back" not in out, out
     rows = [line for line in out.splitlines() if line.startswith(("| critic", "| full"))]
     assert len(rows) == 2 and all(len(RATIO.findall(r)) == 2 for r in rows), out

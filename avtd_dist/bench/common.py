@@ -151,11 +151,12 @@ def machine() -> str:
 
 
 def compile_report(group: SACGroup) -> str:
-    """One line: how long each compiled loss's first call took (tracing and code generation)."""
+    """One line: how long each compiled loss's first call took (tracing and the forward graph's code;
+    the backward graph compiles at the first backward pass, inside the caller's first update)."""
     seconds = group.compile_seconds()
     parts = [f"{name} {t:.1f} s" for name, t in seconds.items() if t is not None]
     if not parts:
         return "compile: none (eager)"
     fell_back = "" if group.runs_compiled() else "; fell back to eager (see the log)"
     total = sum(t for t in seconds.values() if t)
-    return f"first-update compile time: {', '.join(parts)} (total {total:.1f} s){fell_back}"
+    return f"first-update compile time: {', '.join(parts)} (total {total:.1f} s, forward graphs){fell_back}"

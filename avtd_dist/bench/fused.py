@@ -51,7 +51,8 @@ def main(argv: list[str]) -> int:
     start = time.perf_counter()
     fused_step()  # The first update compiles.
     if compiled:
-        print(compile_report(fused.group) + f"; first update {time.perf_counter() - start:.1f} s")
+        print(compile_report(fused.group) + f"; first update {time.perf_counter() - start:.1f} s, "
+              "backward graphs included")
     cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
     if compiled:
         cases["fused eager"] = eager.step(actor)

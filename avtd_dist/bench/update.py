@@ -38,7 +38,8 @@ def main(argv: list[str]) -> int:
     if not args.eager:
         ours = AVTDWorkload(["none"], *dims, compile=True)
         ours.step(True)()  # The first update compiles.
-        print(compile_report(ours.group) + f"; first update {time.perf_counter() - start:.1f} s")
+        print(compile_report(ours.group) + f"; first update {time.perf_counter() - start:.1f} s, "
+              "backward graphs included")
         cases.update({"avtd critic": ours.step(False), "avtd full": ours.step(True)})
     t = interleaved(cases, args.reps, args.iters)
     main_side = "eager" if args.eager else "avtd"
