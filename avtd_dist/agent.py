@@ -273,8 +273,8 @@ class SACGroup:
         loss's own gradients, for the actor and log α. `critic_params` (the critics' weights,
         detached), where given, stand in for the critics' own: the compiled update passes them,
         because a compiled graph differentiates every input that requires a gradient, and the
-        critics' weight gradients, which this step never uses, would cost a quarter of its
-        products. Eagerly, autograd computes no gradient that is not asked for.
+        critics' weight gradients, which this step never uses, would be a fifth of its products.
+        Eagerly, autograd computes no gradient that is not asked for.
         """
         mean, log_std = self.actor(obs)
         act, logp = losses.tanh_gaussian_sample(mean, log_std, noise)
@@ -322,7 +322,7 @@ class SACGroup:
         if update_actor:
             act_noise = self._noise((n, self.act_dim), gens)
             critic_noise = self._dropout_noise(n, gens)
-            critic = ({n: p.detach() for n, p in zip(self._critic_names, self.critic_params, strict=True)}
+            critic = ({name: p.detach() for name, p in zip(self._critic_names, self.critic_params, strict=True)}
                       if isinstance(self._actor_loss, CompiledOrEager) else None)
             loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise, critic)
             grads = _grads(loss, [*self.actor_params, self.log_alpha])
