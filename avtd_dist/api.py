@@ -248,7 +248,8 @@ class _Agents:
 
     @staticmethod
     def _build(config: ExperimentConfig, obs_dim: int, act_dim: int) -> list[Any]:
-        from avtd_dist.learner import Learner, learner_groups
+        from avtd_dist.config import learner_groups
+        from avtd_dist.learner import Learner
 
         return [Learner(config, g, obs_dim, act_dim) for g in learner_groups(config)]
 

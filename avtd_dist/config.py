@@ -157,6 +157,9 @@ class ServiceConfig:
     """Prometheus exposition port on metrics_host (0: any free port); None: no endpoint."""
     metrics_host: str = "127.0.0.1"
     """Interface of the Prometheus endpoint (0.0.0.0 inside a pod, so the cluster's Prometheus can scrape)."""
+    cluster_timeout_s: float = 45.0
+    """Seconds the driver waits for a cluster whose GCS takes no connection before it fails the run,
+    resumable (Ray's own GCS reconnect gives up after 60 s)."""
 
     @property
     def lockstep(self) -> bool:
@@ -176,6 +179,8 @@ class ServiceConfig:
         _require(self.weight_sync_every >= 1, "service.weight_sync_every", "must be ≥ 1")
         _require(self.tolerance >= 0, "service.tolerance", "must be ≥ 0")
         _require(self.chunk_size >= 1, "service.chunk_size", "must be ≥ 1")
+        _require(self.cluster_timeout_s > 0 and math.isfinite(self.cluster_timeout_s), "service.cluster_timeout_s",
+                 f"must be finite and > 0; got {self.cluster_timeout_s}")
         _require(self.metrics_port is None or 0 <= self.metrics_port <= 65535, "service.metrics_port",
                  f"must be a TCP port in [0, 65535] or None; got {self.metrics_port}")
 
@@ -360,6 +365,19 @@ PRESETS: dict[str, ExperimentConfig] = {
         warmup=10_000, eval_every=10_000, eval_episodes=10,
     ),
 }
+
+
+def learner_groups(config: ExperimentConfig) -> list[list[int]]:
+    """The agents of each learner: up to `service.agents_per_learner` consecutive agents, a new group
+    wherever the critic body changes (a fused group stacks critics of one shape)."""
+    bodies = [parse_agent_spec(a).architecture for a in config.agents]
+    groups: list[list[int]] = []
+    for i, body in enumerate(bodies):
+        if groups and len(groups[-1]) < config.service.agents_per_learner and bodies[groups[-1][0]] == body:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return groups
 
 
 def preset(name: str) -> ExperimentConfig:

@@ -30,19 +30,6 @@ def agent_seed(seed: int, index: int) -> int:
     return seed * 1_000 + 17 + index
 
 
-def learner_groups(config: ExperimentConfig) -> list[list[int]]:
-    """The agents of each learner: up to `service.agents_per_learner` consecutive agents, a new group
-    wherever the critic body changes (a fused group stacks critics of one shape)."""
-    bodies = [parse_agent_spec(a).architecture for a in config.agents]
-    groups: list[list[int]] = []
-    for i, body in enumerate(bodies):
-        if groups and len(groups[-1]) < config.service.agents_per_learner and bodies[groups[-1][0]] == body:
-            groups[-1].append(i)
-        else:
-            groups.append([i])
-    return groups
-
-
 def allowed_updates(train_transitions: int, warmup: int, utd: int, tolerance: int = 0) -> int:
     """Reverb's SampleToInsertRatio bound: updates allowed after `train_transitions` insertions."""
     return utd * max(0, train_transitions - warmup) + tolerance

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import torch
 
 from avtd_dist.types import Batch
+
+if TYPE_CHECKING:
+    import torch
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode")
 
@@ -98,10 +100,8 @@ class ReplayBuffer:
 
     def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch:
         """The transitions at storage indices `idx` as a torch Batch."""
-        def t(a: np.ndarray) -> torch.Tensor:
-            return torch.from_numpy(np.take(a, idx, axis=0)).to(device)  # take: half a[idx]'s time on rows.
-
-        return Batch(t(self.obs), t(self.action), t(self.reward), t(self.next_obs), t(self.terminated))
+        rows = (self.obs, self.action, self.reward, self.next_obs, self.terminated)
+        return Batch.from_numpy([np.take(a, idx, axis=0) for a in rows], device)  # take: half a[idx]'s time.
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
         """A uniform sample with replacement."""

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
 
-import torch
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
 
 
 class Batch(NamedTuple):
@@ -28,4 +31,13 @@ class Batch(NamedTuple):
 
     @staticmethod
     def stack(batches: list[Batch]) -> Batch:
+        import torch
+
         return Batch(*(torch.stack(ts) for ts in zip(*batches)))
+
+    @staticmethod
+    def from_numpy(arrays: Sequence[np.ndarray], device: torch.device | str = "cpu") -> Batch:
+        """A batch of the five arrays (obs, action, reward, next_obs, terminated), on `device`."""
+        import torch  # Here, not at import: the replay actor stores and ships arrays and never loads torch.
+
+        return Batch(*(torch.from_numpy(a).to(device) for a in arrays))

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from avtd_dist.algorithm import AlgorithmStep, Counts, Schedule
-from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig
-from avtd_dist.learner import Learner, learner_groups
+from avtd_dist.config import AVTDConfig, ExperimentConfig, SACConfig, learner_groups
+from avtd_dist.learner import Learner
 from avtd_dist.replay import ReplayBuffer
 
 

@@ -51,6 +51,7 @@ def heavy_imports(*args: str, cwd: Path | None = None) -> list[str]:
     (["train", "--sac.init-temperature", "inf"], "sac.init_temperature", ["finite"]),
     (["train", "--service.max-restarts", "-5"], "service.max_restarts", ["-1", "-5"]),
     (["train", "--service.learner-checkpoint-every", "-1"], "service.learner_checkpoint_every", ["≥ 0"]),
+    (["train", "--service.cluster-timeout-s", "0"], "service.cluster_timeout_s", ["> 0", "got 0"]),
     (["resume", "{tmp}"], "run_dir", ["not a run directory"]),
     (["eval", "{tmp}"], "run_dir", ["not a run directory"]),
     (["train", "--dry-run", "--run-dir", "{tmp}/a-file"], "run_dir", ["is a file"]),

@@ -13,8 +13,7 @@ import pytest
 import torch
 
 from avtd_dist.agent import SACGroup
-from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig, ServiceConfig
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig, ServiceConfig, learner_groups
 from avtd_dist.networks import EnsembleCritic
 from avtd_dist.regularizers import Regularizer, SpecError, load_plugins, parse_token, register, registry
 from avtd_dist.specs import parse_agent_spec

@@ -15,10 +15,10 @@ from avtd_dist import checkpoint, rundir
 from avtd_dist.algorithm import AlgorithmStep, Counts, StepOutcome
 from avtd_dist.allocator import keep_freed_memory
 from avtd_dist.collector import Collector
-from avtd_dist.config import ExperimentConfig
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.envs import env_dims, make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, evaluation_videos, metrics_record
-from avtd_dist.learner import Learner, learner_groups
+from avtd_dist.learner import Learner
 from avtd_dist.pruning import NO_UPDATES, Decision, Pruner
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.runtime import configure_torch, headless_rendering

@@ -10,13 +10,15 @@ replica draws the same minibatches as the serial runner on its buffer.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from avtd_dist.replay import FIELDS
 from avtd_dist.types import Batch
+
+if TYPE_CHECKING:
+    import torch
 
 Arrays = dict[str, np.ndarray]
 # Objects at or above 100 KiB go to Ray's shared-memory store; smaller ones are copied inline.
@@ -130,10 +132,8 @@ class BlockBuffer:
 
     def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch:
         """As ReplayBuffer.batch: the transitions at `idx` as a torch Batch."""
-        def t(name: str) -> torch.Tensor:
-            return torch.from_numpy(self.field(name, idx)).to(device)
-
-        return Batch(t("obs"), t("action"), t("reward"), t("next_obs"), t("terminated"))
+        return Batch.from_numpy([self.field(n, idx) for n in ("obs", "action", "reward", "next_obs", "terminated")],
+                                device)
 
     def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """As ReplayBuffer.sample_indices: uniform with replacement over the visible transitions."""

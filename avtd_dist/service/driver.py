@@ -25,9 +25,8 @@ import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RaySystemError, RayTaskError
 
 from avtd_dist import rundir
-from avtd_dist.config import ExperimentConfig
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.envs import env_dims, make_env
-from avtd_dist.learner import learner_groups
 from avtd_dist.service import placement
 from avtd_dist.service.blocks import default_block_size
 from avtd_dist.service.env_worker import EnvWorker
@@ -37,7 +36,6 @@ from avtd_dist.service.replay_actor import ReplayActor
 from avtd_dist.service.selector_actor import SelectorActor
 
 CALL_DEADLINE_S = 600.0  # How long the driver retries an actor that is restarting before it gives up.
-GCS_LOST_AFTER_S = 45.0  # The cluster counts as gone when its GCS takes no connection this long (Ray: 60 s).
 EXIT_CLUSTER_GONE = 3
 
 
@@ -285,7 +283,7 @@ class ClusterWatch:
     the replay persisted every chunk before acknowledging it and the learners wrote checkpoints.
     """
 
-    def __init__(self, gcs_address: str, run_dir: Path, lost_after_s: float = GCS_LOST_AFTER_S,
+    def __init__(self, gcs_address: str, run_dir: Path, lost_after_s: float = 45.0,
                  every_s: float = 2.0) -> None:
         host, _, port = gcs_address.rpartition(":")
         self.target, self.run_dir = (host.strip("[]"), int(port)), run_dir
@@ -334,7 +332,8 @@ def run_service(config: ExperimentConfig, run_dir: Path, resume: bool,
     started_here = connect(config)
     service = watch = None
     try:
-        watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir).start()
+        watch = ClusterWatch(ray.get_runtime_context().gcs_address, run_dir,
+                             lost_after_s=config.service.cluster_timeout_s).start()
         service = Service(config, run_dir)
         # TensorBoard events in the run directory, as the serial backend writes them.
         from avtd_dist.plots import record_sinks

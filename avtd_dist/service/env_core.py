@@ -19,9 +19,8 @@ import torch
 
 from avtd_dist.algorithm import Schedule
 from avtd_dist.collector import Collector
-from avtd_dist.config import ExperimentConfig
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.envs import env_dims, make_env
-from avtd_dist.learner import learner_groups
 from avtd_dist.networks import TanhGaussianActor
 from avtd_dist.schedule import EpisodeSchedule
 from avtd_dist.selection import Selector

@@ -22,8 +22,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from avtd_dist.algorithm import Schedule
-from avtd_dist.config import ExperimentConfig
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.peers import Peer, PeerDown
 from avtd_dist.service.rate_limiter import RateLimiter

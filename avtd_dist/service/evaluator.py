@@ -13,10 +13,10 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from typing import TYPE_CHECKING, Any
 
-from avtd_dist.config import ExperimentConfig
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.envs import make_env
 from avtd_dist.evaluation import EvalPoint, evaluate_agents, evaluated_agents, evaluation_videos, metrics_record
-from avtd_dist.learner import Learner, learner_groups
+from avtd_dist.learner import Learner
 from avtd_dist.runtime import configure_torch, headless_rendering, torch_settings
 from avtd_dist.service.peers import Peer, PeerDown, RayPeer
 

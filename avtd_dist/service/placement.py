@@ -11,8 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from avtd_dist.config import ConfigError, ExperimentConfig
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import ConfigError, ExperimentConfig, learner_groups
 
 # CPUs Ray reserves for each non-learner actor (logical shares; the OS schedules the threads).
 SMALL_CPUS = {"replay": 0.1, "selector": 0.05, "env_worker": 0.25, "evaluator": 0.2}

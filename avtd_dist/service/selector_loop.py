@@ -17,8 +17,7 @@ from typing import Any
 import numpy as np
 
 from avtd_dist import rundir
-from avtd_dist.config import ExperimentConfig
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import ExperimentConfig, learner_groups
 from avtd_dist.pruning import NO_UPDATES, Pruner
 from avtd_dist.service.peers import Call, Peer, PeerDown, wait_any
 from avtd_dist.service.scoreboard import ScoreBoard

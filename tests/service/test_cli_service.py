@@ -46,10 +46,15 @@ def session_processes(driver_pid: int) -> dict[int, str]:
     return out
 
 
-def wait_gone(driver_pid: int, timeout: float = 120) -> dict[int, str]:
-    """Waits for the instance's processes to end; returns those left."""
+def wait_gone(driver_pid: int, timeout: float = 120, actors_only: bool = False) -> dict[int, str]:
+    """Waits for the instance's processes to end (with `actors_only`, those of its actors: Ray's own
+    agents can outlive a SIGKILLed driver for minutes); returns the processes left."""
     deadline = time.monotonic() + timeout
-    while (left := session_processes(driver_pid)) and time.monotonic() < deadline:
+
+    def waiting(left: dict[int, str]) -> bool:
+        return any(any(a in c for a in ACTORS) for c in left.values()) if actors_only else bool(left)
+
+    while waiting(left := session_processes(driver_pid)) and time.monotonic() < deadline:
         time.sleep(0.5)
     return left
 
@@ -125,7 +130,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
         else:
             proc.kill()
             proc.wait(timeout=60)
-        left = wait_gone(proc.pid)
+        left = wait_gone(proc.pid, actors_only=how == "kill-driver")
         # No actor outlives the driver (none may write into the run directory while it resumes). Ray's own
         # dashboard/runtime-env agents can linger after a SIGKILLed driver: they are ended here.
         assert not [c for c in left.values() if any(a in c for a in ACTORS)], left
@@ -209,7 +214,7 @@ def test_in_lockstep_a_killed_driver_then_resume_equals_the_uninterrupted_run(tm
             time.sleep(0.5)
         proc.kill()
         proc.wait(timeout=60)
-        for pid in wait_gone(proc.pid):
+        for pid in wait_gone(proc.pid, actors_only=True):
             os.kill(pid, signal.SIGKILL)
     finally:
         if proc.poll() is None:

@@ -24,6 +24,7 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 BIN = Path(sys.executable).parent
 STEPS, EVAL_EVERY = 1200, 200
+GONE_AFTER_S = 10  # service.cluster_timeout_s (default 45 s): the test waits this long after the kill.
 
 
 def records(run_dir: Path) -> list[dict]:
@@ -43,7 +44,8 @@ def test_driver_fails_clearly_when_the_cluster_goes_away_and_the_run_resumes(tmp
              "--eval-episodes", "1", "--mc-trajectories", "1", "--sac.hidden-dims", "32", "32",
              "--sac.batch-size", "32", "--avtd.validate-every", "50", "--avtd.heldout-every", "1",
              "--service.tolerance", "8", "--service.weight-sync-every", "5",
-             "--service.learner-checkpoint-every", "100", "--torch-threads", "1", "--no-progress",
+             "--service.learner-checkpoint-every", "100", "--service.cluster-timeout-s", str(GONE_AFTER_S),
+             "--torch-threads", "1", "--no-progress",
              "--run-dir", str(run_dir)]
     driver = None
     try:
@@ -72,6 +74,7 @@ def test_driver_fails_clearly_when_the_cluster_goes_away_and_the_run_resumes(tmp
     assert not head_processes(temp_dir, gcs)
     assert driver.returncode != 0, (out[-2000:], err[-2000:])
     assert "the Ray service failed" in err and f"avtd-dist resume {run_dir}" in err, err[-3000:]
+    assert f"has not accepted a connection for {GONE_AFTER_S}s" in err, err[-3000:]  # The watch, not Ray's 60 s.
     done = records(run_dir)
     assert done and done[-1]["env_steps"] < STEPS
     # A fresh (local) Ray instance continues the run to its exact budget from what the run directory holds.

@@ -9,7 +9,7 @@ import pytest
 
 from avtd_dist import rundir
 from avtd_dist.algorithm import Schedule
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import learner_groups
 from avtd_dist.runners.serial import SerialRunner
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.evaluator import EvaluatorCore

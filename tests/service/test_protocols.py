@@ -12,7 +12,7 @@ import numpy as np
 from fakes import FakeLearner, FlakyReplay, ThreadPeer
 
 from avtd_dist import rundir
-from avtd_dist.learner import learner_groups
+from avtd_dist.config import learner_groups
 from avtd_dist.runners.serial import SerialRunner
 from avtd_dist.service.env_core import EnvCore
 from avtd_dist.service.env_loop import EnvLoop
