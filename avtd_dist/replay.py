@@ -100,8 +100,8 @@ class ReplayBuffer:
 
     def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch:
         """The transitions at storage indices `idx` as a torch Batch."""
-        rows = (self.obs, self.action, self.reward, self.next_obs, self.terminated)
-        return Batch.from_numpy([np.take(a, idx, axis=0) for a in rows], device)  # take: half a[idx]'s time.
+        # np.take: half a[idx]'s time on rows.
+        return Batch.from_numpy([np.take(getattr(self, n), idx, axis=0) for n in Batch._fields], device)
 
     def sample(self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu") -> Batch:
         """A uniform sample with replacement."""

@@ -37,7 +37,7 @@ class Batch(NamedTuple):
 
     @staticmethod
     def from_numpy(arrays: Sequence[np.ndarray], device: torch.device | str = "cpu") -> Batch:
-        """A batch of the five arrays (obs, action, reward, next_obs, terminated), on `device`."""
+        """A batch of one array per field, in `Batch._fields` order, on `device`."""
         import torch  # Here, not at import: the replay actor stores and ships arrays and never loads torch.
 
         return Batch(*(torch.from_numpy(a).to(device) for a in arrays))

@@ -132,8 +132,7 @@ class BlockBuffer:
 
     def batch(self, idx: np.ndarray, device: torch.device | str = "cpu") -> Batch:
         """As ReplayBuffer.batch: the transitions at `idx` as a torch Batch."""
-        return Batch.from_numpy([self.field(n, idx) for n in ("obs", "action", "reward", "next_obs", "terminated")],
-                                device)
+        return Batch.from_numpy([self.field(n, idx) for n in Batch._fields], device)
 
     def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """As ReplayBuffer.sample_indices: uniform with replacement over the visible transitions."""

@@ -277,14 +277,13 @@ class ClusterWatch:
 
     Ray's own reaction to a lost GCS is to terminate the driver after 60 s with a log line about
     gcs_server.out; this watch gets there first (a GCS that comes back sooner, with Ray's GCS fault
-    tolerance, is survived). It opens a TCP connection to the GCS every
-    `every_s`; when none has succeeded for `lost_after_s` it prints what failed and the resume
+    tolerance, is survived). It opens a TCP connection to the GCS every `every_s`; when none has
+    succeeded for `lost_after_s` (service.cluster_timeout_s) it prints what failed and the resume
     command, and exits with EXIT_CLUSTER_GONE. The run directory needs nothing from this process:
     the replay persisted every chunk before acknowledging it and the learners wrote checkpoints.
     """
 
-    def __init__(self, gcs_address: str, run_dir: Path, lost_after_s: float = 45.0,
-                 every_s: float = 2.0) -> None:
+    def __init__(self, gcs_address: str, run_dir: Path, lost_after_s: float, every_s: float = 2.0) -> None:
         host, _, port = gcs_address.rpartition(":")
         self.target, self.run_dir = (host.strip("[]"), int(port)), run_dir
         self.lost_after_s, self.every_s = lost_after_s, every_s

@@ -46,17 +46,20 @@ def session_processes(driver_pid: int) -> dict[int, str]:
     return out
 
 
+def actor_processes(processes: dict[int, str]) -> list[str]:
+    """The command lines among `processes` of the service's actors' workers."""
+    return [c for c in processes.values() if any(a in c for a in ACTORS)]
+
+
 def wait_gone(driver_pid: int, timeout: float = 120, actors_only: bool = False) -> dict[int, str]:
     """Waits for the instance's processes to end (with `actors_only`, those of its actors: Ray's own
     agents can outlive a SIGKILLed driver for minutes); returns the processes left."""
     deadline = time.monotonic() + timeout
-
-    def waiting(left: dict[int, str]) -> bool:
-        return any(any(a in c for a in ACTORS) for c in left.values()) if actors_only else bool(left)
-
-    while waiting(left := session_processes(driver_pid)) and time.monotonic() < deadline:
+    while True:
+        left = session_processes(driver_pid)
+        if not (actor_processes(left) if actors_only else left) or time.monotonic() >= deadline:
+            return left
         time.sleep(0.5)
-    return left
 
 
 ACTORS = ("ReplayActor", "LearnerActor", "EnvWorker", "SelectorActor", "EvaluatorActor")
@@ -133,7 +136,7 @@ def test_stopped_or_killed_driver_then_resume_reaches_the_exact_budget(tmp_path,
         left = wait_gone(proc.pid, actors_only=how == "kill-driver")
         # No actor outlives the driver (none may write into the run directory while it resumes). Ray's own
         # dashboard/runtime-env agents can linger after a SIGKILLed driver: they are ended here.
-        assert not [c for c in left.values() if any(a in c for a in ACTORS)], left
+        assert not actor_processes(left), left
         assert how == "kill-driver" or not left, left
         for pid in left:
             os.kill(pid, signal.SIGKILL)
