@@ -424,16 +424,15 @@ class EnsembleCritic(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def forward(self, obs: torch.Tensor, act: torch.Tensor,
-                noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
+                noise: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
         """obs [M, B, d] and act [M, B, a] → Q [M, B].
 
         Each run of members that share their hooks is computed on its own (its slice of every
         parameter, batched over its members), so no activation is split or joined between layers.
 
         Args:
-            noise: random bits per site and run ([run members, B, width] int32 holding 16-bit
-                signed values, or None for runs without dropout), drawn by the caller from the
-                agents' generators (`draw_noise`); None turns dropout off.
+            noise: dropout keys per run ([run members, 2], or None for runs without dropout),
+                drawn by the caller from the agents' generators (`draw_noise`); None turns dropout off.
         """
         qs = []
         for (rows, f) in self._features(obs, act, noise):
@@ -442,13 +441,13 @@ class EnsembleCritic(nn.Module):
         return qs[0] if len(qs) == 1 else torch.cat(qs)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
-                 noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
+                 noise: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
         """The last feature [M, B, H] each member's output layer reads (feature hooks applied)."""
         parts = [f for _, f in self._features(obs, act, noise)]
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _features(self, obs: torch.Tensor, act: torch.Tensor,
-                  noise: Sequence[Sequence[torch.Tensor | None]] | None) -> list[tuple[slice, torch.Tensor]]:
+                  noise: Sequence[torch.Tensor | None] | None) -> list[tuple[slice, torch.Tensor]]:
         x = torch.cat([obs, act], dim=-1)
         out = []
         for r, run in enumerate(self.runs):
@@ -457,34 +456,64 @@ class EnsembleCritic(nn.Module):
             out.append((rows, _apply(run.regs, "features", self.body(part, _CriticHooks(self, r, noise)))))
         return out
 
-    def draw_noise(self, batch: int, generators: Sequence[torch.Generator], device: torch.device,
-                   ) -> list[list[torch.Tensor | None]]:
-        """Random bits for `forward`'s dropout: per site, per run, each agent's rows from its own
-        generator (so a fused group draws exactly what its agents would draw alone).
-
-        Each unit gets 16 random bits (four per 64-bit draw: a quarter of the generator's work for
-        float uniforms, which cost more than the update's dropout arithmetic); `forward` turns
-        them into uniforms on [0, 1) in steps of 2⁻¹⁶, which is what the hooks see. The 16-bit
-        values are handed over widened to int32: torch.compile's CPU code vectorizes no int16
-        loads, and every kernel that read them ran scalar (docs/performance.md).
+    def draw_noise(self, generators: Sequence[torch.Generator], device: torch.device,
+                   ) -> list[torch.Tensor | None]:
+        """Dropout keys for `forward`: per run, each member's two 32-bit keys [run members, 2] (int64),
+        each agent's rows from its own generator (so a fused group draws exactly what its agents would
+        draw alone); None for runs without dropout. `forward` expands them into the units' noise
+        (`dropout_uniforms`).
         """
-        out: list[list[torch.Tensor | None]] = []
-        for site in self.body.sites:
-            row: list[torch.Tensor | None] = []
-            for run in self.runs:
-                if run.dropout <= 0:
-                    row.append(None)
-                    continue
-                n = self.per * batch * site.width
-                bits = torch.empty((run.stop - run.start, batch, site.width), dtype=torch.int32, device=device)
-                for i, a in enumerate(range(run.start // self.per, run.stop // self.per)):
-                    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
-                    words.random_(-(2**63), None, generator=generators[a])  # All 64 bits.
-                    draw = words.view(torch.int16)[:n].view(self.per, batch, site.width)
-                    bits[i * self.per : (i + 1) * self.per].copy_(draw)
-                row.append(bits)
-            out.append(row)
+        out: list[torch.Tensor | None] = []
+        for run in self.runs:
+            if run.dropout <= 0:
+                out.append(None)
+                continue
+            keys = [torch.randint(0, 2**32, (self.per, 2), dtype=torch.int64, generator=generators[a], device=device)
+                    for a in range(run.start // self.per, run.stop // self.per)]
+            out.append(keys[0] if len(keys) == 1 else torch.cat(keys))
         return out
+
+
+# Odd multipliers below 2³¹: each product of a 32-bit value with one stays below 2⁶³ (no int64 overflow).
+_HASH_MULTIPLIERS = (0x7FEB352D, 0x2C1B3C6D)
+_LOW32 = 0xFFFFFFFF
+
+
+def _mix32_(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """A bijective 32-bit integer hash in place (xorshift, multiply, xorshift, multiply, xorshift:
+    the shape of MurmurHash3's finalizer) on an int64 tensor holding 32-bit values; `t` is scratch
+    of its shape. In place because eagerly each pass would otherwise allocate a tensor as large."""
+    a, b = _HASH_MULTIPLIERS
+    for shift, mult in ((16, a), (15, b), (16, None)):
+        x ^= torch.bitwise_right_shift(x, shift, out=t)
+        if mult is not None:
+            x.mul_(mult).bitwise_and_(_LOW32)
+    return x
+
+
+def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int],
+                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Uniform noise on [0, 1) in steps of 2⁻¹⁶, `shape` = [members, B, width], from each member's keys.
+
+    A counter-based generator (as JAX's and torch.compile's own in-graph random numbers are): unit j
+    of member m gets the top 16 bits of a keyed 32-bit integer hash of its counter `offset + j`
+    (two rounds of a 32-bit finalizer, each after XOR with one of the member's two keys). Plain
+    torch integer arithmetic, so eager and compiled runs give the same bits, and torch.compile fuses
+    it into the kernel that applies the mask instead of loading stored random bits.
+
+    Args:
+        keys: [members, 2] int64 holding 32-bit values (`EnsembleCritic.draw_noise`).
+        offset: the first unit's counter (sites of one forward pass take disjoint ranges).
+    """
+    n = math.prod(shape[1:])
+    if keys.shape != (shape[0], 2):
+        raise ValueError(f"dropout keys of shape {tuple(keys.shape)} for {shape[0]} members; need [{shape[0]}, 2]")
+    if offset + n > 2**32:
+        raise ValueError(f"dropout counters {offset}..{offset + n} exceed 32 bits")
+    x = torch.arange(offset, offset + n, dtype=torch.int64, device=keys.device).view(1, n) ^ keys[:, :1]
+    t = torch.empty_like(x)
+    _mix32_(_mix32_(x, t).bitwise_xor_(keys[:, 1:]), t)
+    return x.bitwise_right_shift_(16).to(dtype).mul_(1.0 / 65536.0).view(*shape)
 
 
 def _apply(regs: Sequence[Regularizer], hook: str, x: torch.Tensor) -> torch.Tensor:
@@ -496,7 +525,7 @@ def _apply(regs: Sequence[Regularizer], hook: str, x: torch.Tensor) -> torch.Ten
 class _CriticHooks:
     """The regularizers' hooks of one run of members, as one critic forward pass calls them."""
 
-    def __init__(self, critic: EnsembleCritic, r: int, noise: Sequence[Sequence[torch.Tensor | None]] | None) -> None:
+    def __init__(self, critic: EnsembleCritic, r: int, noise: Sequence[torch.Tensor | None] | None) -> None:
         self.critic, self.r, self.noise = critic, r, noise
         self.run = critic.runs[r]
         self.rows = slice(self.run.start, self.run.stop)
@@ -514,9 +543,10 @@ class _CriticHooks:
         c = self.critic
         site = c.body.sites[i]
         params = {n: typing.cast(torch.Tensor, c.site_params[f"s{i}_{n}"])[self.rows] for n in c._site_inits[i]}
-        bits = None if self.noise is None else self.noise[i][self.r]
-        # Uniforms on [0, 1) in steps of 2⁻¹⁶ from the 16-bit draws.
-        noise = None if bits is None else (bits.to(h.dtype) + 32768.0) * (1.0 / 65536.0)
+        keys = None if self.noise is None else self.noise[self.r]
+        # Each site's units take their own counter range: B times the widths of the sites before it.
+        offset = h.shape[1] * sum(s.width for s in c.body.sites[:i])
+        noise = None if keys is None else dropout_uniforms(keys, offset, h.shape, h.dtype)
         for reg in self.run.regs:
             h = reg.pre_activation(h, site, params, noise)
         return relu(h)

@@ -9,7 +9,15 @@ import torch
 import torch.nn.functional as F
 
 from avtd_dist.config import ConfigError, ExperimentConfig, SACConfig
-from avtd_dist.networks import LOG_STD_MAX, LOG_STD_MIN, EnsembleCritic, TanhGaussianActor, bound_log_std, relu
+from avtd_dist.networks import (
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    EnsembleCritic,
+    TanhGaussianActor,
+    bound_log_std,
+    dropout_uniforms,
+    relu,
+)
 from avtd_dist.specs import parse_agent_spec
 
 OBS, ACT, H = 4, 2, 16
@@ -84,24 +92,65 @@ def test_mixed_critic_applies_ln_only_to_its_members() -> None:
 def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:
     critic = critic_of("droq0.2")
     obs, act = inputs(2)
-    noise = critic.draw_noise(32, [torch.Generator().manual_seed(3)], torch.device("cpu"))
+    noise = critic.draw_noise([torch.Generator().manual_seed(3)], torch.device("cpu"))
     q = critic(obs, act, noise)
+    # Each site's units take the counters after the previous site's (32 rows of H units each).
+    uniforms = [dropout_uniforms(noise[0], 32 * H * i, (2, 32, H)) for i in range(2)]
     for c in range(2):
-        masks = [((n[0][c].float() + 32768) / 65536 >= 0.2).float() / 0.8 for n in noise]
+        masks = [(u[c] >= 0.2).float() / 0.8 for u in uniforms]
         assert torch.allclose(q[c], by_hand(critic, c, obs[c], act[c], True, masks=masks), atol=1e-5)
-    kept = ((noise[0][0].float() + 32768) / 65536 >= 0.2).float().mean()
+    kept = (uniforms[0][0] >= 0.2).float().mean()
     assert 0.75 < kept < 0.85
     assert not torch.allclose(q, critic(obs, act))  # Dropout off without noise.
 
 
-def test_the_dropout_bits_are_int32_holding_16_bit_values() -> None:
-    # int32, not int16: torch.compile's CPU code vectorizes no int16 loads.
+def test_the_dropout_keys_are_two_32_bit_values_per_member_of_a_dropout_run() -> None:
     critic = critic_of("droq0.2", "ln")
-    noise = critic.draw_noise(64, [torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)],
-                              torch.device("cpu"))
-    bits = noise[0][0]
-    assert bits.dtype == torch.int32 and bits.shape == (2, 64, H) and noise[0][1] is None
-    assert -32768 <= int(bits.min()) < -30000 and 30000 < int(bits.max()) <= 32767
+    gens = [torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)]
+    noise = critic.draw_noise(gens, torch.device("cpu"))
+    keys = noise[0]
+    assert len(noise) == 2 and noise[1] is None  # The `ln` run has no dropout.
+    assert keys is not None and keys.dtype == torch.int64 and keys.shape == (2, 2)
+    assert 0 <= int(keys.min()) and int(keys.max()) < 2**32 and len(set(keys.flatten().tolist())) == 4
+    # Drawn from the first agent's generator alone: the second's stream is untouched.
+    assert gens[1].get_state().equal(torch.Generator().manual_seed(4).get_state())
+
+
+def test_dropout_uniforms_are_uniform_and_independent_across_units_members_and_keys() -> None:
+    keys = torch.randint(0, 2**32, (4, 2), dtype=torch.int64, generator=torch.Generator().manual_seed(0))
+    shape = (4, 256, 256)
+    u = dropout_uniforms(keys, 0, shape)
+    assert u.shape == shape and u.dtype == torch.float32
+    assert float(u.min()) >= 0 and float(u.max()) < 1
+    assert torch.equal(u * 65536, (u * 65536).round())  # Steps of 2⁻¹⁶.
+    counts = torch.histc(u[0], 64, 0, 1)
+    expected = u[0].numel() / 64
+    assert float(((counts - expected) ** 2 / expected).sum()) < 110  # χ² with 63 dof: p ≈ 2e-4.
+    f = (u - 0.5) * math.sqrt(12)  # Unit variance; a correlation estimate over 65,536 pairs has σ ≈ 0.004.
+
+    def corr(a: torch.Tensor, b: torch.Tensor) -> float:
+        return abs(float((a * b).mean()))
+
+    assert corr(f[:, :, 1:], f[:, :, :-1]) < 0.02  # Neighbouring units.
+    assert corr(f[:, 1:], f[:, :-1]) < 0.02  # Neighbouring rows.
+    assert corr(f[0], f[1]) < 0.02 and corr(f[2], f[3]) < 0.02  # Members (twin critics).
+    assert corr(f, (dropout_uniforms(keys, 256 * 256, shape) - 0.5) * math.sqrt(12)) < 0.02  # The next site.
+    for col in (0, 1):
+        for bit in (0, 7, 15, 16, 31):  # A key one bit apart gives an unrelated stream.
+            other = keys.clone()
+            other[0, col] ^= 1 << bit
+            assert corr(f[0], (dropout_uniforms(other, 0, shape)[0] - 0.5) * math.sqrt(12)) < 0.02, (col, bit)
+
+
+def test_dropout_uniforms_compiled_equal_eager_and_refuse_counter_overflow() -> None:
+    keys = torch.randint(0, 2**32, (2, 2), dtype=torch.int64, generator=torch.Generator().manual_seed(5))
+
+    def mask(k: torch.Tensor) -> torch.Tensor:
+        return dropout_uniforms(k, 1000, (2, 8, 16)) * 2.0
+
+    assert torch.equal(torch.compile(mask, backend="inductor", dynamic=False)(keys), mask(keys))
+    with pytest.raises(ValueError, match="exceed 32 bits"):
+        dropout_uniforms(keys, 2**32 - 10, (2, 8, 16))
 
 
 @pytest.mark.parametrize("compiled", [False, True])

@@ -78,7 +78,7 @@ def test_networks_are_compiled_on_cuda_by_default_and_when_asked() -> None:
 
 @pytest.mark.parametrize("spec", ["do0.999999", "do0.000001", "droq1e-7"])
 def test_a_dropout_rate_within_the_masks_resolution_or_zero(spec: str) -> None:
-    # The masks compare 16-bit draws with round(keep·2¹⁶): a rate that rounds keep to 0 or to 1 is refused.
+    # The masks compare 16-bit uniforms with round(keep·2¹⁶): a rate that rounds keep to 0 or to 1 is refused.
     assert parse_agent_spec("do0.9999").dropout == 0.9999
     assert parse_agent_spec("do0.0001").dropout == 0.0001
     with pytest.raises(SpecError, match="between 2\\^-16 and 1 - 2\\^-16"):

@@ -17,7 +17,7 @@ from avtd_dist.regularizers.base import AgentControl, Regularizer, Site, SpecErr
 LN_EPS = 1e-5  # torch's LayerNorm default.
 FN_EPS = 1e-6  # Feature norm's floor: a dead (all-zero) feature gives Q = 0, not NaN.
 DEFAULT_WD, DEFAULT_DO, DEFAULT_DROQ = 0.01, 0.03, 0.01
-# Dropout noise comes in steps of 2⁻¹⁶ (EnsembleCritic.draw_noise): rates outside these bounds would
+# Dropout noise comes in steps of 2⁻¹⁶ (networks.dropout_uniforms): rates outside these bounds would
 # keep or drop every unit.
 MIN_DROPOUT, MAX_DROPOUT = 2.0**-16, 1.0 - 2.0**-16
 
