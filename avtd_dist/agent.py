@@ -8,7 +8,7 @@ over stacked parameters; K = 1 is the ordinary single SAC agent. The update diff
 Every agent draws its randomness (init, action noise, dropout keys) from its own torch.Generator,
 outside the compiled code, so a fused group and K separate agents with the same seeds compute the
 same numbers (to float rounding). Dropout's per-unit noise is a keyed hash of each unit's counter
-(`networks.dropout_uniforms`), computed inside the compiled code from those keys.
+(`networks.dropout_uniforms`), computed from those keys by its own compiled function.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from avtd_dist.types import Batch
 NUM_CRITICS = 2  # Twin critics (clipped double Q).
 log = logging.getLogger(__name__)
 
-Noise = list[torch.Tensor | None] | None  # Dropout keys per run of critic members (EnsembleCritic.draw_noise).
+Noise = list[list[torch.Tensor | None]] | None  # Dropout noise per site and run (EnsembleCritic.draw_noise).
 
 
 class CompiledOrEager:
@@ -155,6 +155,11 @@ class SACGroup:
         mode = compile_mode(self.device)
         self._critic_loss: Callable[..., Any] = CompiledOrEager(self.critic_loss, mode) if compile else self.critic_loss
         self._actor_loss: Callable[..., Any] = CompiledOrEager(self.actor_loss, mode) if compile else self.actor_loss
+        # The dropout noise of a pass, keys to uniforms, compiled on its own: inside the losses the
+        # hash was fused into every kernel that reads a mask, and their cold compile took 25% longer.
+        # Without CUDA graphs: a replay would overwrite the previous pass's noise, still in use.
+        expand = self.critic.expand_noise
+        self._expand_noise: Callable[..., Any] = CompiledOrEager(expand) if compile and self.dropout_on else expand
         self._critic_names = [n for n, _ in self.critic.named_parameters()]
 
     def runs_compiled(self) -> bool:
@@ -288,10 +293,10 @@ class SACGroup:
         return pi_loss + t_loss, {**info, **t_info}
 
     # ----------------------------------------------------------------- the update
-    def _dropout_noise(self, generators: Sequence[torch.Generator] | None) -> Noise:
+    def _dropout_noise(self, batch: int, generators: Sequence[torch.Generator] | None) -> Noise:
         if generators is None or not self.dropout_on:
             return None
-        return self.critic.draw_noise(generators, self.device)
+        return self._expand_noise(self.critic.draw_keys(generators, self.device), batch)
 
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, torch.Tensor]:
         """One critic update (and, when `update_actor`, one actor and temperature update).
@@ -310,8 +315,8 @@ class SACGroup:
         # Each agent's stream, in order: a′ noise, the target critics' dropout, the critics' dropout
         # (DroQ: dropout stays on in the target computation).
         next_noise = self._noise((n, self.act_dim), gens)
-        target_noise = self._dropout_noise(gens)
-        noise = self._dropout_noise(gens)
+        target_noise = self._dropout_noise(n, gens)
+        noise = self._dropout_noise(n, gens)
         loss, info = self._critic_loss(batch, next_noise, target_noise, noise)
         self.critic_opt.step(_grads(loss, self.critic_params))
         losses.polyak_update(self.target_flat, self.critic_opt.flat, self.config.tau)
@@ -322,7 +327,7 @@ class SACGroup:
         info = dict(info)
         if update_actor:
             act_noise = self._noise((n, self.act_dim), gens)
-            critic_noise = self._dropout_noise(gens)
+            critic_noise = self._dropout_noise(n, gens)
             critic = ({name: p.detach() for name, p in zip(self._critic_names, self.critic_params, strict=True)}
                       if isinstance(self._actor_loss, CompiledOrEager) else None)
             loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise, critic)
@@ -369,8 +374,8 @@ class SACGroup:
         n = batch.reward.shape[-1]
         gens = self.diag_generators if dropout else None
         next_noise = self._noise((n, self.act_dim), self.diag_generators)
-        target = self.target(batch, next_noise, self._dropout_noise(gens), backup)
-        q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(gens))
+        target = self.target(batch, next_noise, self._dropout_noise(n, gens), backup)
+        q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
         return q, target
 
     @torch.no_grad()

@@ -424,15 +424,16 @@ class EnsembleCritic(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def forward(self, obs: torch.Tensor, act: torch.Tensor,
-                noise: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
+                noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
         """obs [M, B, d] and act [M, B, a] → Q [M, B].
 
         Each run of members that share their hooks is computed on its own (its slice of every
         parameter, batched over its members), so no activation is split or joined between layers.
 
         Args:
-            noise: dropout keys per run ([run members, 2], or None for runs without dropout),
-                drawn by the caller from the agents' generators (`draw_noise`); None turns dropout off.
+            noise: dropout noise per site and run (uniforms [run members, B, width], or None for
+                runs without dropout), drawn by the caller from the agents' generators
+                (`draw_noise`); None turns dropout off.
         """
         qs = []
         for (rows, f) in self._features(obs, act, noise):
@@ -441,13 +442,13 @@ class EnsembleCritic(nn.Module):
         return qs[0] if len(qs) == 1 else torch.cat(qs)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,
-                 noise: Sequence[torch.Tensor | None] | None = None) -> torch.Tensor:
+                 noise: Sequence[Sequence[torch.Tensor | None]] | None = None) -> torch.Tensor:
         """The last feature [M, B, H] each member's output layer reads (feature hooks applied)."""
         parts = [f for _, f in self._features(obs, act, noise)]
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def _features(self, obs: torch.Tensor, act: torch.Tensor,
-                  noise: Sequence[torch.Tensor | None] | None) -> list[tuple[slice, torch.Tensor]]:
+                  noise: Sequence[Sequence[torch.Tensor | None]] | None) -> list[tuple[slice, torch.Tensor]]:
         x = torch.cat([obs, act], dim=-1)
         out = []
         for r, run in enumerate(self.runs):
@@ -456,12 +457,10 @@ class EnsembleCritic(nn.Module):
             out.append((rows, _apply(run.regs, "features", self.body(part, _CriticHooks(self, r, noise)))))
         return out
 
-    def draw_noise(self, generators: Sequence[torch.Generator], device: torch.device,
-                   ) -> list[torch.Tensor | None]:
-        """Dropout keys for `forward`: per run, each member's two 32-bit keys [run members, 2] (int64),
-        each agent's rows from its own generator (so a fused group draws exactly what its agents would
-        draw alone); None for runs without dropout. `forward` expands them into the units' noise
-        (`dropout_uniforms`).
+    def draw_keys(self, generators: Sequence[torch.Generator], device: torch.device) -> list[torch.Tensor | None]:
+        """Dropout keys: per run, each member's two 32-bit keys [run members, 2] (int64), each agent's
+        rows from its own generator (so a fused group draws exactly what its agents would draw
+        alone); None for runs without dropout. `expand_noise` turns them into the units' noise.
         """
         out: list[torch.Tensor | None] = []
         for run in self.runs:
@@ -472,6 +471,24 @@ class EnsembleCritic(nn.Module):
                     for a in range(run.start // self.per, run.stop // self.per)]
             out.append(keys[0] if len(keys) == 1 else torch.cat(keys))
         return out
+
+    def expand_noise(self, keys: Sequence[torch.Tensor | None], batch: int) -> list[list[torch.Tensor | None]]:
+        """`forward`'s dropout noise from `draw_keys`' keys: per site, per run, uniforms on [0, 1) in
+        steps of 2⁻¹⁶ [run members, batch, width] (`dropout_uniforms`; each site takes the counters
+        after the previous site's), or None for runs without dropout. Pure in its inputs.
+        """
+        out: list[list[torch.Tensor | None]] = []
+        offset = 0
+        for site in self.body.sites:
+            out.append([None if k is None else dropout_uniforms(k, offset, (k.shape[0], batch, site.width))
+                        for k in keys])
+            offset += batch * site.width
+        return out
+
+    def draw_noise(self, batch: int, generators: Sequence[torch.Generator], device: torch.device,
+                   ) -> list[list[torch.Tensor | None]]:
+        """`expand_noise(draw_keys(generators, device), batch)`: fresh dropout noise for `forward`."""
+        return self.expand_noise(self.draw_keys(generators, device), batch)
 
 
 # Odd multipliers below 2³¹: each product of a 32-bit value with one stays below 2⁶³ (no int64 overflow).
@@ -498,8 +515,9 @@ def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int],
     A counter-based generator (as JAX's and torch.compile's own in-graph random numbers are): unit j
     of member m gets the top 16 bits of a keyed 32-bit integer hash of its counter `offset + j`
     (two rounds of a 32-bit finalizer, each after XOR with one of the member's two keys). Plain
-    torch integer arithmetic, so eager and compiled runs give the same bits, and torch.compile fuses
-    it into the kernel that applies the mask instead of loading stored random bits.
+    torch integer arithmetic, so eager and compiled runs give the same bits; compiled, all the
+    noise of a critic pass is one vectorized kernel, where the CPU generator wrote 16 bits a unit
+    one word at a time.
 
     Args:
         keys: [members, 2] int64 holding 32-bit values (`EnsembleCritic.draw_noise`).
@@ -525,7 +543,7 @@ def _apply(regs: Sequence[Regularizer], hook: str, x: torch.Tensor) -> torch.Ten
 class _CriticHooks:
     """The regularizers' hooks of one run of members, as one critic forward pass calls them."""
 
-    def __init__(self, critic: EnsembleCritic, r: int, noise: Sequence[torch.Tensor | None] | None) -> None:
+    def __init__(self, critic: EnsembleCritic, r: int, noise: Sequence[Sequence[torch.Tensor | None]] | None) -> None:
         self.critic, self.r, self.noise = critic, r, noise
         self.run = critic.runs[r]
         self.rows = slice(self.run.start, self.run.stop)
@@ -543,10 +561,9 @@ class _CriticHooks:
         c = self.critic
         site = c.body.sites[i]
         params = {n: typing.cast(torch.Tensor, c.site_params[f"s{i}_{n}"])[self.rows] for n in c._site_inits[i]}
-        keys = None if self.noise is None else self.noise[self.r]
-        # Each site's units take their own counter range: B times the widths of the sites before it.
-        offset = h.shape[1] * sum(s.width for s in c.body.sites[:i])
-        noise = None if keys is None else dropout_uniforms(keys, offset, h.shape, h.dtype)
+        noise = None if self.noise is None else self.noise[i][self.r]
+        if noise is not None and noise.dtype != h.dtype:
+            noise = noise.to(h.dtype)
         for reg in self.run.regs:
             h = reg.pre_activation(h, site, params, noise)
         return relu(h)

@@ -9,7 +9,6 @@ import torch
 from avtd_dist.agent import NUM_CRITICS, SACGroup
 from avtd_dist.config import ExperimentConfig, SACConfig
 from avtd_dist.learner import Learner
-from avtd_dist.networks import dropout_uniforms
 from avtd_dist.replay import ReplayBuffer
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
@@ -106,16 +105,15 @@ def test_dropout_masks_differ_between_agents_and_updates() -> None:
     critic = group(["do0.5", "do0.5"], [1, 1]).critic  # Same init seed for both agents.
     obs, act = torch.ones(critic.members, 64, OBS), torch.ones(critic.members, 64, ACT)
     gens = [torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)]
-    n1 = critic.draw_noise(gens, torch.device("cpu"))
-    n2 = critic.draw_noise(gens, torch.device("cpu"))
+    n1 = critic.draw_noise(64, gens, torch.device("cpu"))
+    n2 = critic.draw_noise(64, gens, torch.device("cpu"))
     q1, q2 = critic(obs, act, n1), critic(obs, act, n2)
     assert not torch.equal(q1[0], q1[2])  # Different agents' generators → different masks.
     assert not torch.equal(q1, q2)  # The streams advance between calls.
     assert torch.equal(critic(obs, act, n1), q1)  # The same noise: the same function.
     # The hooks see uniforms on [0, 1) in steps of 2⁻¹⁶: at rate 0.5 about half the units drop.
-    keys = n1[0]
-    assert keys is not None
-    uniforms = dropout_uniforms(keys, 0, (critic.members, 64, critic.body.sites[0].width))
+    uniforms = n1[0][0]
+    assert uniforms is not None
     assert uniforms.min() >= 0 and uniforms.max() < 1
     frac = (uniforms < 0.5).float().mean().item()
     assert 0.45 < frac < 0.55, frac

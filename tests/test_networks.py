@@ -92,10 +92,13 @@ def test_mixed_critic_applies_ln_only_to_its_members() -> None:
 def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:
     critic = critic_of("droq0.2")
     obs, act = inputs(2)
-    noise = critic.draw_noise([torch.Generator().manual_seed(3)], torch.device("cpu"))
+    keys = critic.draw_keys([torch.Generator().manual_seed(3)], torch.device("cpu"))
+    noise = critic.expand_noise(keys, 32)
     q = critic(obs, act, noise)
     # Each site's units take the counters after the previous site's (32 rows of H units each).
-    uniforms = [dropout_uniforms(noise[0], 32 * H * i, (2, 32, H)) for i in range(2)]
+    assert keys[0] is not None
+    uniforms = [dropout_uniforms(keys[0], 32 * H * i, (2, 32, H)) for i in range(2)]
+    assert all(torch.equal(u, n[0]) for u, n in zip(uniforms, noise))
     for c in range(2):
         masks = [(u[c] >= 0.2).float() / 0.8 for u in uniforms]
         assert torch.allclose(q[c], by_hand(critic, c, obs[c], act[c], True, masks=masks), atol=1e-5)
@@ -107,7 +110,7 @@ def test_dropout_sits_before_layer_norm_and_is_inverted() -> None:
 def test_the_dropout_keys_are_two_32_bit_values_per_member_of_a_dropout_run() -> None:
     critic = critic_of("droq0.2", "ln")
     gens = [torch.Generator().manual_seed(3), torch.Generator().manual_seed(4)]
-    noise = critic.draw_noise(gens, torch.device("cpu"))
+    noise = critic.draw_keys(gens, torch.device("cpu"))
     keys = noise[0]
     assert len(noise) == 2 and noise[1] is None  # The `ln` run has no dropout.
     assert keys is not None and keys.dtype == torch.int64 and keys.shape == (2, 2)
