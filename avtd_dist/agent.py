@@ -156,7 +156,8 @@ class SACGroup:
         self._critic_loss: Callable[..., Any] = CompiledOrEager(self.critic_loss, mode) if compile else self.critic_loss
         self._actor_loss: Callable[..., Any] = CompiledOrEager(self.actor_loss, mode) if compile else self.actor_loss
         # The dropout noise of a pass, keys to uniforms, compiled on its own: inside the losses the
-        # hash was fused into every kernel that reads a mask, and their cold compile took 25% longer.
+        # hash was fused into every kernel that reads a mask, and their cold compile took 60.6–62.1 s
+        # to the first update against 48.0 s (docs/performance.md).
         # Without CUDA graphs: a replay would overwrite the previous pass's noise, still in use.
         expand = self.critic.expand_noise
         self._expand_noise: Callable[..., Any] = CompiledOrEager(expand) if compile and self.dropout_on else expand

@@ -515,12 +515,12 @@ def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int],
     A counter-based generator (as JAX's and torch.compile's own in-graph random numbers are): unit j
     of member m gets the top 16 bits of a keyed 32-bit integer hash of its counter `offset + j`
     (two rounds of a 32-bit finalizer, each after XOR with one of the member's two keys). Plain
-    torch integer arithmetic, so eager and compiled runs give the same bits; compiled, all the
-    noise of a critic pass is one vectorized kernel, where the CPU generator wrote 16 bits a unit
-    one word at a time.
+    torch integer arithmetic, so eager and compiled runs give the same bits; compiled (a compiled
+    SACGroup compiles `EnsembleCritic.expand_noise`) it is vectorized, where the CPU generator
+    wrote 16 bits a unit one word at a time.
 
     Args:
-        keys: [members, 2] int64 holding 32-bit values (`EnsembleCritic.draw_noise`).
+        keys: [members, 2] int64 holding 32-bit values (`EnsembleCritic.draw_keys`).
         offset: the first unit's counter (sites of one forward pass take disjoint ranges).
     """
     n = math.prod(shape[1:])
