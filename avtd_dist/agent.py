@@ -294,10 +294,13 @@ class SACGroup:
         return pi_loss + t_loss, {**info, **t_info}
 
     # ----------------------------------------------------------------- the update
-    def _dropout_noise(self, batch: int, generators: Sequence[torch.Generator] | None) -> Noise:
+    def _dropout_noise(self, batch: int, generators: Sequence[torch.Generator] | None, update: bool = True) -> Noise:
+        """A pass's dropout noise; compiled with the update's losses, eager for the diagnostics (which
+        run eagerly, on batches of varying size that would each compile anew)."""
         if generators is None or not self.dropout_on:
             return None
-        return self._expand_noise(self.critic.draw_keys(generators, self.device), batch)
+        expand = self._expand_noise if update else self.critic.expand_noise
+        return expand(self.critic.draw_keys(generators, self.device), batch)
 
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, torch.Tensor]:
         """One critic update (and, when `update_actor`, one actor and temperature update).
@@ -375,8 +378,8 @@ class SACGroup:
         n = batch.reward.shape[-1]
         gens = self.diag_generators if dropout else None
         next_noise = self._noise((n, self.act_dim), self.diag_generators)
-        target = self.target(batch, next_noise, self._dropout_noise(n, gens), backup)
-        q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens))
+        target = self.target(batch, next_noise, self._dropout_noise(n, gens, update=False), backup)
+        q = self._q(self.critic, batch.obs, batch.action, self._dropout_noise(n, gens, update=False))
         return q, target
 
     @torch.no_grad()

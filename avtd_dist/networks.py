@@ -508,9 +508,8 @@ def _mix32_(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int],
-                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Uniform noise on [0, 1) in steps of 2⁻¹⁶, `shape` = [members, B, width], from each member's keys.
+def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int]) -> torch.Tensor:
+    """Uniform float32 noise on [0, 1) in steps of 2⁻¹⁶, `shape` = [members, B, width], from each member's keys.
 
     A counter-based generator (as JAX's and torch.compile's own in-graph random numbers are): unit j
     of member m gets the top 16 bits of a keyed 32-bit integer hash of its counter `offset + j`
@@ -531,7 +530,7 @@ def dropout_uniforms(keys: torch.Tensor, offset: int, shape: Sequence[int],
     x = torch.arange(offset, offset + n, dtype=torch.int64, device=keys.device).view(1, n) ^ keys[:, :1]
     t = torch.empty_like(x)
     _mix32_(_mix32_(x, t).bitwise_xor_(keys[:, 1:]), t)
-    return x.bitwise_right_shift_(16).to(dtype).mul_(1.0 / 65536.0).view(*shape)
+    return x.bitwise_right_shift_(16).to(torch.float32).mul_(1.0 / 65536.0).view(*shape)
 
 
 def _apply(regs: Sequence[Regularizer], hook: str, x: torch.Tensor) -> torch.Tensor:

@@ -253,6 +253,17 @@ def test_dropout_is_on_in_target_critic_and_actor_pass_exactly_when_the_spec_has
     assert online == [False]
 
 
+def test_diagnostics_draw_dropout_noise_eagerly_in_a_compiled_group(make_batch) -> None:  # noqa: ANN001
+    # The diagnostics run eagerly on batches of any size; only the update's noise is compiled.
+    group = SACGroup([parse_agent_spec("droq0.2")], OBS_DIM, ACT_DIM, SACConfig(hidden_dims=(16, 16), batch_size=8),
+                     [0], compile=True)
+    for n in (8, 5):
+        group.td_error(make_batch(n), dropout=True)
+    assert group._expand_noise.compile_seconds is None  # Never called.
+    group.update(make_batch(8), update_actor=False)
+    assert group._expand_noise.compile_seconds is not None
+
+
 # ----------------------------------------------------------------- save → restore
 def test_save_restore_gives_an_identical_next_update(make_batch) -> None:  # noqa: ANN001
     specs = ["ln+wd0.01", "droq0.01", "sn"]

@@ -154,6 +154,8 @@ def test_dropout_uniforms_compiled_equal_eager_and_refuse_counter_overflow() -> 
     assert torch.equal(torch.compile(mask, backend="inductor", dynamic=False)(keys), mask(keys))
     with pytest.raises(ValueError, match="exceed 32 bits"):
         dropout_uniforms(keys, 2**32 - 10, (2, 8, 16))
+    with pytest.raises(ValueError, match=r"dropout keys of shape \(2, 2\) for 3 members"):
+        dropout_uniforms(keys, 0, (3, 8, 16))
 
 
 @pytest.mark.parametrize("compiled", [False, True])
