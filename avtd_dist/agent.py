@@ -25,7 +25,7 @@ import torch
 
 from avtd_dist import losses
 from avtd_dist.config import SACConfig
-from avtd_dist.networks import EnsembleCritic, TanhGaussianActor
+from avtd_dist.networks import EnsembleCritic, TanhGaussianActor, set_matmul
 from avtd_dist.optim import EnsembleAdam, flatten_
 from avtd_dist.specs import RegularizerSpec
 from avtd_dist.types import Batch
@@ -126,6 +126,8 @@ class SACGroup:
         self.actor = TanhGaussianActor(self.k, obs_dim, act_dim, config.hidden_dims, config.log_std).to(self.device)
         self.critic = EnsembleCritic([s.regs for s in specs], obs_dim, act_dim, config.hidden_dims,
                                      NUM_CRITICS).to(self.device)
+        set_matmul(self.actor, config.matmul)
+        set_matmul(self.critic, config.matmul)
         self.log_alpha = torch.nn.Parameter(torch.zeros(self.k, device=self.device))
         for m in range(self.k):
             self._init_member(m)

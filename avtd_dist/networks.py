@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from avtd_dist import products
 from avtd_dist.regularizers.base import Regularizer, Site, WeightSite, body_of
 from avtd_dist.regularizers.paper import LN_EPS
 
@@ -89,8 +90,11 @@ class EnsembleLinear(nn.Module):
     """M independent affine maps: x [M, B, in] → [M, B, out] by one `bmm` and a bias add.
 
     Not `baddbmm`: it first copies the broadcast bias into its output, a pass torch.compile cannot
-    remove, while a separate add fuses into the kernel that reads the product.
+    remove, while a separate add fuses into the kernel that reads the product. The product is
+    `products.bmm` with the backend `matmul` names (`set_matmul`).
     """
+
+    matmul: str = "auto"
 
     def __init__(self, members: int, in_features: int, out_features: int) -> None:
         super().__init__()
@@ -103,7 +107,15 @@ class EnsembleLinear(nn.Module):
 
     def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None, rows: slice = slice(None)) -> torch.Tensor:
         """x [m, B, in] → [m, B, out] for members `rows` (all by default), with `weight` in place of theirs."""
-        return torch.bmm(x, self.weight[rows] if weight is None else weight) + self.bias[rows]
+        return products.bmm(x, self.weight[rows] if weight is None else weight, self.matmul) + self.bias[rows]
+
+
+def set_matmul(module: nn.Module, backend: str) -> None:
+    """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`."""
+    products.check_backend(backend)
+    for m in module.modules():
+        if isinstance(m, EnsembleLinear):
+            m.matmul = backend
 
 
 class TanhGaussianActor(nn.Module):
@@ -438,7 +450,7 @@ class EnsembleCritic(nn.Module):
         qs = []
         for (rows, f) in self._features(obs, act, noise):
             bias = self.out.bias[rows] * self.out_bias_keep[rows]
-            qs.append((torch.bmm(f, self.out.weight[rows]) + bias).squeeze(-1))
+            qs.append((products.bmm(f, self.out.weight[rows], self.out.matmul) + bias).squeeze(-1))
         return qs[0] if len(qs) == 1 else torch.cat(qs)
 
     def features(self, obs: torch.Tensor, act: torch.Tensor,

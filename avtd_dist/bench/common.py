@@ -41,6 +41,14 @@ def add_precision_option(p: argparse.ArgumentParser) -> None:
                    help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
 
 
+def onednn_products(device: str = "cpu") -> bool:
+    """Whether the default backend computes the networks' wide products in oneDNN here
+    (avtd_dist.products), so the benches also time the torch.bmm path beside it."""
+    from avtd_dist import products
+
+    return device == "cpu" and products.onednn_allowed()
+
+
 def check_positive(args: argparse.Namespace, *names: str) -> None:
     from avtd_dist.config import ConfigError
 

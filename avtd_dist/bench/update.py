@@ -17,6 +17,7 @@ from avtd_dist.bench.common import (
     compile_report,
     interleaved,
     machine,
+    onednn_products,
     set_threads,
     table,
 )
@@ -41,6 +42,11 @@ def main(argv: list[str]) -> int:
         print(compile_report(ours.group) + f"; first update {time.perf_counter() - start:.1f} s, "
               "backward graphs included")
         cases.update({"avtd critic": ours.step(False), "avtd full": ours.step(True)})
+    both = onednn_products()
+    if both:  # The default path with every product in torch.bmm (SACConfig.matmul = "torch").
+        bmm = AVTDWorkload(["none"], *dims, compile=not args.eager, matmul="torch")
+        cases["bmm full"] = bmm.step(True)
+        cases["bmm full"]()  # Its first update compiles.
     t = interleaved(cases, args.reps, args.iters)
     main_side = "eager" if args.eager else "avtd"
     rows = [[kind, f"{t[f'{main_side} {kind}'] * 1e3:.2f}", f"{t['eager ' + kind] * 1e3:.2f}",
@@ -50,6 +56,10 @@ def main(argv: list[str]) -> int:
           f"replay sampling included on both sides, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["update", f"avtd ms ({'eager' if args.eager else 'default'})", "avtd eager ms", "sb3 ms",
                  "speed-up (sb3 / avtd)", "eager speed-up"], rows))
+    if both:
+        print(f"full update with torch.bmm products: {t['bmm full'] * 1e3:.2f} ms, "
+              f"{t['sb3 full'] / t['bmm full']:.2f}x sb3; oneDNN vs torch.bmm wide products: "
+              f"{t['bmm full'] / t[f'{main_side} full']:.2f}x")
     return 0
 
 

@@ -40,8 +40,9 @@ class AVTDWorkload:
     """A group of agents (one SACGroup) and one sampling stream per agent, as a Learner holds them."""
 
     def __init__(self, agents: Sequence[str], obs_dim: int, act_dim: int, hidden: Sequence[int], batch: int,
-                 seeds: Sequence[int] | None = None, device: str = "cpu", compile: bool = False) -> None:
-        config = SACConfig(hidden_dims=tuple(hidden), batch_size=batch)
+                 seeds: Sequence[int] | None = None, device: str = "cpu", compile: bool = False,
+                 matmul: str = "auto") -> None:
+        config = SACConfig(hidden_dims=tuple(hidden), batch_size=batch, matmul=matmul)  # type: ignore[arg-type]
         seeds = list(seeds) if seeds is not None else list(range(len(agents)))
         self.group = SACGroup([parse_agent_spec(a) for a in agents], obs_dim, act_dim, config, seeds, device,
                               compile=compile)

@@ -1,0 +1,107 @@
+"""The networks' batched matrix products: `bmm(a, b)`, [M, B, n] @ [M, n, p] → [M, B, p].
+
+With the "auto" backend, a wide float32 product on a CPU (batch, inner and output size all at least
+`WIDE`) runs as one oneDNN product per member (`member_mm`, a torch custom op with its autograd
+formula, so torch.compile keeps it as one call); every other product is `torch.bmm`.
+
+Why: torch's x86 builds compute float32 products in MKL, which picks its code path by the CPU's
+vendor: on AMD CPUs it takes its generic path, without AVX-512 even where the cores have it. oneDNN,
+part of the same torch builds, picks its kernels by the instruction set. On the 2-core AMD host with
+AVX-512 that the benchmarks ran on, a [256, 256] @ [256, 256] product took 108 µs in oneDNN against
+195 µs in MKL, and the fused update of the paper's five agents 1.18-1.31x less time
+(docs/performance.md, "Wide products in oneDNN"). Narrow products (the critics' first and last
+layers, the policy's heads) stay with torch.bmm, which was as fast or faster there.
+
+oneDNN's product for one member depends on that member's operands alone, so a fused group and its
+agents run separately still compute the same numbers. Everything goes to torch.bmm when torch has
+no oneDNN, when `torch.backends.mkldnn` is disabled (torch's own switch), and when the float32
+matmul precision is not "highest" (torch.bmm then runs the reduced-precision products asked for).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from avtd_dist.config import MATMUL_BACKENDS
+
+WIDE = 64
+"""The smallest batch, inner and output size of a product that runs in oneDNN."""
+
+
+def _onednn_linear() -> Any:
+    """torch's oneDNN linear op (`mkldnn::_linear_pointwise`, which inductor's CPU lowerings call), or
+    None in a torch built without oneDNN."""
+    if not torch.backends.mkldnn.is_available():
+        return None
+    try:
+        return torch.ops.mkldnn._linear_pointwise.default
+    except (AttributeError, RuntimeError):
+        return None
+
+
+_LINEAR = _onednn_linear()
+
+
+@torch.library.custom_op("avtd::member_mm", mutates_args=())
+def member_mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """aᵢ @ bᵢ for each member i of float32 CPU tensors a [M, B, n] and b [M, n, p], one oneDNN product each."""
+    if _LINEAR is None:
+        return torch.bmm(a, b)
+    if a.stride(-1) != 1:
+        a = a.contiguous()  # oneDNN took 1.5x as long on a column-major input as a copy and a product did.
+    # oneDNN's linear computes x @ wᵀ for w [p, n]: bᵢᵀ, a view, is that w.
+    return torch.stack([_LINEAR(a[i], b[i].t(), None, "none", [], "") for i in range(a.shape[0])])
+
+
+@member_mm.register_fake
+def _(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return a.new_empty(a.shape[0], a.shape[1], b.shape[2])
+
+
+def _setup_context(ctx: Any, inputs: tuple[torch.Tensor, torch.Tensor], output: torch.Tensor) -> None:
+    ctx.save_for_backward(*inputs)
+
+
+def _backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """d/da = grad @ bᵀ and d/db = aᵀ @ grad (products of the same sizes, so oneDNN's too), each only
+    where it is asked for."""
+    a, b = ctx.saved_tensors
+    need_a, need_b = ctx.needs_input_grad
+    return (member_mm(grad, b.transpose(1, 2)) if need_a else None,
+            member_mm(a.transpose(1, 2), grad) if need_b else None)
+
+
+member_mm.register_autograd(_backward, setup_context=_setup_context)
+
+
+@torch.compiler.assume_constant_result
+def onednn_allowed() -> bool:
+    """Whether torch's settings let float32 products run in oneDNN (torch.compile reads it once per
+    trace and keeps the answer in its graph, as it keeps each product's choice)."""
+    return (_LINEAR is not None and bool(torch.backends.mkldnn.enabled)
+            and torch.get_float32_matmul_precision() == "highest")
+
+
+def uses_onednn(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether `bmm(a, b)` (backend "auto") runs in oneDNN rather than torch.bmm."""
+    return (a.device.type == "cpu" and b.device.type == "cpu" and a.dtype == torch.float32
+            and b.dtype == torch.float32 and a.dim() == 3 and b.dim() == 3
+            and min(a.shape[1], a.shape[2], b.shape[2]) >= WIDE and onednn_allowed())
+
+
+def check_backend(backend: str) -> str:
+    """`backend` if it names one (`MATMUL_BACKENDS`); a ValueError naming the choices otherwise."""
+    if backend not in MATMUL_BACKENDS:
+        raise ValueError(f"matmul backend must be one of {', '.join(MATMUL_BACKENDS)}; got {backend!r}")
+    return backend
+
+
+def bmm(a: torch.Tensor, b: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """[M, B, n] @ [M, n, p] → [M, B, p].
+
+    backend: "auto": `member_mm` where `uses_onednn`, else torch.bmm; "torch": torch.bmm.
+    """
+    check_backend(backend)
+    return member_mm(a, b) if backend == "auto" and uses_onednn(a, b) else torch.bmm(a, b)
