@@ -7,7 +7,7 @@ import re
 import pytest
 import torch
 
-from avtd_dist import bench
+from avtd_dist import bench, products
 from avtd_dist.bench.flops import update_flops
 from avtd_dist.cli import main
 
@@ -51,6 +51,20 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert code == 0, out
     assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
+    assert "torch.bmm" not in out, out  # No product is wide enough for oneDNN at these sizes.
+
+
+@pytest.mark.skipif(not products.onednn_allowed(), reason="this torch has no oneDNN")
+def test_fused_and_update_time_the_torch_bmm_path_beside_onednn(capsys: pytest.CaptureFixture[str]) -> None:
+    wide = ["--reps", "1", "--iters", "2", "--batch", "64", "--hidden", "64", "64", "--threads", "1", "--eager"]
+    code, out = run(capsys, "fused", *wide, "--agents", "ln", "droq0.01")
+    assert code == 0, out
+    assert re.search(r"\| fused group, torch.bmm products \| [\d.]+ \| [\d.]+ \| \d+\.\d+x \|", out), out
+    assert re.search(r"oneDNN vs torch.bmm wide products \(the fused group\): \d+\.\d+x", out), out
+    code, out = run(capsys, "update", *wide)
+    assert code == 0, out
+    assert re.search(r"full update with torch.bmm products: [\d.]+ ms, \d+\.\d+x sb3; oneDNN vs torch.bmm wide "
+                     r"products: \d+\.\d+x", out), out
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(
         capsys: pytest.CaptureFixture[str], bf16_matmuls: bool) -> None:

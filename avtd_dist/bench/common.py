@@ -41,12 +41,14 @@ def add_precision_option(p: argparse.ArgumentParser) -> None:
                    help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
 
 
-def onednn_products(device: str = "cpu") -> bool:
-    """Whether the default backend computes the networks' wide products in oneDNN here
-    (avtd_dist.products), so the benches also time the torch.bmm path beside it."""
+def onednn_products(batch: int, hidden: list[int], device: str = "cpu") -> bool:
+    """Whether the default backend computes some of the networks' products in oneDNN here
+    (avtd_dist.products: two consecutive hidden layers and the batch at least `WIDE`), so the benches also
+    time the torch.bmm path beside it."""
     from avtd_dist import products
 
-    return device == "cpu" and products.onednn_allowed()
+    wide = batch >= products.WIDE and any(min(i, o) >= products.WIDE for i, o in zip(hidden, hidden[1:]))
+    return device == "cpu" and wide and products.onednn_allowed()
 
 
 def check_positive(args: argparse.Namespace, *names: str) -> None:
