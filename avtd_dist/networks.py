@@ -91,7 +91,7 @@ class EnsembleLinear(nn.Module):
 
     Not `baddbmm`: it first copies the broadcast bias into its output, a pass torch.compile cannot
     remove, while a separate add fuses into the kernel that reads the product. The product is
-    `products.bmm` with the backend `matmul` names (`set_matmul`).
+    `products.bmm` with the backend `matmul` names ("auto" until `set_matmul` fixes it).
     """
 
     matmul: str = "auto"
@@ -111,11 +111,12 @@ class EnsembleLinear(nn.Module):
 
 
 def set_matmul(module: nn.Module, backend: str) -> None:
-    """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`."""
-    products.check_backend(backend)
+    """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`, "auto"
+    resolved now (`products.resolve`): torch's settings when a network is built decide its choice."""
+    resolved = products.resolve(backend)
     for m in module.modules():
         if isinstance(m, EnsembleLinear):
-            m.matmul = backend
+            m.matmul = resolved
 
 
 class TanhGaussianActor(nn.Module):

@@ -1,30 +1,34 @@
 """The networks' batched matrix products: `bmm(a, b)`, [M, B, n] @ [M, n, p] → [M, B, p].
 
-With the "auto" backend, a wide float32 product on a CPU (batch, inner and output size all at least
-`WIDE`) runs as one oneDNN product per member (`member_mm`, a torch custom op with its autograd
-formula, so torch.compile keeps it as one call); every other product is `torch.bmm`.
+With the "onednn" backend, a wide float32 product on a CPU (batch, inner and output size all at
+least `WIDE`) runs as one oneDNN product per member (`member_mm`, a torch custom op with its
+autograd formula, so torch.compile keeps it as one call); every other product is `torch.bmm`.
+"auto" is "onednn" where `onednn_allowed()` and "torch" elsewhere; `set_matmul` (networks.py) fixes
+that choice on a network when it is built, so a compiled graph's choice is the network's own.
 
 Why: torch's x86 builds compute float32 products in MKL, which picks its code path by the CPU's
 vendor: on AMD CPUs it takes its generic path, without AVX-512 even where the cores have it. oneDNN,
 part of the same torch builds, picks its kernels by the instruction set. On the 2-core AMD host with
 AVX-512 that the benchmarks ran on, a [256, 256] @ [256, 256] product took 108 µs in oneDNN against
-195 µs in MKL, and the fused update of the paper's five agents 1.18-1.31x less time
-(docs/performance.md, "Wide products in oneDNN"). Narrow products (the critics' first and last
-layers, the policy's heads) stay with torch.bmm, which was as fast or faster there.
+195 µs in MKL; the fused update of the paper's five agents took 1.18-1.31x less time in scripts that
+timed both paths side by side, and 1.08-1.26x in three `bench fused` runs (docs/performance.md,
+"Wide products in oneDNN"). Narrow products (the critics' first and last layers, the policy's
+heads) stay with torch.bmm, which was faster on most of them there. Only that AMD host was
+measured: on Intel CPUs MKL takes its AVX-512 path, and `SACConfig.matmul = "torch"` keeps torch.bmm.
 
 oneDNN's product for one member depends on that member's operands alone, so a fused group and its
-agents run separately still compute the same numbers. Everything goes to torch.bmm when torch has
-no oneDNN, when `torch.backends.mkldnn` is disabled (torch's own switch), and when the float32
-matmul precision is not "highest" (torch.bmm then runs the reduced-precision products asked for).
+agents run separately still compute the same numbers. "auto" means torch.bmm off x86, in a torch
+without oneDNN, with `torch.backends.mkldnn` disabled (torch's own switch), and with a float32
+matmul precision other than "highest" (torch.bmm then runs the reduced-precision products asked
+for); under CPU autocast every product is torch.bmm's.
 """
 
 from __future__ import annotations
 
+import platform
 from typing import Any
 
 import torch
-
-from avtd_dist.config import MATMUL_BACKENDS
 
 WIDE = 64
 """The smallest batch, inner and output size of a product that runs in oneDNN."""
@@ -42,6 +46,9 @@ def _onednn_linear() -> Any:
 
 
 _LINEAR = _onednn_linear()
+_X86 = platform.machine().lower() in ("x86_64", "amd64")
+BACKENDS = ("auto", "onednn", "torch")
+"""`bmm`'s backends; `SACConfig.matmul` offers "auto" and "torch" (config.MATMUL_BACKENDS)."""
 
 
 @torch.library.custom_op("avtd::member_mm", mutates_args=())
@@ -78,30 +85,37 @@ member_mm.register_autograd(_backward, setup_context=_setup_context)
 
 @torch.compiler.assume_constant_result
 def onednn_allowed() -> bool:
-    """Whether torch's settings let float32 products run in oneDNN (torch.compile reads it once per
-    trace and keeps the answer in its graph, as it keeps each product's choice)."""
-    return (_LINEAR is not None and bool(torch.backends.mkldnn.enabled)
+    """Whether "auto" means oneDNN here: an x86 torch with oneDNN, enabled, at float32 matmul precision
+    "highest" (torch.compile reads it once per trace and keeps the answer in its graph)."""
+    return (_X86 and _LINEAR is not None and bool(torch.backends.mkldnn.enabled)
             and torch.get_float32_matmul_precision() == "highest")
 
 
-def uses_onednn(a: torch.Tensor, b: torch.Tensor) -> bool:
-    """Whether `bmm(a, b)` (backend "auto") runs in oneDNN rather than torch.bmm."""
-    return (a.device.type == "cpu" and b.device.type == "cpu" and a.dtype == torch.float32
-            and b.dtype == torch.float32 and a.dim() == 3 and b.dim() == 3
-            and min(a.shape[1], a.shape[2], b.shape[2]) >= WIDE and onednn_allowed())
-
-
 def check_backend(backend: str) -> str:
-    """`backend` if it names one (`MATMUL_BACKENDS`); a ValueError naming the choices otherwise."""
-    if backend not in MATMUL_BACKENDS:
-        raise ValueError(f"matmul backend must be one of {', '.join(MATMUL_BACKENDS)}; got {backend!r}")
+    """`backend` if it names one (`BACKENDS`); a ValueError naming the choices otherwise."""
+    if backend not in BACKENDS:
+        raise ValueError(f"matmul backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     return backend
 
 
-def bmm(a: torch.Tensor, b: torch.Tensor, backend: str = "auto") -> torch.Tensor:
-    """[M, B, n] @ [M, n, p] → [M, B, p].
+def resolve(backend: str) -> str:
+    """"onednn" or "torch": what `backend` means under torch's settings now."""
+    if check_backend(backend) == "auto":
+        return "onednn" if onednn_allowed() else "torch"
+    return "onednn" if backend == "onednn" and _LINEAR is not None else "torch"
 
-    backend: "auto": `member_mm` where `uses_onednn`, else torch.bmm; "torch": torch.bmm.
-    """
-    check_backend(backend)
-    return member_mm(a, b) if backend == "auto" and uses_onednn(a, b) else torch.bmm(a, b)
+
+def uses_onednn(a: torch.Tensor, b: torch.Tensor, backend: str = "auto") -> bool:
+    """Whether `bmm(a, b, backend)` runs in oneDNN (`member_mm`) rather than torch.bmm: a wide float32
+    CPU product of matching shapes, outside autocast, with a backend that means oneDNN."""
+    return (a.device.type == "cpu" and b.device.type == "cpu" and a.dtype == torch.float32
+            and b.dtype == torch.float32 and a.dim() == 3 and b.dim() == 3
+            and a.shape[0] == b.shape[0] > 0 and a.shape[2] == b.shape[1]
+            and min(a.shape[1], a.shape[2], b.shape[2]) >= WIDE and not torch.is_autocast_enabled("cpu")
+            and resolve(backend) == "onednn")
+
+
+def bmm(a: torch.Tensor, b: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """[M, B, n] @ [M, n, p] → [M, B, p]: `member_mm` where `uses_onednn(a, b, backend)`, else
+    torch.bmm (whose errors name shapes that do not match)."""
+    return member_mm(a, b) if uses_onednn(a, b, backend) else torch.bmm(a, b)

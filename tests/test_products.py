@@ -45,6 +45,15 @@ def test_which_products_run_in_onednn() -> None:
     assert not products.uses_onednn(*operands(2, 64, 64, 1))  # Their output layer.
     assert not products.uses_onednn(*operands(2, 32, 64, 64))  # A small batch.
     assert not products.uses_onednn(a.double(), b.double())
+    assert not products.uses_onednn(a, b, "torch") and products.uses_onednn(a, b, "onednn")
+    with torch.autocast("cpu"):
+        assert not products.uses_onednn(a, b)
+    # Shapes that do not match go to torch.bmm, whose error names them.
+    for x, y in ((a, b[:1]), (a[:, :, :32], b), (a[:0], b[:0])):
+        assert not products.uses_onednn(x, y)
+    with pytest.raises(RuntimeError, match="batch1 and batch2 must have same number of batches|Expected size"):
+        products.bmm(a, b[:1])
+    assert products.bmm(a[:0], b[:0]).shape == (0, 64, 64)
     torch.backends.mkldnn.enabled = False  # torch's own switch for oneDNN.
     try:
         assert not products.uses_onednn(a, b)
@@ -92,25 +101,51 @@ def test_backward_forms_only_the_gradients_asked_for() -> None:
 
 
 @needs_onednn
-def test_compiled_products_stay_one_call_and_equal_eager() -> None:
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+@pytest.mark.parametrize("frozen", ["none", "a", "b"])
+def test_compiled_products_stay_one_call_and_equal_eager(backend: str, frozen: str) -> None:
     a, b = operands(2, 64, 64, 64)
+    a.requires_grad_(frozen != "a")
+    b.requires_grad_(frozen != "b")
+    wrt = [t for t in (a, b) if t.requires_grad]
 
     def loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return torch.relu(products.bmm(a, b)).square().sum()
 
-    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")  # fullgraph: no graph break.
-    want = torch.autograd.grad(loss(a, b), (a, b))
-    got = torch.autograd.grad(compiled(a, b), (a, b))
+    torch._dynamo.reset()
+    compiled = torch.compile(loss, fullgraph=True, backend=backend)  # fullgraph: a graph break fails.
+    want = torch.autograd.grad(loss(a, b), wrt)
+    got = torch.autograd.grad(compiled(a, b), wrt)
     for g, w in zip(got, want):
-        torch.testing.assert_close(g, w, rtol=0, atol=0)
-    assert calls(lambda: torch.autograd.grad(compiled(a, b), (a, b)), "avtd::member_mm")["avtd::member_mm"] == 3
+        torch.testing.assert_close(g, w, rtol=1e-6, atol=1e-6)
+    n = calls(lambda: torch.autograd.grad(compiled(a, b), wrt), "avtd::member_mm")["avtd::member_mm"]
+    assert n == 1 + len(wrt)  # The forward and one product per gradient asked for.
+
+
+@needs_onednn
+def test_a_networks_choice_is_fixed_when_it_is_built() -> None:
+    a = torch.randn(2, 64, 64)
+
+    def member_calls(layer: EnsembleLinear) -> int:
+        return calls(lambda: layer(a), "avtd::member_mm")["avtd::member_mm"]
+
+    torch.backends.mkldnn.enabled = False
+    try:
+        off = EnsembleLinear(2, 64, 64)
+        set_matmul(off, "auto")
+    finally:
+        torch.backends.mkldnn.enabled = True
+    on = EnsembleLinear(2, 64, 64)
+    set_matmul(on, "auto")
+    assert (off.matmul, on.matmul) == ("torch", "onednn")
+    assert member_calls(off) == 0 and member_calls(on) == 1
 
 
 def test_the_torch_backend_and_a_bad_name() -> None:
     a, b = operands(2, 64, 64, 64)
     assert calls(lambda: products.bmm(a, b, "torch"), "avtd::member_mm", "aten::bmm") == {
         "avtd::member_mm": 0, "aten::bmm": 1}
-    with pytest.raises(ValueError, match="matmul backend must be one of auto, torch; got 'mkl'"):
+    with pytest.raises(ValueError, match="matmul backend must be one of auto, onednn, torch; got 'mkl'"):
         products.bmm(a, b, "mkl")
     layer = EnsembleLinear(2, 4, 4)
     with pytest.raises(ValueError, match="got 'mkl'"):
@@ -166,5 +201,6 @@ def test_oneDNN_and_torch_products_train_the_same_group() -> None:
     for t in range(1, 4):
         auto.update(batch(k, t))
         torch_.update(batch(k, t))
-    for (name, p), q in zip(auto.critic.named_parameters(), torch_.critic.parameters()):
-        assert (p - q).abs().max().item() <= 1e-4, name
+    for net, other in ((auto.critic, torch_.critic), (auto.actor, torch_.actor)):
+        for (name, p), q in zip(net.named_parameters(), other.parameters()):
+            assert (p - q).abs().max().item() <= 1e-4, name

@@ -41,14 +41,16 @@ def add_precision_option(p: argparse.ArgumentParser) -> None:
                    help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
 
 
-def onednn_products(batch: int, hidden: list[int], device: str = "cpu") -> bool:
-    """Whether the default backend computes some of the networks' products in oneDNN here
-    (avtd_dist.products: two consecutive hidden layers and the batch at least `WIDE`), so the benches also
-    time the torch.bmm path beside it."""
+def onednn_products(group: SACGroup, batch: int) -> bool:
+    """Whether some of `group`'s products run in oneDNN (avtd_dist.products: a layer whose backend is
+    "onednn", its input and output sizes and the batch at least `WIDE`), so the benches also time the
+    torch.bmm path beside it."""
     from avtd_dist import products
+    from avtd_dist.networks import EnsembleLinear
 
-    wide = batch >= products.WIDE and any(min(i, o) >= products.WIDE for i, o in zip(hidden, hidden[1:]))
-    return device == "cpu" and wide and products.onednn_allowed()
+    return batch >= products.WIDE and any(
+        isinstance(m, EnsembleLinear) and m.matmul == "onednn" and min(m.weight.shape[1:]) >= products.WIDE
+        for net in (group.actor, group.critic) for m in net.modules())
 
 
 def check_positive(args: argparse.Namespace, *names: str) -> None:

@@ -57,7 +57,7 @@ def main(argv: list[str]) -> int:
     cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
     if compiled:
         cases["fused eager"] = eager.step(actor)
-    both = onednn_products(args.batch, args.hidden)
+    both = onednn_products(fused.group, args.batch)
     if both:  # The same group with every product in torch.bmm (SACConfig.matmul = "torch").
         bmm = AVTDWorkload(args.agents, *dims, compile=compiled, matmul="torch")
         cases["fused bmm"] = bmm.step(actor)

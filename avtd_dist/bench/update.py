@@ -42,7 +42,7 @@ def main(argv: list[str]) -> int:
         print(compile_report(ours.group) + f"; first update {time.perf_counter() - start:.1f} s, "
               "backward graphs included")
         cases.update({"avtd critic": ours.step(False), "avtd full": ours.step(True)})
-    both = onednn_products(args.batch, args.hidden)
+    both = onednn_products(eager.group, args.batch)
     if both:  # The default path with every product in torch.bmm (SACConfig.matmul = "torch").
         bmm = AVTDWorkload(["none"], *dims, compile=not args.eager, matmul="torch")
         cases["bmm full"] = bmm.step(True)
