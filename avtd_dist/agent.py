@@ -280,10 +280,11 @@ class SACGroup:
 
         α enters J_π as a constant and log π enters J(α) as one, so one backward pass gives each
         loss's own gradients, for the actor and log α. `critic_params` (the critics' weights,
-        detached), where given, stand in for the critics' own: the compiled update passes them,
-        because a compiled graph differentiates every input that requires a gradient, and the
-        critics' weight gradients, which this step never uses, would be a fifth of its products.
-        Eagerly, autograd computes no gradient that is not asked for.
+        detached), where given, stand in for the critics' own. The update passes them: otherwise the
+        critics' weight gradients, which this step never uses, would be a fifth of its products,
+        because a compiled graph differentiates every input that requires a gradient, and so does
+        the oneDNN product's autograd formula eagerly (`products.member_mm`: a custom op's formula
+        sees which inputs require a gradient, not which gradients a call asks for).
         """
         mean, log_std = self.actor(obs)
         act, logp = losses.tanh_gaussian_sample(mean, log_std, noise)
@@ -334,8 +335,7 @@ class SACGroup:
         if update_actor:
             act_noise = self._noise((n, self.act_dim), gens)
             critic_noise = self._dropout_noise(n, gens)
-            critic = ({name: p.detach() for name, p in zip(self._critic_names, self.critic_params, strict=True)}
-                      if isinstance(self._actor_loss, CompiledOrEager) else None)
+            critic = {name: p.detach() for name, p in zip(self._critic_names, self.critic_params, strict=True)}
             loss, a_info = self._actor_loss(batch.obs, act_noise, critic_noise, critic)
             grads = _grads(loss, [*self.actor_params, self.log_alpha])
             self.actor_opt.step(grads[:-1])

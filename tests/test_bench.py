@@ -106,17 +106,20 @@ def test_flops_reports_a_utilization_and_the_matmul_floor_for_both_updates(capsy
 
 @pytest.mark.parametrize("agents", [["none"], ["ln+wd0.01", "droq0.01", "fn"]])
 @pytest.mark.parametrize("actor", [False, True])
-def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: list[str], actor: bool) -> None:
+@pytest.mark.parametrize("hidden, batch", [([16, 12], 8), ([64, 64], 64)])  # The second runs oneDNN's products.
+def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: list[str], actor: bool,
+                                                                        hidden: list[int], batch: int) -> None:
     from avtd_dist.bench.flops import matmul_flops, record_matmuls
     from avtd_dist.bench.workloads import AVTDWorkload
 
-    work = AVTDWorkload(agents, 5, 2, [16, 12], 8)
+    work = AVTDWorkload(agents, 5, 2, hidden, batch)
     work.step(True)()
     calls = record_matmuls(work.step(actor))
+    assert any(name == "member_mm" for name, _, _ in calls) == (hidden[0] >= 64 and products.onednn_allowed())
     # Autograd's actor step forms the critics' whole first-layer input gradient, the observation's
     # columns too, where the analytic count takes the action's alone.
-    obs_part = 2.0 * (2 * len(agents)) * 8 * 5 * 16 if actor else 0.0
-    assert calls and matmul_flops(calls) == update_flops(5, 2, [16, 12], 8, actor, agents=len(agents)) + obs_part
+    obs_part = 2.0 * (2 * len(agents)) * batch * 5 * hidden[0] if actor else 0.0
+    assert calls and matmul_flops(calls) == update_flops(5, 2, hidden, batch, actor, agents=len(agents)) + obs_part
 
 
 def test_analytic_flops_count_every_matmul_of_the_update() -> None:

@@ -18,7 +18,7 @@ import torch
 from avtd_dist.bench.common import base_parser, check_positive, interleaved, machine, set_threads, table
 
 MM_PER_ITER = 10
-MATMUL_OPS = ("bmm", "baddbmm", "mm", "addmm")
+MATMUL_OPS = ("bmm", "baddbmm", "mm", "addmm", "member_mm")  # member_mm: avtd_dist.products' oneDNN products.
 
 
 def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...], tuple[int, ...]]]:
@@ -31,7 +31,7 @@ def record_matmuls(fn: Callable[[], object]) -> list[tuple[str, tuple[int, ...],
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204
             name = func.overloadpacket.__name__
             if name in MATMUL_OPS:
-                a, b = (args[0], args[1]) if name in ("bmm", "mm") else (args[1], args[2])
+                a, b = (args[0], args[1]) if name in ("bmm", "mm", "member_mm") else (args[1], args[2])
                 calls.append((name, tuple(a.shape), tuple(b.shape)))
             return func(*args, **(kwargs or {}))
 
@@ -49,15 +49,21 @@ def matmul_flops(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) 
 
 
 def matmul_replay(calls: Sequence[tuple[str, tuple[int, ...], tuple[int, ...]]]) -> Callable[[], None]:
-    """The same products on contiguous random operands of the same shapes, outputs preallocated."""
+    """The same products on contiguous random operands of the same shapes, each in the library it ran
+    in (oneDNN's `member_mm` or torch's), torch's outputs preallocated."""
+    from avtd_dist.products import member_mm
+
     operands = []
-    for _, a, b in calls:
+    for name, a, b in calls:
         x, y = torch.randn(a), torch.randn(b)
-        operands.append((x, y, torch.empty(*a[:-1], b[-1])))
+        operands.append((name == "member_mm", x, y, torch.empty(*a[:-1], b[-1])))
 
     def run() -> None:
-        for x, y, out in operands:
-            (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
+        for onednn, x, y, out in operands:
+            if onednn:
+                member_mm(x, y)
+            else:
+                (torch.bmm if x.dim() == 3 else torch.mm)(x, y, out=out)
 
     return run
 
@@ -91,6 +97,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--agents", nargs="+", default=["none"], help="agent specs updated as one group")
     args = p.parse_args(argv)
     check_positive(args, "reps", "iters", "batch", "hidden", "obs_dim", "act_dim")
+    from avtd_dist import products
     from avtd_dist.bench.workloads import AVTDWorkload
 
     set_threads(args.threads, args.matmul_precision)
@@ -106,11 +113,19 @@ def main(argv: list[str]) -> int:
         for _ in range(MM_PER_ITER):
             torch.mm(a, b, out=out)
 
+    def onednn_mm() -> None:
+        for _ in range(MM_PER_ITER):
+            products.member_mm(a[None], b[None])
+
     recorded = {name: record_matmuls(eager.step(actor)) for name, actor in (("critic", False), ("full", True))}
     cases = {"critic": work.step(False), "full": work.step(True), "mm": mm}
+    onednn = any(name == "member_mm" for calls in recorded.values() for name, _, _ in calls)
+    if onednn:
+        cases["onednn mm"] = onednn_mm
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
     times = interleaved(cases, args.reps, args.iters)
-    rate = MM_PER_ITER * 2.0 * args.batch * n * n / times["mm"]
+    rates = {case: MM_PER_ITER * 2.0 * args.batch * n * n / times[case] for case in ("mm", "onednn mm") if case in times}
+    rate = max(rates.values())
     rows = []
     for name, actor in (("critic", False), ("full", True)):
         flops = update_flops(args.obs_dim, args.act_dim, args.hidden, args.batch, actor, agents=k)
@@ -122,8 +137,11 @@ def main(argv: list[str]) -> int:
     print(f"FLOP utilization, batch {args.batch}, hidden {args.hidden}, dims {args.obs_dim}/{args.act_dim}, "
           f"{'eager' if args.eager else 'losses compiled'}; {machine()}")
     kind = "fp32" if args.matmul_precision == "highest" else f"fp32 at matmul precision {args.matmul_precision}"
-    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, torch.mm, median, interleaved): "
-          f"{rate / 1e9:.1f} GFLOP/s")
+    which = (f"the faster of torch.mm ({rates['mm'] / 1e9:.1f}) and oneDNN's member_mm "
+             f"({rates['onednn mm'] / 1e9:.1f}), the two libraries the update's products run in"
+             if onednn else "torch.mm")
+    print(f"machine matmul rate ({args.batch}x{n} @ {n}x{n} {kind}, median, interleaved): {rate / 1e9:.1f} GFLOP/s, "
+          f"{which}")
     print(table(["case", "MFLOP", "MFLOP run", "ms", "matmuls alone ms", "matmul share", "GFLOP/s",
                  "utilization"], rows))
     print("MFLOP run: the products the update dispatched (recorded; the compiled backward also forms the critics' "
