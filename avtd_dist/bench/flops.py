@@ -124,7 +124,8 @@ def main(argv: list[str]) -> int:
         cases["onednn mm"] = onednn_mm
     cases.update({f"{name} matmuls": matmul_replay(calls) for name, calls in recorded.items()})
     times = interleaved(cases, args.reps, args.iters)
-    rates = {case: MM_PER_ITER * 2.0 * args.batch * n * n / times[case] for case in ("mm", "onednn mm") if case in times}
+    flop = MM_PER_ITER * 2.0 * args.batch * n * n
+    rates = {case: flop / times[case] for case in ("mm", "onednn mm") if case in times}
     rate = max(rates.values())
     rows = []
     for name, actor in (("critic", False), ("full", True)):
