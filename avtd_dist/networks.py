@@ -112,11 +112,12 @@ class EnsembleLinear(nn.Module):
 
 def set_matmul(module: nn.Module, backend: str) -> None:
     """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`, "auto"
-    resolved now (`products.resolve`): torch's settings when a network is built decide its choice."""
+    resolved now (`products.resolve`): torch's settings when a network is built decide its choice.
+    A layer whose weight is not on the CPU gets "torch" (oneDNN's products here are CPU ones)."""
     resolved = products.resolve(backend)
     for m in module.modules():
         if isinstance(m, EnsembleLinear):
-            m.matmul = resolved
+            m.matmul = resolved if m.weight.device.type == "cpu" else "torch"
 
 
 class TanhGaussianActor(nn.Module):

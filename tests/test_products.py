@@ -139,6 +139,9 @@ def test_a_networks_choice_is_fixed_when_it_is_built() -> None:
     set_matmul(on, "auto")
     assert (off.matmul, on.matmul) == ("torch", "onednn")
     assert member_calls(off) == 0 and member_calls(on) == 1
+    elsewhere = EnsembleLinear(2, 64, 64).to("meta")  # Off the CPU (a CUDA group's layers likewise).
+    set_matmul(elsewhere, "auto")
+    assert elsewhere.matmul == "torch"
 
 
 def test_the_torch_backend_and_a_bad_name() -> None:
