@@ -11,7 +11,7 @@ vendor: on AMD CPUs it takes its generic path, without AVX-512 even where the co
 part of the same torch builds, picks its kernels by the instruction set. On the 2-core AMD host with
 AVX-512 that the benchmarks ran on, a [256, 256] @ [256, 256] product took 108 µs in oneDNN against
 195 µs in MKL; the fused update of the paper's five agents took 1.18-1.31x less time in scripts that
-timed both paths side by side, and 1.08-1.26x in three `bench fused` runs (docs/performance.md,
+timed both paths side by side, and 1.08-1.30x in five `bench fused` runs (docs/performance.md,
 "Wide products in oneDNN"). Narrow products (the critics' first and last layers, the policy's
 heads) stay with torch.bmm, which was faster on most of them there. Only that AMD host was
 measured: on Intel CPUs MKL takes its AVX-512 path, and `SACConfig.matmul = "torch"` keeps torch.bmm.
