@@ -13,8 +13,8 @@ from avtd_dist.regularizers import load_plugins
 from avtd_dist.runtime import MATMUL_PRECISIONS
 from avtd_dist.specs import PAPER_AGENTS, SpecError, parse_agent_spec
 
-MatmulBackend = Literal["auto", "torch"]
-MATMUL_BACKENDS: tuple[MatmulBackend, ...] = ("auto", "torch")  # SACConfig.matmul (avtd_dist.products).
+MatmulBackend = Literal["auto", "onednn", "torch"]
+MATMUL_BACKENDS: tuple[MatmulBackend, ...] = ("auto", "onednn", "torch")  # SACConfig.matmul (avtd_dist.products).
 
 
 class ConfigError(Exception):
@@ -59,9 +59,10 @@ class SACConfig:
     (rl_with_resets; σ ≈ e⁻⁴ at init), "clip" clamps it (jaxrl; σ ≈ 1 at init). docs/reproduction.md §10
     measures both against rl_with_resets' published SAC returns."""
     matmul: MatmulBackend = "auto"
-    """How the networks' batched products run (avtd_dist.products): auto: on a CPU, each wide float32
-    product as one oneDNN product per member (MKL, torch.bmm's CPU library, takes its generic code path
-    on AMD CPUs; docs/performance.md), everything else torch.bmm; torch: torch.bmm everywhere."""
+    """How the networks' batched products run (avtd_dist.products): onednn: on an x86 CPU, each wide
+    float32 product as one oneDNN product per member, everything else torch.bmm; torch: torch.bmm
+    everywhere (on x86, MKL); auto: onednn on AMD CPUs with AVX-512, where MKL takes its generic code
+    path and oneDNN was the faster, torch elsewhere (docs/performance.md, "Wide products in oneDNN")."""
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",
@@ -77,7 +78,8 @@ class SACConfig:
         _require(self.backup in ("entropy", "deterministic"), "sac.backup",
                  f"must be entropy or deterministic; got {self.backup!r}")
         _require(self.log_std in ("clip", "tanh"), "sac.log_std", f"must be clip or tanh; got {self.log_std!r}")
-        _require(self.matmul in MATMUL_BACKENDS, "sac.matmul", f"must be auto or torch; got {self.matmul!r}")
+        _require(self.matmul in MATMUL_BACKENDS, "sac.matmul",
+                 f"must be one of {', '.join(MATMUL_BACKENDS)}; got {self.matmul!r}")
 
 
 # On the 2-core CPU compiling the critic update takes about 25 s and saves about 1-2 ms per update.

@@ -3,28 +3,33 @@
 With the "onednn" backend, a wide float32 product on a CPU (batch, inner and output size all at
 least `WIDE`) runs as one oneDNN product per member (`member_mm`, a torch custom op with its
 autograd formula, so torch.compile keeps it as one call); every other product is `torch.bmm`.
-"auto" is "onednn" where `onednn_allowed()` and "torch" elsewhere; `set_matmul` (networks.py) fixes
-that choice on a network when it is built, so a compiled graph's choice is the network's own.
+"auto" is "onednn" where `onednn_allowed()` and `onednn_preferred()`, and "torch" elsewhere;
+`set_matmul` (networks.py) fixes that choice on a network when it is built, so a compiled graph's
+choice is the network's own.
 
 Why: torch's x86 builds compute float32 products in MKL, which picks its code path by the CPU's
 vendor: on AMD CPUs it takes its generic path, without AVX-512 even where the cores have it. oneDNN,
-part of the same torch builds, picks its kernels by the instruction set. On the 2-core AMD host with
-AVX-512 that the benchmarks ran on, a [256, 256] @ [256, 256] product took 108 µs in oneDNN against
-195 µs in MKL; the fused update of the paper's five agents took 1.18-1.31x less time in scripts that
-timed both paths side by side, and 1.08-1.30x in five `bench fused` runs (docs/performance.md,
-"Wide products in oneDNN"). Narrow products (the critics' first and last layers, the policy's
-heads) stay with torch.bmm, which was faster on most of them there. Only that AMD host was
-measured: on Intel CPUs MKL takes its AVX-512 path, and `SACConfig.matmul = "torch"` keeps torch.bmm.
+part of the same torch builds, picks its kernels by the instruction set. On a 2-core AMD host with
+AVX-512 (Zen 5), a [256, 256] @ [256, 256] product took 108 µs in oneDNN against 195 µs in MKL; the
+fused update of the paper's five agents took 1.18-1.31x less time in scripts that timed both paths
+side by side, and 1.08-1.30x in five `bench fused` runs. On a 2-core AMD host with AVX2 alone
+(Zen 3) MKL was the faster: 208 against 240 µs for that product, and a single agent's update ran
+1.24x as long with oneDNN's products (docs/performance.md, "Wide products in oneDNN"). So "auto"
+takes oneDNN on AMD CPUs with AVX-512 only (`prefers_onednn`). Intel CPUs were not measured: MKL
+takes its AVX-512 path there, and "auto" keeps it; "onednn" asks for oneDNN on any x86 CPU. Narrow
+products (the critics' first and last layers, the policy's heads) stay with torch.bmm, which was
+faster on most of them.
 
 oneDNN's product for one member depends on that member's operands alone, so a fused group and its
-agents run separately still compute the same numbers. "auto" means torch.bmm off x86, in a torch
-without oneDNN, with `torch.backends.mkldnn` disabled (torch's own switch), and with a float32
-matmul precision other than "highest" (torch.bmm then runs the reduced-precision products asked
-for); under CPU autocast every product is torch.bmm's.
+agents run separately still compute the same numbers. Neither "auto" nor "onednn" means oneDNN off
+x86, in a torch without oneDNN, with `torch.backends.mkldnn` disabled (torch's own switch), or at a
+float32 matmul precision other than "highest" (torch.bmm then runs the reduced-precision products
+asked for); under CPU autocast every product is torch.bmm's.
 """
 
 from __future__ import annotations
 
+import functools
 import platform
 from typing import Any
 
@@ -48,7 +53,7 @@ def _onednn_linear() -> Any:
 _LINEAR = _onednn_linear()
 _X86 = platform.machine().lower() in ("x86_64", "amd64")
 BACKENDS = ("auto", "onednn", "torch")
-"""`bmm`'s backends; `SACConfig.matmul` offers "auto" and "torch" (config.MATMUL_BACKENDS)."""
+"""`bmm`'s backends, which `SACConfig.matmul` offers (config.MATMUL_BACKENDS)."""
 
 
 @torch.library.custom_op("avtd::member_mm", mutates_args=())
@@ -85,10 +90,36 @@ member_mm.register_autograd(_backward, setup_context=_setup_context)
 
 @torch.compiler.assume_constant_result
 def onednn_allowed() -> bool:
-    """Whether "auto" means oneDNN here: an x86 torch with oneDNN, enabled, at float32 matmul precision
-    "highest" (torch.compile reads it once per trace and keeps the answer in its graph)."""
+    """Whether oneDNN may run the wide products here: an x86 torch with oneDNN, enabled, at float32
+    matmul precision "highest" (torch.compile reads it once per trace and keeps the answer in its graph)."""
     return (_X86 and _LINEAR is not None and bool(torch.backends.mkldnn.enabled)
             and torch.get_float32_matmul_precision() == "highest")
+
+
+def prefers_onednn(vendor: str, capability: str) -> bool:
+    """Whether "auto" takes oneDNN on an x86 CPU with this vendor id ("AuthenticAMD", "GenuineIntel",
+    or "" where unknown) and torch CPU capability (`torch.backends.cpu.get_cpu_capability()`): on AMD
+    CPUs with AVX-512 alone, where MKL's generic path leaves AVX-512 unused (the module's docstring)."""
+    return vendor == "AuthenticAMD" and capability == "AVX512"
+
+
+@functools.cache
+def cpu_vendor() -> str:
+    """The CPU's vendor id as Linux reports it (/proc/cpuinfo's vendor_id), or "" where it is unknown."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return ""
+
+
+@torch.compiler.assume_constant_result
+def onednn_preferred() -> bool:
+    """Whether "auto" means oneDNN on this CPU where oneDNN is allowed (`prefers_onednn`)."""
+    return _X86 and prefers_onednn(cpu_vendor(), torch.backends.cpu.get_cpu_capability())
 
 
 def check_backend(backend: str) -> str:
@@ -100,9 +131,9 @@ def check_backend(backend: str) -> str:
 
 def resolve(backend: str) -> str:
     """"onednn" or "torch": what `backend` means under torch's settings now."""
-    if check_backend(backend) == "auto":
-        return "onednn" if onednn_allowed() else "torch"
-    return "onednn" if backend == "onednn" and _LINEAR is not None else "torch"
+    if check_backend(backend) == "torch" or not onednn_allowed():
+        return "torch"
+    return "onednn" if backend == "onednn" or onednn_preferred() else "torch"
 
 
 def uses_onednn(a: torch.Tensor, b: torch.Tensor, backend: str = "auto") -> bool:

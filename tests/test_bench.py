@@ -51,20 +51,31 @@ def test_fused_prints_fused_separate_and_sb3_rows(capsys: pytest.CaptureFixture[
     assert code == 0, out
     assert "| fused group" in out and "| 3 separate agents" in out and "| sb3 (one agent)" in out
     assert re.search(r"fused vs separate: \d+\.\d+x", out), out
-    assert "torch.bmm" not in out, out  # No product is wide enough for oneDNN at these sizes.
+    assert "torch.bmm" not in out and "oneDNN" not in out, out  # No product is wide enough for oneDNN here.
 
 
-@pytest.mark.skipif(not products.onednn_allowed(), reason="this torch has no oneDNN")
-def test_fused_and_update_time_the_torch_bmm_path_beside_onednn(capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.skipif(not products.onednn_allowed(), reason="no oneDNN here (an x86 torch with it)")
+def test_fused_and_update_time_the_other_products_library_beside_the_default(
+        capsys: pytest.CaptureFixture[str]) -> None:
     wide = ["--reps", "1", "--iters", "2", "--batch", "64", "--hidden", "64", "64", "--threads", "1", "--eager"]
+    other = "torch.bmm" if products.onednn_preferred() else "oneDNN"  # The default's is the other one.
     code, out = run(capsys, "fused", *wide, "--agents", "ln", "droq0.01")
     assert code == 0, out
-    assert re.search(r"\| fused group, torch.bmm products \| [\d.]+ \| [\d.]+ \| \d+\.\d+x \|", out), out
+    assert re.search(rf"\| fused group, {other} products \| [\d.]+ \| [\d.]+ \| \d+\.\d+x \|", out), out
     assert re.search(r"oneDNN vs torch.bmm wide products \(the fused group\): \d+\.\d+x", out), out
     code, out = run(capsys, "update", *wide)
     assert code == 0, out
-    assert re.search(r"full update with torch.bmm products: [\d.]+ ms, \d+\.\d+x sb3; oneDNN vs torch.bmm wide "
+    assert re.search(rf"full update with {other} products: [\d.]+ ms, \d+\.\d+x sb3; oneDNN vs torch.bmm wide "
                      r"products: \d+\.\d+x", out), out
+
+
+def test_the_onednn_ratio_is_torch_bmms_time_over_onednns_whichever_is_the_default() -> None:
+    from avtd_dist.bench.common import onednn_ratio
+
+    times = {"own": 2.0, "other": 3.0}
+    assert onednn_ratio(times, "own", "other", "torch") == 1.5  # The default ran oneDNN's products.
+    assert onednn_ratio(times, "own", "other", "onednn") == 2.0 / 3.0  # The default ran torch.bmm.
+
 
 def test_precision_times_both_precisions_and_measures_drift_against_an_exact_control(
         capsys: pytest.CaptureFixture[str], bf16_matmuls: bool) -> None:
@@ -112,7 +123,7 @@ def test_the_products_an_update_dispatches_are_the_analytic_flop_count(agents: l
     from avtd_dist.bench.flops import matmul_flops, record_matmuls
     from avtd_dist.bench.workloads import AVTDWorkload
 
-    work = AVTDWorkload(agents, 5, 2, hidden, batch)
+    work = AVTDWorkload(agents, 5, 2, hidden, batch, matmul="onednn")  # oneDNN where it can run here.
     work.step(True)()
     calls = record_matmuls(work.step(actor))
     assert any(name == "member_mm" for name, _, _ in calls) == (hidden[0] >= 64 and products.onednn_allowed())

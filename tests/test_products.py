@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import platform
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,7 +17,8 @@ from avtd_dist.networks import EnsembleLinear, set_matmul
 from avtd_dist.specs import parse_agent_spec
 from avtd_dist.types import Batch
 
-needs_onednn = pytest.mark.skipif(products._LINEAR is None, reason="this torch has no oneDNN")
+needs_onednn = pytest.mark.skipif(not products.onednn_allowed(), reason="no oneDNN here (an x86 torch with it)")
+ON = "onednn"  # The backend that asks for oneDNN on any x86 CPU ("auto" takes it on some CPUs only).
 
 
 @pytest.fixture(autouse=True)
@@ -40,37 +43,53 @@ def operands(m: int, b: int, n: int, p: int, transposed: bool = False) -> tuple[
 @needs_onednn
 def test_which_products_run_in_onednn() -> None:
     a, b = operands(2, 64, 64, 64)
-    assert products.uses_onednn(a, b)
-    assert not products.uses_onednn(*operands(2, 64, 14, 64))  # The critics' first layer.
-    assert not products.uses_onednn(*operands(2, 64, 64, 1))  # Their output layer.
-    assert not products.uses_onednn(*operands(2, 32, 64, 64))  # A small batch.
-    assert not products.uses_onednn(a.double(), b.double())
-    assert not products.uses_onednn(a, b, "torch") and products.uses_onednn(a, b, "onednn")
+    assert products.uses_onednn(a, b, ON)
+    assert not products.uses_onednn(*operands(2, 64, 14, 64), ON)  # The critics' first layer.
+    assert not products.uses_onednn(*operands(2, 64, 64, 1), ON)  # Their output layer.
+    assert not products.uses_onednn(*operands(2, 32, 64, 64), ON)  # A small batch.
+    assert not products.uses_onednn(a.double(), b.double(), ON)
+    assert not products.uses_onednn(a, b, "torch")
+    assert products.uses_onednn(a, b) == products.onednn_preferred()  # "auto": this CPU decides.
     with torch.autocast("cpu"):
-        assert not products.uses_onednn(a, b)
+        assert not products.uses_onednn(a, b, ON)
     # Shapes that do not match go to torch.bmm, whose error names them.
     for x, y in ((a, b[:1]), (a[:, :, :32], b), (a[:0], b[:0])):
-        assert not products.uses_onednn(x, y)
+        assert not products.uses_onednn(x, y, ON)
     with pytest.raises(RuntimeError, match="batch1 and batch2 must have same number of batches|Expected size"):
-        products.bmm(a, b[:1])
-    assert products.bmm(a[:0], b[:0]).shape == (0, 64, 64)
+        products.bmm(a, b[:1], ON)
+    assert products.bmm(a[:0], b[:0], ON).shape == (0, 64, 64)
     torch.backends.mkldnn.enabled = False  # torch's own switch for oneDNN.
     try:
-        assert not products.uses_onednn(a, b)
+        assert not products.uses_onednn(a, b, ON) and not products.uses_onednn(a, b)
     finally:
         torch.backends.mkldnn.enabled = True
     torch.set_float32_matmul_precision("medium")
     try:
-        assert not products.uses_onednn(a, b)
+        assert not products.uses_onednn(a, b, ON) and not products.uses_onednn(a, b)
     finally:
         torch.set_float32_matmul_precision("highest")
+
+
+def test_auto_takes_onednn_on_amd_cpus_with_avx512_alone() -> None:
+    assert products.prefers_onednn("AuthenticAMD", "AVX512")
+    assert not products.prefers_onednn("AuthenticAMD", "AVX2")  # MKL was the faster there.
+    assert not products.prefers_onednn("GenuineIntel", "AVX512")  # MKL takes its AVX-512 path.
+    assert not products.prefers_onednn("", "AVX512")  # An unknown vendor keeps torch's library.
+    if platform.system() == "Linux" and products._X86:
+        assert f"vendor_id\t: {products.cpu_vendor()}\n" in Path("/proc/cpuinfo").read_text()
+        assert products.cpu_vendor() in ("AuthenticAMD", "GenuineIntel", "HygonGenuine", "CentaurHauls")
+    want = products.onednn_allowed() and products.prefers_onednn(
+        products.cpu_vendor(), torch.backends.cpu.get_cpu_capability())
+    assert products.resolve("auto") == ("onednn" if want else "torch")
+    assert products.resolve("onednn") == ("onednn" if products.onednn_allowed() else "torch")
+    assert products.resolve("torch") == "torch"
 
 
 @needs_onednn
 @pytest.mark.parametrize("transposed", [False, True])
 def test_member_products_and_their_gradients_match_float64(transposed: bool) -> None:
     a, b = operands(3, 96, 80, 72, transposed)
-    out = products.bmm(a, b)
+    out = products.bmm(a, b, ON)
     grad = torch.randn_like(out)
     ga, gb = torch.autograd.grad(out, (a, b), grad)
     ref = torch.bmm(a.double(), b.double())
@@ -78,7 +97,8 @@ def test_member_products_and_their_gradients_match_float64(transposed: bool) -> 
     for got, want in ((out, ref), (ga, rga), (gb, rgb)):
         assert got.dtype == torch.float32
         torch.testing.assert_close(got.double(), want.double(), rtol=1e-5, atol=1e-4)
-    assert calls(lambda: products.bmm(a, b), "avtd::member_mm", "aten::bmm") == {"avtd::member_mm": 1, "aten::bmm": 0}
+    assert calls(lambda: products.bmm(a, b, ON), "avtd::member_mm", "aten::bmm") == {
+        "avtd::member_mm": 1, "aten::bmm": 0}
 
 
 @needs_onednn
@@ -92,7 +112,7 @@ def test_backward_forms_only_the_gradients_asked_for() -> None:
     frozen = b.detach()
 
     def run(weight: torch.Tensor) -> None:
-        out = products.bmm(a, weight)
+        out = products.bmm(a, weight, ON)
         torch.autograd.backward(out, torch.ones_like(out))
 
     linear = "mkldnn::_linear_pointwise"
@@ -110,7 +130,7 @@ def test_compiled_products_stay_one_call_and_equal_eager(backend: str, frozen: s
     wrt = [t for t in (a, b) if t.requires_grad]
 
     def loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        return torch.relu(products.bmm(a, b)).square().sum()
+        return torch.relu(products.bmm(a, b, ON)).square().sum()
 
     torch._dynamo.reset()
     compiled = torch.compile(loss, fullgraph=True, backend=backend)  # fullgraph: a graph break fails.
@@ -132,16 +152,20 @@ def test_a_networks_choice_is_fixed_when_it_is_built() -> None:
     torch.backends.mkldnn.enabled = False
     try:
         off = EnsembleLinear(2, 64, 64)
-        set_matmul(off, "auto")
+        set_matmul(off, ON)
     finally:
         torch.backends.mkldnn.enabled = True
     on = EnsembleLinear(2, 64, 64)
-    set_matmul(on, "auto")
+    set_matmul(on, ON)
     assert (off.matmul, on.matmul) == ("torch", "onednn")
     assert member_calls(off) == 0 and member_calls(on) == 1
-    elsewhere = EnsembleLinear(2, 64, 64).to("meta")  # Off the CPU (a CUDA group's layers likewise).
-    set_matmul(elsewhere, "auto")
-    assert elsewhere.matmul == "torch"
+    auto = EnsembleLinear(2, 64, 64)
+    set_matmul(auto, "auto")
+    assert auto.matmul == ("onednn" if products.onednn_preferred() else "torch")
+    for backend in ("auto", ON):
+        elsewhere = EnsembleLinear(2, 64, 64).to("meta")  # Off the CPU (a CUDA group's layers likewise).
+        set_matmul(elsewhere, backend)
+        assert elsewhere.matmul == "torch"
 
 
 def test_the_torch_backend_and_a_bad_name() -> None:
@@ -159,7 +183,7 @@ def test_the_torch_backend_and_a_bad_name() -> None:
 
 # ------------------------------------------------------------------ groups at widths that use oneDNN
 OBS, ACT, B = 6, 2, 64
-WIDE_CONFIG = SACConfig(hidden_dims=(64, 64), batch_size=B)
+WIDE_CONFIG = SACConfig(hidden_dims=(64, 64), batch_size=B, matmul="onednn")
 AGENTS = ["ln", "droq0.03", "sn+fn"]
 
 
@@ -197,13 +221,13 @@ def test_a_wide_fused_group_matches_its_agents_alone() -> None:
 @needs_onednn
 def test_oneDNN_and_torch_products_train_the_same_group() -> None:
     k = len(AGENTS)
-    auto = group(AGENTS, [7, 8, 9])
+    onednn = group(AGENTS, [7, 8, 9])
     torch_ = group(AGENTS, [7, 8, 9], dataclasses.replace(WIDE_CONFIG, matmul="torch"))
     assert calls(lambda: torch_.update(batch(k, 0)), "avtd::member_mm")["avtd::member_mm"] == 0
-    auto.update(batch(k, 0))
+    onednn.update(batch(k, 0))
     for t in range(1, 4):
-        auto.update(batch(k, t))
+        onednn.update(batch(k, t))
         torch_.update(batch(k, t))
-    for net, other in ((auto.critic, torch_.critic), (auto.actor, torch_.actor)):
+    for net, other in ((onednn.critic, torch_.critic), (onednn.actor, torch_.actor)):
         for (name, p), q in zip(net.named_parameters(), other.parameters()):
             assert (p - q).abs().max().item() <= 1e-4, name

@@ -41,16 +41,33 @@ def add_precision_option(p: argparse.ArgumentParser) -> None:
                    help="torch.set_float32_matmul_precision for both sides (default: highest, float32)")
 
 
-def onednn_products(group: SACGroup, batch: int) -> bool:
-    """Whether some of `group`'s products run in oneDNN (avtd_dist.products: a layer whose backend is
-    "onednn", its input and output sizes and the batch at least `WIDE`), so the benches also time the
-    torch.bmm path beside it."""
+MATMUL_NAMES = {"onednn": "oneDNN", "torch": "torch.bmm"}
+"""How the benches name a products backend (avtd_dist.products) in their rows."""
+
+
+def other_matmul(group: SACGroup, batch: int) -> str | None:
+    """The products backend the benches time beside `group`'s own (SACConfig.matmul): "torch" where
+    some of its wide products (a layer's input and output sizes and the batch at least
+    `products.WIDE`) run in oneDNN, "onednn" where oneDNN could run them here but "auto" kept
+    torch.bmm, None where no product is wide or oneDNN cannot run."""
     from avtd_dist import products
     from avtd_dist.networks import EnsembleLinear
 
-    return batch >= products.WIDE and any(
-        isinstance(m, EnsembleLinear) and m.matmul == "onednn" and min(m.weight.shape[1:]) >= products.WIDE
-        for net in (group.actor, group.critic) for m in net.modules())
+    wide = [m for net in (group.actor, group.critic) for m in net.modules()
+            if isinstance(m, EnsembleLinear) and min(m.weight.shape[1:]) >= products.WIDE]
+    if batch < products.WIDE or not wide:
+        return None
+    if any(m.matmul == "onednn" for m in wide):
+        return "torch"
+    on_cpu = all(m.weight.device.type == "cpu" for m in wide)
+    return "onednn" if on_cpu and products.resolve("onednn") == "onednn" else None
+
+
+def onednn_ratio(times: dict[str, float], own: str, other: str, other_backend: str) -> float:
+    """torch.bmm's time over oneDNN's, from the cases `own` (the group's default) and `other` (the
+    same group with `other_backend`'s products)."""
+    onednn, bmm = (own, other) if other_backend == "torch" else (other, own)
+    return times[bmm] / times[onednn]
 
 
 def check_positive(args: argparse.Namespace, *names: str) -> None:

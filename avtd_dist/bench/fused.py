@@ -11,12 +11,14 @@ import sys
 import time
 
 from avtd_dist.bench.common import (
+    MATMUL_NAMES,
     base_parser,
     check_positive,
     compile_report,
     interleaved,
     machine,
-    onednn_products,
+    onednn_ratio,
+    other_matmul,
     set_threads,
     table,
 )
@@ -57,11 +59,10 @@ def main(argv: list[str]) -> int:
     cases = {"fused": fused_step, "separate": all_separate, "sb3": sb3.full if actor else sb3.critic}
     if compiled:
         cases["fused eager"] = eager.step(actor)
-    both = onednn_products(fused.group, args.batch)
-    if both:  # The same group with every product in torch.bmm (SACConfig.matmul = "torch").
-        bmm = AVTDWorkload(args.agents, *dims, compile=compiled, matmul="torch")
-        cases["fused bmm"] = bmm.step(actor)
-        cases["fused bmm"]()  # Its first update compiles too.
+    other = other_matmul(fused.group, args.batch)
+    if other:  # The same group with its products in the other library (SACConfig.matmul).
+        cases["fused other"] = AVTDWorkload(args.agents, *dims, compile=compiled, matmul=other).step(actor)
+        cases["fused other"]()  # Its first update compiles too.
     t = interleaved(cases, args.reps, args.iters)
     per_fused, per_sep, per_sb3 = t["fused"] / k, t["separate"] / k, t["sb3"]
     rows = [
@@ -72,10 +73,10 @@ def main(argv: list[str]) -> int:
         per_eager = t["fused eager"] / k
         rows.append(["fused group, eager", f"{t['fused eager'] * 1e3:.2f}", f"{per_eager * 1e3:.2f}",
                      f"{per_sb3 / per_eager:.2f}x"])
-    if both:
-        per_bmm = t["fused bmm"] / k
-        rows.append(["fused group, torch.bmm products", f"{t['fused bmm'] * 1e3:.2f}", f"{per_bmm * 1e3:.2f}",
-                     f"{per_sb3 / per_bmm:.2f}x"])
+    if other:
+        per_other = t["fused other"] / k
+        rows.append([f"fused group, {MATMUL_NAMES[other]} products", f"{t['fused other'] * 1e3:.2f}",
+                     f"{per_other * 1e3:.2f}", f"{per_sb3 / per_other:.2f}x"])
     rows.append(["sb3 (one agent)", f"{t['sb3'] * 1e3 * k:.2f} (x{k})", f"{per_sb3 * 1e3:.2f}", "1.00x"])
     kind = "full" if actor else "critic"
     print(f"{k} agents ({', '.join(args.agents)}), {kind} update, batch {args.batch}, hidden {args.hidden}, "
@@ -85,8 +86,9 @@ def main(argv: list[str]) -> int:
     print(f"fused vs separate: {t['separate'] / t['fused']:.2f}x")
     if compiled:
         print(f"compiled vs eager (the fused group): {t['fused eager'] / t['fused']:.2f}x")
-    if both:
-        print(f"oneDNN vs torch.bmm wide products (the fused group): {t['fused bmm'] / t['fused']:.2f}x")
+    if other:
+        print(f"oneDNN vs torch.bmm wide products (the fused group): "
+              f"{onednn_ratio(t, 'fused', 'fused other', other):.2f}x")
     return 0
 
 

@@ -12,12 +12,14 @@ import sys
 import time
 
 from avtd_dist.bench.common import (
+    MATMUL_NAMES,
     base_parser,
     check_positive,
     compile_report,
     interleaved,
     machine,
-    onednn_products,
+    onednn_ratio,
+    other_matmul,
     set_threads,
     table,
 )
@@ -42,11 +44,10 @@ def main(argv: list[str]) -> int:
         print(compile_report(ours.group) + f"; first update {time.perf_counter() - start:.1f} s, "
               "backward graphs included")
         cases.update({"avtd critic": ours.step(False), "avtd full": ours.step(True)})
-    both = onednn_products(eager.group, args.batch)
-    if both:  # The default path with every product in torch.bmm (SACConfig.matmul = "torch").
-        bmm = AVTDWorkload(["none"], *dims, compile=not args.eager, matmul="torch")
-        cases["bmm full"] = bmm.step(True)
-        cases["bmm full"]()  # Its first update compiles.
+    other = other_matmul(eager.group, args.batch)
+    if other:  # The default path with its products in the other library (SACConfig.matmul).
+        cases["other full"] = AVTDWorkload(["none"], *dims, compile=not args.eager, matmul=other).step(True)
+        cases["other full"]()  # Its first update compiles.
     t = interleaved(cases, args.reps, args.iters)
     main_side = "eager" if args.eager else "avtd"
     rows = [[kind, f"{t[f'{main_side} {kind}'] * 1e3:.2f}", f"{t['eager ' + kind] * 1e3:.2f}",
@@ -56,10 +57,10 @@ def main(argv: list[str]) -> int:
           f"replay sampling included on both sides, median of {args.reps}x{args.iters}; {machine()}")
     print(table(["update", f"avtd ms ({'eager' if args.eager else 'default'})", "avtd eager ms", "sb3 ms",
                  "speed-up (sb3 / avtd)", "eager speed-up"], rows))
-    if both:
-        print(f"full update with torch.bmm products: {t['bmm full'] * 1e3:.2f} ms, "
-              f"{t['sb3 full'] / t['bmm full']:.2f}x sb3; oneDNN vs torch.bmm wide products: "
-              f"{t['bmm full'] / t[f'{main_side} full']:.2f}x")
+    if other:
+        print(f"full update with {MATMUL_NAMES[other]} products: {t['other full'] * 1e3:.2f} ms, "
+              f"{t['sb3 full'] / t['other full']:.2f}x sb3; oneDNN vs torch.bmm wide products: "
+              f"{onednn_ratio(t, f'{main_side} full', 'other full', other):.2f}x")
     return 0
 
 
