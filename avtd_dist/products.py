@@ -13,8 +13,8 @@ part of the same torch builds, picks its kernels by the instruction set. On a 2-
 AVX-512 (Zen 5), a [256, 256] @ [256, 256] product took 108 µs in oneDNN against 195 µs in MKL; the
 fused update of the paper's five agents took 1.18-1.31x less time in scripts that timed both paths
 side by side, and 1.08-1.30x in five `bench fused` runs. On a 2-core AMD host with AVX2 alone
-(Zen 3) MKL was the faster: 208 against 240 µs for that product, and a single agent's update ran
-1.24x as long with oneDNN's products (docs/performance.md, "Wide products in oneDNN"). So "auto"
+(Zen 3) MKL was the faster: 208 against 240 µs for that product, and `bench update` and `bench fused`
+ran 0.67-0.80x as fast with oneDNN's products (docs/performance.md, "Wide products in oneDNN"). So "auto"
 takes oneDNN on AMD CPUs with AVX-512 only (`prefers_onednn`). Intel CPUs were not measured: MKL
 takes its AVX-512 path there, and "auto" keeps it; "onednn" asks for oneDNN on any x86 CPU. Narrow
 products (the critics' first and last layers, the policy's heads) stay with torch.bmm, which was
