@@ -59,10 +59,11 @@ class SACConfig:
     (rl_with_resets; σ ≈ e⁻⁴ at init), "clip" clamps it (jaxrl; σ ≈ 1 at init). docs/reproduction.md §10
     measures both against rl_with_resets' published SAC returns."""
     matmul: MatmulBackend = "auto"
-    """How the networks' batched products run (avtd_dist.products): onednn: on an x86 CPU, each wide
-    float32 product as one oneDNN product per member, everything else torch.bmm; torch: torch.bmm
-    everywhere (on x86, MKL); auto: onednn on AMD CPUs with AVX-512, where MKL takes its generic code
-    path and oneDNN was the faster, torch elsewhere (docs/performance.md, "Wide products in oneDNN")."""
+    """How the networks' batched products run (avtd_dist.products): onednn: on an x86 CPU (oneDNN
+    enabled in torch, float32 matmul precision "highest"), each wide float32 product as one oneDNN
+    product per member, everything else torch.bmm; torch: torch.bmm everywhere (on x86, MKL); auto:
+    onednn on AMD CPUs with AVX-512 (Linux), where MKL takes its generic code path and oneDNN was the
+    faster, torch elsewhere (docs/performance.md, "Wide products in oneDNN")."""
 
     def __post_init__(self) -> None:
         _require(len(self.hidden_dims) >= 1 and all(d > 0 for d in self.hidden_dims), "sac.hidden_dims",

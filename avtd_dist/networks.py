@@ -111,8 +111,8 @@ class EnsembleLinear(nn.Module):
 
 
 def set_matmul(module: nn.Module, backend: str) -> None:
-    """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`, "auto"
-    resolved now (`products.resolve`): torch's settings when a network is built decide its choice.
+    """Every EnsembleLinear in `module` computes its product with `products.bmm`'s `backend`, resolved
+    now (`products.resolve`): torch's settings and the CPU when a network is built decide its choice.
     A layer whose weight is not on the CPU gets "torch" (oneDNN's products here are CPU ones)."""
     resolved = products.resolve(backend)
     for m in module.modules():

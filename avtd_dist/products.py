@@ -14,9 +14,10 @@ AVX-512 (Zen 5), a [256, 256] @ [256, 256] product took 108 µs in oneDNN agains
 fused update of the paper's five agents took 1.18-1.31x less time in scripts that timed both paths
 side by side, and 1.08-1.30x in five `bench fused` runs. On a 2-core AMD host with AVX2 alone
 (Zen 3) MKL was the faster: 208 against 240 µs for that product, and `bench update` and `bench fused`
-ran 0.67-0.80x as fast with oneDNN's products (docs/performance.md, "Wide products in oneDNN"). So "auto"
-takes oneDNN on AMD CPUs with AVX-512 only (`prefers_onednn`). Intel CPUs were not measured: MKL
-takes its AVX-512 path there, and "auto" keeps it; "onednn" asks for oneDNN on any x86 CPU. Narrow
+ran 0.67-0.86x as fast with oneDNN's products (docs/performance.md, "Wide products in oneDNN"). So "auto"
+takes oneDNN on AMD CPUs with AVX-512 only (`prefers_onednn`; the vendor as Linux reports it, so
+elsewhere "auto" keeps torch.bmm). oneDNN against MKL was not measured on Intel CPUs: MKL takes its
+AVX-512 path there, and "auto" keeps it; "onednn" asks for oneDNN on any x86 CPU. Narrow
 products (the critics' first and last layers, the policy's heads) stay with torch.bmm, which was
 faster on most of them.
 
@@ -99,7 +100,7 @@ def onednn_allowed() -> bool:
 def prefers_onednn(vendor: str, capability: str) -> bool:
     """Whether "auto" takes oneDNN on an x86 CPU with this vendor id ("AuthenticAMD", "GenuineIntel",
     or "" where unknown) and torch CPU capability (`torch.backends.cpu.get_cpu_capability()`): on AMD
-    CPUs with AVX-512 alone, where MKL's generic path leaves AVX-512 unused (the module's docstring)."""
+    CPUs with AVX-512, where MKL's generic path leaves AVX-512 unused (the module's docstring)."""
     return vendor == "AuthenticAMD" and capability == "AVX512"
 
 

@@ -70,19 +70,38 @@ def test_which_products_run_in_onednn() -> None:
         torch.set_float32_matmul_precision("highest")
 
 
-def test_auto_takes_onednn_on_amd_cpus_with_avx512_alone() -> None:
+def test_auto_takes_onednn_only_on_amd_cpus_with_avx512() -> None:
     assert products.prefers_onednn("AuthenticAMD", "AVX512")
     assert not products.prefers_onednn("AuthenticAMD", "AVX2")  # MKL was the faster there.
     assert not products.prefers_onednn("GenuineIntel", "AVX512")  # MKL takes its AVX-512 path.
     assert not products.prefers_onednn("", "AVX512")  # An unknown vendor keeps torch's library.
-    if platform.system() == "Linux" and products._X86:
+    if platform.system() == "Linux" and products.cpu_vendor():
         assert f"vendor_id\t: {products.cpu_vendor()}\n" in Path("/proc/cpuinfo").read_text()
-        assert products.cpu_vendor() in ("AuthenticAMD", "GenuineIntel", "HygonGenuine", "CentaurHauls")
     want = products.onednn_allowed() and products.prefers_onednn(
         products.cpu_vendor(), torch.backends.cpu.get_cpu_capability())
     assert products.resolve("auto") == ("onednn" if want else "torch")
     assert products.resolve("onednn") == ("onednn" if products.onednn_allowed() else "torch")
     assert products.resolve("torch") == "torch"
+
+
+@needs_onednn
+def test_auto_on_an_amd_cpu_with_avx512_runs_onednn_in_built_and_compiled_networks(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from avtd_dist.bench.common import other_matmul
+
+    monkeypatch.setattr(products, "cpu_vendor", lambda: "AuthenticAMD")
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    assert products.onednn_preferred() and products.resolve("auto") == "onednn"
+    layer = EnsembleLinear(2, 64, 64)
+    set_matmul(layer, "auto")
+    assert layer.matmul == "onednn"
+    assert other_matmul(group(AGENTS, [1, 2, 3], dataclasses.replace(WIDE_CONFIG, matmul="auto")), B) == "torch"
+    a, b = operands(2, 64, 64, 64)
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda a, b: products.bmm(a, b), fullgraph=True, backend="aot_eager")
+    torch.testing.assert_close(compiled(a, b), torch.bmm(a, b))  # The first call traces.
+    assert calls(lambda: compiled(a, b), "avtd::member_mm")["avtd::member_mm"] == 1
+    torch._dynamo.reset()  # The patched answers stay out of later tests' graphs.
 
 
 @needs_onednn
